@@ -1,0 +1,64 @@
+//! The command line. `main` only sets up; each command is a function over parsed args.
+
+mod dar_eval;
+mod overlay;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+#[derive(Debug, Parser)]
+#[command(name = "dstcalib", version, about = "Online target-free LiDAR-camera extrinsic calibration (DST-Calib)")]
+#[command(after_help = SOURCES_HELP)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+pub const SOURCES_HELP: &str = "Source specs (KIND:PATH):
+  kitti-raw:DIR       a KITTI raw drive (image_02|image_03, velodyne_points, calib/ or the date folder)
+  kitti-odometry:DIR  a KITTI odometry sequence (calib.txt with P0..P3 and Tr, image_2, velodyne)
+  kitti-object:DIR    the KITTI object layout (calib/N.txt, image_2, velodyne)
+  nuscenes:DIR        a nuScenes sample exported with calib.json (--camera CAM_FRONT, CAM_BACK_LEFT, ...)
+  opencalib:DIR       OpenCalib: calib.txt + calib.pcd + calib.jpg, or *-intrinsic/extrinsic.json + N.pcd + N.png
+  folder:DIR          calib.toml + lidar/*.bin|*.pcd + images/*.png|*.jpg (format in the README)";
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Draw the LiDAR points on a camera image with an extrinsic: how a calibration is checked.
+    Overlay(overlay::OverlayArgs),
+    /// Depth metrics of DAR against least-squares and median scaling over a recording.
+    DarEval(dar_eval::DarEvalArgs),
+}
+
+/// Parses the arguments, runs the command, prints an error chain once.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let result = match cli.command {
+        Command::Overlay(args) => overlay::run(&args),
+        Command::DarEval(args) => dar_eval::run(&args),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Writes bytes atomically: temp file in the same directory, fsync, rename.
+pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use std::io::Write;
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let tmp = dir.join(format!(".{}.tmp{}", path.file_name().and_then(|n| n.to_str()).unwrap_or("out"), std::process::id()));
+    let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    f.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    f.sync_all().with_context(|| format!("syncing {}", tmp.display()))?;
+    drop(f);
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+    Ok(())
+}

@@ -1,0 +1,469 @@
+//! DAR fitting, the two baselines (least-squares disparity fit, median scaling) and the
+//! robust per-frame choice between them.
+
+use super::chain::{longest_convex_chain, ChainScratch};
+use super::Anchor;
+use crate::geometry::ZBuffer;
+use serde::{Deserialize, Serialize};
+
+/// DAR parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DarConfig {
+    /// T: the target anchor count; Stage I uses B = 2T bins.
+    pub target_anchors: usize,
+    /// Robust mode: one anchor in `holdout_every` (by pixel hash) is held out.
+    pub holdout_every: u32,
+}
+
+impl Default for DarConfig {
+    fn default() -> Self {
+        Self { target_anchors: 32, holdout_every: 5 }
+    }
+}
+
+/// Why a fit could not be made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum DegenerateReason {
+    /// No LiDAR point landed in the image with a camera value.
+    NoLidarInView,
+    /// Fewer than two raw anchors.
+    TooFewAnchors,
+    /// Every anchor has the same relative depth (one Stage-I bin).
+    SingleBin,
+    /// The convex chain has fewer than two points.
+    ChainTooShort,
+    /// The least-squares disparity fit has a non-positive scale (the relative depth does
+    /// not grow with distance here).
+    NonIncreasingFit,
+}
+
+impl DegenerateReason {
+    pub fn describe(&self) -> &'static str {
+        match self {
+            Self::NoLidarInView => "no LiDAR point lands in the image at this extrinsic",
+            Self::TooFewAnchors => "fewer than two anchors (LiDAR pixels with a camera depth)",
+            Self::SingleBin => "all anchors have the same relative depth",
+            Self::ChainTooShort => "no convex chain of two or more anchors",
+            Self::NonIncreasingFit => "the relative depth does not grow with LiDAR depth (fit scale <= 0)",
+        }
+    }
+}
+
+/// A monotone map from relative depth d^C to metres.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum DepthMapping {
+    /// Piecewise linear through the anchors (x, y), constant outside them (DAR).
+    Piecewise(Vec<(f32, f32)>),
+    /// depth = 1 / (scale * (1 - d^C) + shift), clamped to [min_m, max_m].
+    Disparity { scale: f64, shift: f64, min_m: f32, max_m: f32 },
+    /// depth = scale * d^C, clamped to [min_m, max_m].
+    Median { scale: f64, min_m: f32, max_m: f32 },
+    /// Weighted mean of two mappings' depths.
+    Blend { a: Box<DepthMapping>, b: Box<DepthMapping>, weight_a: f32 },
+}
+
+impl DepthMapping {
+    /// Metric depth for one relative depth value.
+    pub fn eval(&self, x: f32) -> f32 {
+        match self {
+            Self::Piecewise(pts) => piecewise(pts, x),
+            Self::Disparity { scale, shift, min_m, max_m } => {
+                let disp = scale * (1.0 - f64::from(x)) + shift;
+                let d = if disp > 0.0 { (1.0 / disp) as f32 } else { *max_m };
+                d.clamp(*min_m, *max_m)
+            }
+            Self::Median { scale, min_m, max_m } => ((scale * f64::from(x)) as f32).clamp(*min_m, *max_m),
+            Self::Blend { a, b, weight_a } => weight_a * a.eval(x) + (1.0 - weight_a) * b.eval(x),
+        }
+    }
+
+    /// Applies the map to a whole relative-depth image (no allocation).
+    pub fn apply(&self, relative: &[f32], out_m: &mut [f32]) {
+        for (o, &x) in out_m.iter_mut().zip(relative) {
+            *o = if x.is_finite() { self.eval(x) } else { 0.0 };
+        }
+    }
+
+    /// Mean |f(x) - y| / y over anchors (AbsRel on anchors).
+    pub fn abs_rel_on(&self, anchors: &[Anchor]) -> f64 {
+        if anchors.is_empty() {
+            return f64::INFINITY;
+        }
+        anchors.iter().map(|a| f64::from((self.eval(a.x) - a.y).abs() / a.y)).sum::<f64>() / anchors.len() as f64
+    }
+}
+
+fn piecewise(pts: &[(f32, f32)], x: f32) -> f32 {
+    match pts {
+        [] => 0.0,
+        [only] => only.1,
+        _ => {
+            if x <= pts[0].0 {
+                return pts[0].1;
+            }
+            let last = pts[pts.len() - 1];
+            if x >= last.0 {
+                return last.1;
+            }
+            // First point with px > x; x lies in [pts[i-1].0, pts[i].0).
+            let i = pts.partition_point(|p| p.0 <= x);
+            let (a, b) = (pts[i - 1], pts[i]);
+            a.1 + (b.1 - a.1) * (x - a.0) / (b.0 - a.0)
+        }
+    }
+}
+
+/// Collects raw anchors: every pixel with a LiDAR depth and a finite camera value, for which
+/// `keep(pixel)` is true. Clears `out` first.
+pub fn collect_anchors(relative: &[f32], ldp: &ZBuffer, keep: impl Fn(u32) -> bool, out: &mut Vec<Anchor>) {
+    out.clear();
+    for (pix, d, _) in ldp.iter_filled() {
+        let x = relative[pix];
+        if x.is_finite() && keep(pix as u32) {
+            out.push(Anchor { x, y: d, pixel: pix as u32 });
+        }
+    }
+}
+
+/// DAR Stage I: coverage-aware thinning into `bins` equal bins of the d^C range. Output is
+/// sorted by x.
+pub fn thin_stage1(anchors: &[Anchor], bins: usize, out: &mut Vec<Anchor>) {
+    out.clear();
+    if anchors.is_empty() || bins == 0 {
+        return;
+    }
+    let (lo, hi) = anchors.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), a| (lo.min(a.x), hi.max(a.x)));
+    let width = (hi - lo) / bins as f32;
+    let bin_of = |x: f32| if width > 0.0 { (((x - lo) / width) as usize).min(bins - 1) } else { 0 };
+    // Per bin: n, Σx, Σy, Σxx, Σxy (first pass), then the closest anchor (second pass).
+    let mut sums = vec![[0.0f64; 5]; bins];
+    for a in anchors {
+        let s = &mut sums[bin_of(a.x)];
+        let (x, y) = (f64::from(a.x), f64::from(a.y));
+        s[0] += 1.0;
+        s[1] += x;
+        s[2] += y;
+        s[3] += x * x;
+        s[4] += x * y;
+    }
+    let lines: Vec<(f64, f64)> = sums
+        .iter()
+        .map(|s| {
+            let n = s[0];
+            if n == 0.0 {
+                return (0.0, 0.0);
+            }
+            let var = s[3] - s[1] * s[1] / n;
+            if var <= 1e-18 * n {
+                (0.0, s[2] / n)
+            } else {
+                let a = (s[4] - s[1] * s[2] / n) / var;
+                (a, (s[2] - a * s[1]) / n)
+            }
+        })
+        .collect();
+    let mut best: Vec<Option<(f64, Anchor)>> = vec![None; bins];
+    for a in anchors {
+        let b = bin_of(a.x);
+        let (slope, icpt) = lines[b];
+        let r = (f64::from(a.y) - (slope * f64::from(a.x) + icpt)).abs();
+        if best[b].is_none_or(|(br, ba)| r < br || (r == br && a.pixel < ba.pixel)) {
+            best[b] = Some((r, *a));
+        }
+    }
+    out.extend(best.into_iter().flatten().map(|(_, a)| a));
+}
+
+/// What DAR did on a frame.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DarDiagnostics {
+    pub raw_anchors: usize,
+    pub candidates: usize,
+    pub chain_length: usize,
+    pub kept_anchors: usize,
+    /// AbsRel of the map on all raw anchors.
+    pub fit_abs_rel: f64,
+    pub reason: Option<DegenerateReason>,
+}
+
+/// A DAR result: the map (None when degenerate) and diagnostics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DarFit {
+    pub mapping: Option<DepthMapping>,
+    pub diagnostics: DarDiagnostics,
+}
+
+/// Paper-exact DAR on raw anchors (METHOD §3, steps 2-5), with the exact chain DP.
+pub fn fit_dar(anchors: &[Anchor], config: &DarConfig) -> DarFit {
+    let mut diag = DarDiagnostics { raw_anchors: anchors.len(), ..Default::default() };
+    let degenerate = |mut diag: DarDiagnostics, reason| {
+        diag.reason = Some(reason);
+        DarFit { mapping: None, diagnostics: diag }
+    };
+    if anchors.is_empty() {
+        return degenerate(diag, DegenerateReason::NoLidarInView);
+    }
+    if anchors.len() < 2 {
+        return degenerate(diag, DegenerateReason::TooFewAnchors);
+    }
+    let t = config.target_anchors.max(2);
+    let mut cands = Vec::with_capacity(2 * t);
+    thin_stage1(anchors, 2 * t, &mut cands);
+    diag.candidates = cands.len();
+    if cands.len() < 2 {
+        return degenerate(diag, DegenerateReason::SingleBin);
+    }
+    let mut chain = Vec::with_capacity(cands.len());
+    longest_convex_chain(&cands, &mut ChainScratch::default(), &mut chain);
+    diag.chain_length = chain.len();
+    if chain.len() < 2 {
+        return degenerate(diag, DegenerateReason::ChainTooShort);
+    }
+    let kept = subsample_uniform_x(&cands, &chain, t);
+    diag.kept_anchors = kept.len();
+    let mapping = DepthMapping::Piecewise(kept.iter().map(|&i| (cands[i].x, cands[i].y)).collect());
+    diag.fit_abs_rel = mapping.abs_rel_on(anchors);
+    DarFit { mapping: Some(mapping), diagnostics: diag }
+}
+
+/// Step 4: at most `t` chain points, spread uniformly in x, both end points kept.
+fn subsample_uniform_x(cands: &[Anchor], chain: &[usize], t: usize) -> Vec<usize> {
+    if chain.len() <= t {
+        return chain.to_vec();
+    }
+    let (x0, x1) = (cands[chain[0]].x, cands[chain[chain.len() - 1]].x);
+    let mut kept: Vec<usize> = Vec::with_capacity(t);
+    let mut pos = 0;
+    for k in 0..t {
+        let target = x0 + (x1 - x0) * k as f32 / (t - 1) as f32;
+        // Nearest chain point at or after `pos`, leaving room for the remaining targets.
+        let last_allowed = chain.len() - (t - k);
+        let mut best = pos;
+        for i in pos..=last_allowed {
+            if (cands[chain[i]].x - target).abs() < (cands[chain[best]].x - target).abs() {
+                best = i;
+            }
+        }
+        kept.push(chain[best]);
+        pos = best + 1;
+    }
+    kept
+}
+
+/// Baseline (a): least-squares scale + shift in disparity space, 1/y ≈ s (1 - x) + b.
+pub fn fit_disparity_lsq(anchors: &[Anchor]) -> Result<DepthMapping, DegenerateReason> {
+    if anchors.is_empty() {
+        return Err(DegenerateReason::NoLidarInView);
+    }
+    if anchors.len() < 2 {
+        return Err(DegenerateReason::TooFewAnchors);
+    }
+    let (mut n, mut sx, mut sy, mut sxx, mut sxy) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
+    let (mut min_m, mut max_m) = (f32::INFINITY, 0.0f32);
+    for a in anchors {
+        let x = 1.0 - f64::from(a.x);
+        let y = 1.0 / f64::from(a.y);
+        n += 1.0;
+        sx += x;
+        sy += y;
+        sxx += x * x;
+        sxy += x * y;
+        min_m = min_m.min(a.y);
+        max_m = max_m.max(a.y);
+    }
+    let var = sxx - sx * sx / n;
+    if var <= 1e-12 * n {
+        return Err(DegenerateReason::SingleBin);
+    }
+    let scale = (sxy - sx * sy / n) / var;
+    if scale <= 0.0 {
+        return Err(DegenerateReason::NonIncreasingFit);
+    }
+    let shift = (sy - scale * sx) / n;
+    Ok(DepthMapping::Disparity { scale, shift, min_m, max_m })
+}
+
+/// Baseline (b): median scaling, depth = (median y / median x) * x.
+pub fn fit_median_scale(anchors: &[Anchor]) -> Result<DepthMapping, DegenerateReason> {
+    if anchors.is_empty() {
+        return Err(DegenerateReason::NoLidarInView);
+    }
+    let mut xs: Vec<f32> = anchors.iter().map(|a| a.x).collect();
+    let mut ys: Vec<f32> = anchors.iter().map(|a| a.y).collect();
+    let mx = median(&mut xs);
+    let my = median(&mut ys);
+    if mx <= 0.0 {
+        return Err(DegenerateReason::SingleBin);
+    }
+    let min_m = anchors.iter().map(|a| a.y).fold(f32::INFINITY, f32::min);
+    let max_m = anchors.iter().map(|a| a.y).fold(0.0, f32::max);
+    Ok(DepthMapping::Median { scale: f64::from(my) / f64::from(mx), min_m, max_m })
+}
+
+fn median(v: &mut [f32]) -> f32 {
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, f32::total_cmp).1
+}
+
+/// Which mapping the robust mode chose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RobustChoice {
+    Chain,
+    LeastSquares,
+    Blend,
+}
+
+/// Robust DAR: the choice, the map refitted on all anchors, and the frame's depth quality.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobustFit {
+    pub mapping: Option<DepthMapping>,
+    pub choice: Option<RobustChoice>,
+    /// AbsRel of the chosen map on the held-out anchors: the frame's depth-quality score
+    /// (lower is better; infinity when nothing could be fitted).
+    pub heldout_abs_rel: f64,
+    /// Held-out AbsRel of each candidate, for diagnostics: chain, least squares, blend.
+    pub candidates_abs_rel: [f64; 3],
+    pub dar: DarDiagnostics,
+    pub reason: Option<DegenerateReason>,
+}
+
+/// Robust mode (METHOD §3, beyond): fit the convex chain and the least-squares disparity
+/// map on most anchors, score them and their blend on the held-out ones, keep the best and
+/// refit it on all anchors.
+pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
+    let every = config.holdout_every.max(2);
+    let is_heldout = |a: &Anchor| splitmix(a.pixel) % every == 0;
+    let fit_set: Vec<Anchor> = anchors.iter().filter(|a| !is_heldout(a)).copied().collect();
+    let held: Vec<Anchor> = anchors.iter().filter(|a| is_heldout(a)).copied().collect();
+    let dar_fit = fit_dar(&fit_set, config);
+    let lsq_fit = fit_disparity_lsq(&fit_set).ok();
+    let chain_m = dar_fit.mapping.clone();
+    let blend = match (&chain_m, &lsq_fit) {
+        (Some(a), Some(b)) => Some(DepthMapping::Blend { a: Box::new(a.clone()), b: Box::new(b.clone()), weight_a: 0.5 }),
+        _ => None,
+    };
+    let score = |m: &Option<DepthMapping>| m.as_ref().map_or(f64::INFINITY, |m| m.abs_rel_on(&held));
+    let scores = [score(&chain_m), score(&lsq_fit), score(&blend)];
+    let choices = [RobustChoice::Chain, RobustChoice::LeastSquares, RobustChoice::Blend];
+    let (best_i, best_score) = scores
+        .iter()
+        .enumerate()
+        .fold((usize::MAX, f64::INFINITY), |acc, (i, &s)| if s < acc.1 { (i, s) } else { acc });
+    if best_i == usize::MAX {
+        let reason = dar_fit.diagnostics.reason.or(Some(DegenerateReason::TooFewAnchors));
+        return RobustFit {
+            mapping: None,
+            choice: None,
+            heldout_abs_rel: f64::INFINITY,
+            candidates_abs_rel: scores,
+            dar: dar_fit.diagnostics,
+            reason,
+        };
+    }
+    // Refit the chosen kind on all anchors (fall back to the held-out-fitted map).
+    let full_dar = fit_dar(anchors, config);
+    let full_lsq = fit_disparity_lsq(anchors).ok();
+    let mapping = match choices[best_i] {
+        RobustChoice::Chain => full_dar.mapping.clone().or(chain_m),
+        RobustChoice::LeastSquares => full_lsq.or(lsq_fit),
+        RobustChoice::Blend => match (full_dar.mapping.clone(), full_lsq) {
+            (Some(a), Some(b)) => Some(DepthMapping::Blend { a: Box::new(a), b: Box::new(b), weight_a: 0.5 }),
+            _ => blend,
+        },
+    };
+    RobustFit {
+        mapping,
+        choice: Some(choices[best_i]),
+        heldout_abs_rel: best_score,
+        candidates_abs_rel: scores,
+        dar: full_dar.diagnostics,
+        reason: None,
+    }
+}
+
+/// A well-mixed hash of a pixel index, for deterministic splits uncorrelated with rows.
+pub(crate) fn splitmix(x: u32) -> u32 {
+    let mut z = u64::from(x).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    ((z ^ (z >> 31)) >> 16) as u32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn synthetic(n: usize, f: impl Fn(f32) -> f32) -> Vec<Anchor> {
+        (0..n)
+            .map(|i| {
+                let x = i as f32 / (n - 1) as f32;
+                Anchor { x, y: f(x), pixel: i as u32 }
+            })
+            .collect()
+    }
+
+    /// With depth a convex function of d^C, DAR recovers it almost exactly.
+    #[test]
+    fn dar_recovers_a_convex_relation() {
+        // disparity = 1/z affine in (1 - x): z = 1 / (0.5 (1 - x) + 0.01), 2 m .. 100 m.
+        let f = |x: f32| 1.0 / (0.5 * (1.0 - x) + 0.01);
+        let anchors = synthetic(5000, f);
+        let fit = fit_dar(&anchors, &DarConfig::default());
+        assert!(fit.diagnostics.reason.is_none());
+        assert_eq!(fit.diagnostics.candidates, 64);
+        assert_eq!(fit.diagnostics.kept_anchors, 32);
+        assert!(fit.diagnostics.fit_abs_rel < 0.01, "{:?}", fit.diagnostics);
+        let lsq = fit_disparity_lsq(&anchors).unwrap();
+        assert!(lsq.abs_rel_on(&anchors) < 1e-4);
+    }
+
+    /// Degenerate input is a reason, not a panic.
+    #[test]
+    fn degenerate_inputs_give_reasons() {
+        let cfg = DarConfig::default();
+        assert_eq!(fit_dar(&[], &cfg).diagnostics.reason, Some(DegenerateReason::NoLidarInView));
+        let one = [Anchor { x: 0.5, y: 3.0, pixel: 0 }];
+        assert_eq!(fit_dar(&one, &cfg).diagnostics.reason, Some(DegenerateReason::TooFewAnchors));
+        let same: Vec<Anchor> = (0..10).map(|i| Anchor { x: 0.5, y: 3.0 + i as f32, pixel: i }).collect();
+        assert_eq!(fit_dar(&same, &cfg).diagnostics.reason, Some(DegenerateReason::SingleBin));
+        // Depth falling with d^C: no chain longer than... (each pair has y decreasing)
+        let falling = synthetic(100, |x| 50.0 - 40.0 * x);
+        assert_eq!(fit_dar(&falling, &cfg).diagnostics.reason, Some(DegenerateReason::ChainTooShort));
+        assert_eq!(fit_disparity_lsq(&falling), Err(DegenerateReason::NonIncreasingFit));
+        let r = fit_robust(&falling, &cfg);
+        assert!(r.mapping.is_none() && r.reason.is_some() && r.heldout_abs_rel.is_infinite());
+    }
+
+    /// Piecewise map: constant outside the anchors, linear between.
+    #[test]
+    fn piecewise_map_clamps_and_interpolates() {
+        let m = DepthMapping::Piecewise(vec![(0.2, 2.0), (0.6, 4.0), (1.0, 12.0)]);
+        assert_eq!(m.eval(0.0), 2.0);
+        assert_eq!(m.eval(0.2), 2.0);
+        assert!((m.eval(0.4) - 3.0).abs() < 1e-6);
+        assert!((m.eval(0.8) - 8.0).abs() < 1e-6);
+        assert_eq!(m.eval(1.5), 12.0);
+    }
+
+    /// The robust mode picks least squares when the chain is fooled by outliers, and the
+    /// chain when the relation is convex but not an affine disparity.
+    #[test]
+    fn robust_mode_chooses_by_heldout_residual() {
+        let convex_not_affine = synthetic(4000, |x| 2.0 + 60.0 * x.powi(4));
+        let r = fit_robust(&convex_not_affine, &DarConfig::default());
+        assert_eq!(r.choice, Some(RobustChoice::Chain), "{:?}", r.candidates_abs_rel);
+        let affine = synthetic(4000, |x| 1.0 / (0.4 * (1.0 - x) + 0.02));
+        let r = fit_robust(&affine, &DarConfig::default());
+        assert!(r.heldout_abs_rel < 0.01);
+    }
+
+    #[test]
+    fn stage1_keeps_one_anchor_per_nonempty_bin() {
+        let anchors = synthetic(1000, |x| 1.0 + x);
+        let mut out = Vec::new();
+        thin_stage1(&anchors, 10, &mut out);
+        assert_eq!(out.len(), 10);
+        assert!(out.windows(2).all(|w| w[0].x < w[1].x));
+    }
+}

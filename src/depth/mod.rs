@@ -1,0 +1,8 @@
+//! Monocular depth: the model contract (card), the tract runner and the conversion to the
+//! relative depth d^C that DAR refines.
+
+mod card;
+mod runner;
+
+pub use card::{ColourOrder, InputContract, Layout, ModelCard, ModelCardError, OutputContract, OutputKind, Resize};
+pub use runner::{normalise_relative, upsample_bilinear, DepthModel, DepthModelError, RelativeDepth};

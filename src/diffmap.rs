@@ -1,0 +1,157 @@
+//! The difference map, the single-branch network's input (METHOD §5), and the double-sided
+//! augmentation sampler that renders training pairs (METHOD §4). Pure functions.
+
+use crate::geometry::{project_zbuffer, sample_perturbation, PerturbRange, PinholeCamera, Se3, ZBuffer};
+use ipc_schemas::PointXYZI;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+/// Difference-map parameters; both are written into a model's metadata.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct DiffMapConfig {
+    /// e_tar, the target translation accuracy in metres (default 0.1).
+    pub e_tar_m: f32,
+    /// Per-channel scale so the network sees O(1) values (default 1/80 m each).
+    pub channel_scale: [f32; 3],
+}
+
+impl Default for DiffMapConfig {
+    fn default() -> Self {
+        Self { e_tar_m: 0.1, channel_scale: [1.0 / 80.0; 3] }
+    }
+}
+
+/// `D = (L, [Δ]+, [Δ]-)` in channel-major order (3 x H x W) into `out`.
+/// L = LDP, C = CDP (metres, 0 = no data), Δ = L - C where both are valid;
+/// [Δ]+ = Δ where |Δ| > e_tar, [Δ]- = Δ where |Δ| <= e_tar. Pixels without a LiDAR point
+/// are 0 in all channels.
+pub fn difference_map(ldp_m: &[f32], cdp_m: &[f32], config: &DiffMapConfig, out: &mut [f32]) {
+    let n = ldp_m.len();
+    assert_eq!(cdp_m.len(), n, "LDP and CDP must have the same size");
+    assert_eq!(out.len(), 3 * n, "output must be 3 x H x W");
+    let (c0, rest) = out.split_at_mut(n);
+    let (c1, c2) = rest.split_at_mut(n);
+    let [s0, s1, s2] = config.channel_scale;
+    let e = config.e_tar_m;
+    for i in 0..n {
+        let l = ldp_m[i];
+        let c = cdp_m[i];
+        let (mut a, mut b, mut d) = (0.0, 0.0, 0.0);
+        if l > 0.0 {
+            a = l * s0;
+            if c > 0.0 {
+                let delta = l - c;
+                if delta.abs() > e {
+                    b = delta * s1;
+                } else {
+                    d = delta * s2;
+                }
+            }
+        }
+        c0[i] = a;
+        c1[i] = b;
+        c2[i] = d;
+    }
+}
+
+/// Which sides of a training pair are perturbed, and what the camera side is rendered from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AugmentMode {
+    /// Both the virtual camera and the LiDAR perturbed (DST-Calib).
+    DoubleSided,
+    /// Only the LiDAR perturbed (c_cam = 0), the prior art.
+    SingleSided,
+    /// Double-sided, with the camera side rendered from the LiDAR too (upper bound).
+    LdpLdp,
+}
+
+/// Ranges and mode of the augmentation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AugmentConfig {
+    pub mode: AugmentMode,
+    pub c_cam: PerturbRange,
+    pub c_lidar: PerturbRange,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        Self { mode: AugmentMode::DoubleSided, c_cam: PerturbRange::new(5.0, 0.5), c_lidar: PerturbRange::new(5.0, 0.5) }
+    }
+}
+
+/// The transforms of one training pair.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AugmentDraw {
+    /// Virtual camera from real camera (ΔT_cam).
+    pub t_cam: Se3,
+    /// Virtual LiDAR view from real camera (ΔT_lidar * T_cam).
+    pub t_lidar: Se3,
+    /// The target: virtual camera from virtual LiDAR, T_cam * T_lidar^-1.
+    pub t_gt: Se3,
+}
+
+/// Renders one training pair in `virtual_camera`.
+/// `lidar_in_camera` = camera_from_lidar_gt * P and `camera_cloud` = Q, both in the real
+/// camera frame. Writes CDP and LDP; returns the transforms.
+pub fn sample_training_pair<R: Rng + ?Sized>(
+    rng: &mut R,
+    lidar_in_camera: &[PointXYZI],
+    camera_cloud: &[PointXYZI],
+    config: &AugmentConfig,
+    virtual_camera: &PinholeCamera,
+    cdp: &mut ZBuffer,
+    ldp: &mut ZBuffer,
+) -> AugmentDraw {
+    let c_cam = if config.mode == AugmentMode::SingleSided { PerturbRange::ZERO } else { config.c_cam };
+    let t_cam = sample_perturbation(rng, c_cam).to_se3();
+    let t_lidar = sample_perturbation(rng, config.c_lidar).to_se3() * t_cam;
+    let camera_side = if config.mode == AugmentMode::LdpLdp { lidar_in_camera } else { camera_cloud };
+    project_zbuffer(camera_side, &t_cam, virtual_camera, cdp);
+    project_zbuffer(lidar_in_camera, &t_lidar, virtual_camera, ldp);
+    AugmentDraw { t_cam, t_lidar, t_gt: t_cam * t_lidar.inverse() }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+    use rand::SeedableRng;
+
+    #[test]
+    fn channels_split_by_e_tar() {
+        let ldp = [0.0, 10.0, 10.0, 10.0];
+        let cdp = [5.0, 0.0, 10.05, 9.0];
+        let cfg = DiffMapConfig { e_tar_m: 0.1, channel_scale: [1.0; 3] };
+        let mut out = [9.0f32; 12];
+        difference_map(&ldp, &cdp, &cfg, &mut out);
+        // No LiDAR: zero everywhere.
+        assert_eq!([out[0], out[4], out[8]], [0.0, 0.0, 0.0]);
+        // LiDAR without camera: only L.
+        assert_eq!([out[1], out[5], out[9]], [10.0, 0.0, 0.0]);
+        // Small difference goes to [Δ]-.
+        assert_eq!(out[6], 0.0);
+        assert!((out[10] + 0.05).abs() < 1e-5);
+        // Large difference goes to [Δ]+.
+        assert!((out[7] - 1.0).abs() < 1e-6 && out[11] == 0.0);
+    }
+
+    /// T_gt maps the virtual LiDAR view onto the virtual camera view: applied to the LiDAR
+    /// side's points it reproduces the camera side's points (catches T_gt inverted).
+    #[test]
+    fn target_transform_aligns_the_two_sides() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let pts: Vec<PointXYZI> = (0..2000).map(|i| PointXYZI::new((i % 40) as f32 - 20.0, ((i / 40) % 10) as f32 - 5.0, 5.0 + (i % 17) as f32, 0.0)).collect();
+        let vc = PinholeCamera::virtual_camera();
+        let (mut cdp, mut ldp) = (ZBuffer::for_camera(&vc), ZBuffer::for_camera(&vc));
+        let draw = sample_training_pair(&mut rng, &pts, &pts, &AugmentConfig::default(), &vc, &mut cdp, &mut ldp);
+        let p = Vector3::new(1.0, 2.0, 10.0);
+        let in_lidar_view = draw.t_lidar.transform_point(&p);
+        let in_camera_view = draw.t_cam.transform_point(&p);
+        assert!((draw.t_gt.transform_point(&in_lidar_view) - in_camera_view).norm() < 1e-9);
+        assert!(cdp.filled() > 100 && ldp.filled() > 100);
+        let single = AugmentConfig { mode: AugmentMode::SingleSided, ..Default::default() };
+        let d = sample_training_pair(&mut rng, &pts, &pts, &single, &vc, &mut cdp, &mut ldp);
+        assert_eq!(d.t_cam, Se3::identity());
+    }
+}

@@ -1,0 +1,67 @@
+//! Reading an extrinsic from a file the user gives (`--extrinsic`, `--compare`).
+//!
+//! Accepted: JSON with `camera_from_lidar` as a 4x4 row-major array, or as an object with a
+//! `matrix` 4x4 array (our result files); or plain text with 12 (3x4) or 16 (4x4) numbers,
+//! row-major, whitespace or comma separated. Every form means `camera_from_lidar`.
+
+use crate::geometry::Se3;
+use nalgebra::Matrix4;
+use std::path::Path;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExtrinsicFileError {
+    #[error("{path}: {detail}")]
+    Read { path: String, detail: String },
+    #[error("{path}: {detail}")]
+    Format { path: String, detail: String },
+}
+
+/// Reads a `camera_from_lidar` from `path`.
+pub fn read_extrinsic(path: &Path) -> Result<Se3, ExtrinsicFileError> {
+    let p = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| ExtrinsicFileError::Read { path: p.clone(), detail: e.to_string() })?;
+    parse_extrinsic(&p, &text)
+}
+
+pub fn parse_extrinsic(path: &str, text: &str) -> Result<Se3, ExtrinsicFileError> {
+    let fmt = |detail: String| ExtrinsicFileError::Format { path: path.to_string(), detail };
+    let numbers: Vec<f64> = if text.trim_start().starts_with('{') {
+        let v: serde_json::Value = serde_json::from_str(text).map_err(|e| fmt(format!("not valid JSON: {e}")))?;
+        let m = v.get("camera_from_lidar").ok_or_else(|| fmt("JSON without a \"camera_from_lidar\" key".into()))?;
+        let m = m.get("matrix").unwrap_or(m);
+        let rows = m.as_array().ok_or_else(|| fmt("camera_from_lidar must be a 4x4 array (or {\"matrix\": 4x4})".into()))?;
+        rows.iter().flat_map(|r| r.as_array().cloned().unwrap_or_default()).map(|x| x.as_f64().unwrap_or(f64::NAN)).collect()
+    } else {
+        text.split(|c: char| c.is_whitespace() || c == ',')
+            .filter(|t| !t.is_empty())
+            .map(|t| t.parse::<f64>().map_err(|_| fmt(format!("{t:?} is not a number"))))
+            .collect::<Result<_, _>>()?
+    };
+    let m = match numbers.len() {
+        12 => {
+            let mut v = numbers.clone();
+            v.extend_from_slice(&[0.0, 0.0, 0.0, 1.0]);
+            Matrix4::from_row_slice(&v)
+        }
+        16 => Matrix4::from_row_slice(&numbers),
+        n => return Err(fmt(format!("{n} numbers; expected 12 (3x4) or 16 (4x4), row-major"))),
+    };
+    Se3::from_matrix4(&m).map_err(|e| fmt(format!("not a rigid transform: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn all_forms_parse_and_bad_ones_explain() {
+        let id = "1 0 0 0.5\n0 1 0 0\n0 0 1 0";
+        assert!((parse_extrinsic("a", id).unwrap().translation().x - 0.5).abs() < 1e-12);
+        let j = r#"{"camera_from_lidar": {"matrix": [[1,0,0,0],[0,1,0,0],[0,0,1,0.2],[0,0,0,1]]}}"#;
+        assert!((parse_extrinsic("b", j).unwrap().translation().z - 0.2).abs() < 1e-12);
+        let e = parse_extrinsic("c.txt", "1 2 3").unwrap_err().to_string();
+        assert!(e.contains("c.txt") && e.contains("3 numbers"), "{e}");
+        let e = parse_extrinsic("d.txt", "2 0 0 0 0 1 0 0 0 0 1 0").unwrap_err().to_string();
+        assert!(e.contains("not a rigid transform"), "{e}");
+    }
+}

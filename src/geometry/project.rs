@@ -1,0 +1,201 @@
+//! Z-buffer projection of a point cloud into a camera: the nearest point per pixel wins.
+//!
+//! The buffers are allocated once ([`ZBuffer::new`]) and refilled per frame; projection
+//! does not allocate. Depth is the camera-frame z in metres; 0 means "no point".
+
+use super::{PinholeCamera, Se3};
+use ipc_schemas::PointXYZI;
+
+/// Points nearer than this (metres, along the optical axis) are not projected.
+pub const MIN_DEPTH_M: f32 = 0.1;
+
+/// A depth image with the index of the point that produced each pixel.
+#[derive(Debug, Clone)]
+pub struct ZBuffer {
+    pub width: u32,
+    pub height: u32,
+    /// Depth in metres per pixel, row-major; 0 = empty.
+    pub depth_m: Vec<f32>,
+    /// Index into the projected cloud per pixel; `u32::MAX` = empty.
+    pub index: Vec<u32>,
+}
+
+impl ZBuffer {
+    pub fn new(width: u32, height: u32) -> Self {
+        let n = (width as usize) * (height as usize);
+        Self { width, height, depth_m: vec![0.0; n], index: vec![u32::MAX; n] }
+    }
+
+    pub fn for_camera(camera: &PinholeCamera) -> Self {
+        Self::new(camera.width, camera.height)
+    }
+
+    pub fn clear(&mut self) {
+        self.depth_m.fill(0.0);
+        self.index.fill(u32::MAX);
+    }
+
+    /// Number of non-empty pixels.
+    pub fn filled(&self) -> usize {
+        self.depth_m.iter().filter(|d| **d > 0.0).count()
+    }
+
+    /// Iterates over non-empty pixels as (pixel index, depth, point index).
+    pub fn iter_filled(&self) -> impl Iterator<Item = (usize, f32, u32)> + '_ {
+        self.depth_m
+            .iter()
+            .zip(self.index.iter())
+            .enumerate()
+            .filter(|(_, (d, _))| **d > 0.0)
+            .map(|(i, (d, idx))| (i, *d, *idx))
+    }
+}
+
+/// Projects `points` (in frame `b`) through `camera_from_b` into a pinhole `camera` (no
+/// distortion: undistort images first). Pixel centres are at integer coordinates: a point
+/// lands in the pixel whose centre is nearest. Non-finite points are skipped.
+/// Returns the number of points that landed in the image.
+pub fn project_zbuffer(points: &[PointXYZI], camera_from_b: &Se3, camera: &PinholeCamera, out: &mut ZBuffer) -> usize {
+    if out.width != camera.width || out.height != camera.height {
+        *out = ZBuffer::for_camera(camera);
+    } else {
+        out.clear();
+    }
+    let m = camera_from_b.to_f32_3x4();
+    let (fx, fy, cx, cy) = (camera.fx as f32, camera.fy as f32, camera.cx as f32, camera.cy as f32);
+    let (w, h) = (camera.width as f32, camera.height as f32);
+    let width = camera.width as usize;
+    let mut landed = 0;
+    for (i, p) in points.iter().enumerate() {
+        let z = m[8] * p.x + m[9] * p.y + m[10] * p.z + m[11];
+        // Also false for NaN.
+        if !(z >= MIN_DEPTH_M && z.is_finite()) {
+            continue;
+        }
+        let x = m[0] * p.x + m[1] * p.y + m[2] * p.z + m[3];
+        let y = m[4] * p.x + m[5] * p.y + m[6] * p.z + m[7];
+        let inv_z = 1.0 / z;
+        let u = (fx * x * inv_z + cx + 0.5).floor();
+        let v = (fy * y * inv_z + cy + 0.5).floor();
+        if !(u >= 0.0 && v >= 0.0 && u < w && v < h) {
+            continue;
+        }
+        landed += 1;
+        let pix = v as usize * width + u as usize;
+        let d = &mut out.depth_m[pix];
+        if *d == 0.0 || z < *d {
+            *d = z;
+            out.index[pix] = i as u32;
+        }
+    }
+    landed
+}
+
+/// Brute-force reference for tests: same semantics, in f64, one point at a time.
+pub fn project_zbuffer_reference(points: &[PointXYZI], camera_from_b: &Se3, camera: &PinholeCamera) -> ZBuffer {
+    let mut out = ZBuffer::for_camera(camera);
+    for (i, p) in points.iter().enumerate() {
+        if !p.is_finite() {
+            continue;
+        }
+        let q = camera_from_b.transform_point(&nalgebra::Vector3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z)));
+        if q.z < f64::from(MIN_DEPTH_M) {
+            continue;
+        }
+        let u = (camera.fx * q.x / q.z + camera.cx).round();
+        let v = (camera.fy * q.y / q.z + camera.cy).round();
+        if u < 0.0 || v < 0.0 || u >= f64::from(camera.width) || v >= f64::from(camera.height) {
+            continue;
+        }
+        let pix = v as usize * camera.width as usize + u as usize;
+        let z = q.z as f32;
+        if out.depth_m[pix] == 0.0 || z < out.depth_m[pix] {
+            out.depth_m[pix] = z;
+            out.index[pix] = i as u32;
+        }
+    }
+    out
+}
+
+/// Back-projects a metric depth image (z in metres, 0 = none) seen through an undistorted
+/// `camera` into a camera-frame cloud, taking every `stride`-th pixel in both directions.
+/// Clears `out` first; intensity is 0.
+pub fn backproject_depth(depth_m: &[f32], camera: &PinholeCamera, stride: usize, out: &mut Vec<PointXYZI>) {
+    out.clear();
+    let stride = stride.max(1);
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    let (ifx, ify) = (1.0 / camera.fx as f32, 1.0 / camera.fy as f32);
+    let (cx, cy) = (camera.cx as f32, camera.cy as f32);
+    for v in (0..h).step_by(stride) {
+        for u in (0..w).step_by(stride) {
+            let z = depth_m[v * w + u];
+            if z > 0.0 && z.is_finite() {
+                out.push(PointXYZI::new((u as f32 - cx) * ifx * z, (v as f32 - cy) * ify * z, z, 0.0));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector3;
+    use rand::{Rng, SeedableRng};
+
+    /// Differential test against the f64 reference: catches off-by-half-pixel rounding,
+    /// a z-test that keeps the farthest point, or a row/column swap.
+    #[test]
+    fn zbuffer_matches_reference() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let cam = PinholeCamera::new(160, 90, 120.0, 118.0, 80.3, 44.7);
+        let pts: Vec<PointXYZI> = (0..20_000)
+            .map(|_| PointXYZI::new(rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0), rng.gen_range(-5.0..40.0), 0.5))
+            .collect();
+        let t = Se3::from_euler_zyx_deg([3.0, -2.0, 1.0], Vector3::new(0.1, -0.2, 0.3));
+        let mut zb = ZBuffer::new(1, 1);
+        project_zbuffer(&pts, &t, &cam, &mut zb);
+        let reference = project_zbuffer_reference(&pts, &t, &cam);
+        let mut mismatches = 0;
+        for i in 0..zb.depth_m.len() {
+            if (zb.depth_m[i] - reference.depth_m[i]).abs() > 1e-3 {
+                mismatches += 1;
+            }
+        }
+        // f32 vs f64 may move a point sitting exactly on a pixel border: allow a handful.
+        assert!(mismatches < 5, "{mismatches} pixels differ");
+        assert!(zb.filled() > 1000);
+    }
+
+    /// Back-projecting a rendered depth image and projecting again gives the same image.
+    #[test]
+    fn backprojection_inverts_projection() {
+        let cam = PinholeCamera::new(64, 48, 50.0, 50.0, 32.0, 24.0);
+        let depth: Vec<f32> = (0..64 * 48).map(|i| 2.0 + (i % 7) as f32).collect();
+        let mut cloud = Vec::new();
+        backproject_depth(&depth, &cam, 1, &mut cloud);
+        assert_eq!(cloud.len(), 64 * 48);
+        let mut zb = ZBuffer::for_camera(&cam);
+        project_zbuffer(&cloud, &Se3::identity(), &cam, &mut zb);
+        for (a, b) in zb.depth_m.iter().zip(&depth) {
+            assert!((a - b).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn nearest_point_wins_and_nan_is_skipped() {
+        let cam = PinholeCamera::new(10, 10, 10.0, 10.0, 5.0, 5.0);
+        let pts = [
+            PointXYZI::new(0.0, 0.0, 5.0, 0.0),
+            PointXYZI::new(0.0, 0.0, 2.0, 0.0),
+            PointXYZI::new(0.0, 0.0, 9.0, 0.0),
+            PointXYZI::new(f32::NAN, 0.0, 1.0, 0.0),
+            PointXYZI::new(0.0, 0.0, -3.0, 0.0),
+        ];
+        let mut zb = ZBuffer::for_camera(&cam);
+        let landed = project_zbuffer(&pts, &Se3::identity(), &cam, &mut zb);
+        assert_eq!(landed, 3);
+        assert_eq!(zb.depth_m[5 * 10 + 5], 2.0);
+        assert_eq!(zb.index[5 * 10 + 5], 1);
+        assert_eq!(zb.filled(), 1);
+    }
+}

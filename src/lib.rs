@@ -1,0 +1,17 @@
+//! dstcalib: online, target-free LiDAR-camera extrinsic calibration (DST-Calib).
+//!
+//! The core (geometry, DAR, difference map, metrics) is pure and does no I/O; readers,
+//! models and the command line live at the edges. See ARCHITECTURE.md and METHOD.md in
+//! the shared docs for the design and the conventions (`camera_from_lidar`, OpenCV axes).
+
+pub mod dar;
+pub mod dar_eval;
+pub mod depth;
+pub mod diffmap;
+pub mod extrinsic_file;
+pub mod geometry;
+pub mod metrics;
+pub mod overlay;
+pub mod sources;
+
+pub use ipc_schemas::PointXYZI;

@@ -1,0 +1,183 @@
+//! Recordings: KITTI (raw, odometry, object), the nuScenes sample, OpenCalib, PCD files and a
+//! generic folder layout. Every command names a recording by one spec, `KIND:PATH`.
+//!
+//! A reader returns frames: a LiDAR scan (non-finite points dropped and counted), the
+//! camera image, its intrinsics and, where the recording has one, the reference
+//! `camera_from_lidar` with its convention named.
+
+mod error;
+mod folder;
+mod image_io;
+mod kitti;
+mod kitti_calib;
+mod lzf;
+mod nuscenes;
+mod opencalib;
+pub mod pcd;
+mod velodyne;
+
+pub use error::SourceError;
+pub use folder::{FolderCalib, FolderSource};
+pub use image_io::load_rgb;
+pub use kitti::{KittiObject, KittiOdometry, KittiRaw};
+pub use kitti_calib::CalibFile;
+pub use nuscenes::NuScenesSample;
+pub use opencalib::OpenCalibSource;
+pub use velodyne::{read_float_points, read_kitti_bin};
+
+use crate::geometry::{PinholeCamera, Se3};
+use image::RgbImage;
+use ipc_schemas::PointXYZI;
+use std::path::{Path, PathBuf};
+
+/// A reference extrinsic and how it was derived.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reference {
+    pub camera_from_lidar: Se3,
+    /// Which convention produced it, for example `kitti-rect-cam2-full-offset`.
+    pub convention: String,
+    /// Other conventions the same recording supports, by name.
+    pub alternatives: Vec<(String, Se3)>,
+}
+
+/// One LiDAR scan and the camera image paired with it.
+#[derive(Debug, Clone)]
+pub struct Frame {
+    pub index: usize,
+    /// A short name (file stem), for messages and output files.
+    pub name: String,
+    pub points: Vec<PointXYZI>,
+    /// Points dropped because a coordinate or the intensity was NaN or infinite.
+    pub dropped_nonfinite: usize,
+    pub image: RgbImage,
+    /// The intrinsics of `image` as stored (distortion included when the image is raw).
+    pub camera: PinholeCamera,
+    pub reference: Option<Reference>,
+    pub lidar_stamp_ns: Option<i64>,
+    pub camera_stamp_ns: Option<i64>,
+}
+
+/// A recording that yields frames by index.
+pub trait Source: Send + Sync {
+    /// `KIND:PATH (camera)`, for messages.
+    fn describe(&self) -> String;
+    fn len(&self) -> usize;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Loads frame `index` (0-based).
+    fn frame(&self, index: usize) -> Result<Frame, SourceError>;
+}
+
+/// The kinds a source spec may name.
+pub const SOURCE_KINDS: &[&str] = &["kitti-raw", "kitti-odometry", "kitti-object", "nuscenes", "opencalib", "folder"];
+
+/// A parsed `KIND:PATH`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SourceSpec {
+    pub kind: String,
+    pub path: PathBuf,
+}
+
+impl SourceSpec {
+    pub fn parse(spec: &str) -> Result<Self, SourceError> {
+        let Some((kind, path)) = spec.split_once(':') else {
+            return Err(SourceError::BadSpec {
+                spec: spec.to_string(),
+                detail: format!("expected KIND:PATH with KIND one of {}", SOURCE_KINDS.join(", ")),
+            });
+        };
+        if kind == "synth" {
+            return Err(SourceError::BadSpec {
+                spec: spec.to_string(),
+                detail: "synthetic sources (synth:RIG) come with the synthetic world and are not built yet".into(),
+            });
+        }
+        if !SOURCE_KINDS.contains(&kind) {
+            return Err(SourceError::BadSpec {
+                spec: spec.to_string(),
+                detail: format!("unknown kind {kind:?}; known: {}", SOURCE_KINDS.join(", ")),
+            });
+        }
+        if path.is_empty() {
+            return Err(SourceError::BadSpec { spec: spec.to_string(), detail: "the path is empty".into() });
+        }
+        Ok(Self { kind: kind.to_string(), path: PathBuf::from(path) })
+    }
+}
+
+/// Opens a recording from its spec; `camera` picks one of several cameras (for example
+/// `image_03` on KITTI or `CAM_BACK_LEFT` on nuScenes).
+pub fn open_source(spec: &str, camera: Option<&str>) -> Result<Box<dyn Source>, SourceError> {
+    let spec = SourceSpec::parse(spec)?;
+    let path = spec.path.as_path();
+    if !path.is_dir() {
+        return Err(SourceError::Io { path: path.to_path_buf(), detail: "no such directory".into() });
+    }
+    Ok(match spec.kind.as_str() {
+        "kitti-raw" => Box::new(KittiRaw::open(path, camera)?),
+        "kitti-odometry" => Box::new(KittiOdometry::open(path, camera)?),
+        "kitti-object" => Box::new(KittiObject::open(path, camera)?),
+        "nuscenes" => Box::new(NuScenesSample::open(path, camera)?),
+        "opencalib" => Box::new(OpenCalibSource::open(path, camera)?),
+        "folder" => Box::new(FolderSource::open(path, camera)?),
+        other => unreachable!("kind {other} passed SourceSpec::parse"),
+    })
+}
+
+/// Files in `dir` with one of `extensions` (lower case, no dot), sorted by name.
+pub(crate) fn list_files(dir: &Path, extensions: &[&str]) -> Result<Vec<PathBuf>, SourceError> {
+    let entries = std::fs::read_dir(dir).map_err(|e| SourceError::io(dir, &e))?;
+    let mut out: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_file()
+                && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+                    let lower = n.to_ascii_lowercase();
+                    extensions.iter().any(|ext| lower.ends_with(&format!(".{ext}")))
+                })
+        })
+        .collect();
+    out.sort();
+    Ok(out)
+}
+
+/// The file name without any of the given extensions (`000001.pcd.bin` -> `000001`).
+pub(crate) fn stem_of(path: &Path) -> String {
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+    name.split('.').next().unwrap_or(name).to_string()
+}
+
+/// Keeps finite points, counting the others.
+pub(crate) fn drop_nonfinite(points: &mut Vec<PointXYZI>) -> usize {
+    let before = points.len();
+    points.retain(PointXYZI::is_finite);
+    before - points.len()
+}
+
+/// Checks that an image has the size its intrinsics are for.
+pub(crate) fn check_image_size(path: &Path, image: &RgbImage, camera: &PinholeCamera) -> Result<(), SourceError> {
+    if image.dimensions() != (camera.width, camera.height) {
+        return Err(SourceError::ImageSize {
+            path: path.to_path_buf(),
+            found: image.dimensions(),
+            expected: (camera.width, camera.height),
+        });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spec_errors_name_the_known_kinds() {
+        let e = SourceSpec::parse("kitti:/tmp").unwrap_err().to_string();
+        assert!(e.contains("kitti-raw") && e.contains("unknown kind"), "{e}");
+        let e = SourceSpec::parse("/tmp/x").unwrap_err().to_string();
+        assert!(e.contains("KIND:PATH"), "{e}");
+        assert_eq!(SourceSpec::parse("nuscenes:/a:b").unwrap().path, PathBuf::from("/a:b"));
+        assert!(SourceSpec::parse("synth:kitti-left").unwrap_err().to_string().contains("not built yet"));
+    }
+}
