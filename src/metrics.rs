@@ -6,7 +6,8 @@ use serde::{Deserialize, Serialize};
 /// Extrinsic error of an estimate against a reference, both `camera_from_lidar`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ExtrinsicError {
-    /// The paper's e_r: norm of the wrapped ZYX Euler-angle differences, degrees.
+    /// The paper's e_r, degrees: the norm of the ZYX Euler angles of the error rotation
+    /// `R* R_gt^T` (see [`extrinsic_error`] for why not of the difference of each one's angles).
     pub e_r_deg: f64,
     /// The paper's e_t: norm of the translation difference, metres.
     pub e_t_m: f64,
@@ -25,14 +26,19 @@ pub struct ExtrinsicError {
 }
 
 /// Errors of `estimate` against `reference`.
+///
+/// e_r: METHOD §0 literally subtracts the ZYX Euler angles of the two `camera_from_lidar`
+/// rotations. For a LiDAR looking forward along x and an OpenCV camera that rotation has
+/// b = -90° (R[2][0] = 1): ZYX is in gimbal lock there, and a 2° error reads as ~200°. So e_r
+/// is the norm of the ZYX angles of the error rotation `R* R_gt^T` (the per-axis errors),
+/// which matches the literal definition to first order near the identity orientation, and is
+/// what LCCNet-style evaluations compute. [`euler_difference_deg`] keeps the literal form.
 pub fn extrinsic_error(estimate: &Se3, reference: &Se3) -> ExtrinsicError {
-    let ea = estimate.euler_zyx_deg();
-    let eb = reference.euler_zyx_deg();
-    let e_r_deg = ea.iter().zip(eb.iter()).map(|(a, b)| wrap_deg(a - b).powi(2)).sum::<f64>().sqrt();
     let dt = estimate.translation() - reference.translation();
     let delta_r = Se3::from_parts(estimate.rotation() * reference.rotation().inverse(), nalgebra::Vector3::zeros());
     // R = Rz(roll) Ry(yaw) Rx(pitch) in camera axes: ZYX angles are (roll, yaw, pitch).
     let [roll, yaw, pitch] = delta_r.euler_zyx_deg();
+    let e_r_deg = (roll * roll + yaw * yaw + pitch * pitch).sqrt();
     let centre_est = -(estimate.rotation().inverse() * estimate.translation());
     let centre_ref = -(reference.rotation().inverse() * reference.translation());
     ExtrinsicError {
@@ -47,6 +53,15 @@ pub fn extrinsic_error(estimate: &Se3, reference: &Se3) -> ExtrinsicError {
         y_m: dt.y,
         z_m: dt.z,
     }
+}
+
+/// The literal METHOD §0 e_r: norm of the wrapped differences of the two rotations' own ZYX
+/// angles. Ill-defined near b = ±90° (every KITTI-like camera_from_lidar); for rigs away from
+/// gimbal lock it approximates [`ExtrinsicError::e_r_deg`] for small errors.
+pub fn euler_difference_deg(estimate: &Se3, reference: &Se3) -> f64 {
+    let ea = estimate.euler_zyx_deg();
+    let eb = reference.euler_zyx_deg();
+    ea.iter().zip(eb.iter()).map(|(a, b)| wrap_deg(a - b).powi(2)).sum::<f64>().sqrt()
 }
 
 /// The standard depth metrics over pixels with a ground truth (METHOD §3).
@@ -171,12 +186,35 @@ mod tests {
         assert!(same.e_r_deg < 1e-9 && same.e_t_m < 1e-12 && same.camera_centre_m < 1e-12);
     }
 
-    /// e_r wraps each Euler difference: 179° vs -179° is 2° apart, not 358°.
+    /// The literal form wraps each Euler difference: 179° vs -179° is 2° apart, not 358°.
     #[test]
     fn euler_differences_wrap() {
         let a = Se3::from_euler_zyx_deg([179.0, 0.0, 0.0], Vector3::zeros());
         let b = Se3::from_euler_zyx_deg([-179.0, 0.0, 0.0], Vector3::zeros());
+        assert!((euler_difference_deg(&a, &b) - 2.0).abs() < 1e-9);
         assert!((extrinsic_error(&a, &b).e_r_deg - 2.0).abs() < 1e-9);
+    }
+
+    /// Regression: on the KITTI orientation (ZYX gimbal lock) a 2° error read as ~235°.
+    #[test]
+    fn e_r_is_sane_at_gimbal_lock() {
+        let kitti = Se3::from_euler_zyx_deg([-90.0, -89.99, 0.0], Vector3::zeros());
+        let delta = crate::geometry::Perturbation { yaw_deg: 1.2, pitch_deg: -1.0, roll_deg: 1.0, translation_m: [0.0; 3] };
+        let e = extrinsic_error(&delta.apply(&kitti), &kitti);
+        assert!(e.e_r_deg < 2.0 && e.e_r_deg > 1.5, "{e:?}");
+        assert!(euler_difference_deg(&delta.apply(&kitti), &kitti) > 10.0);
+    }
+
+    /// For small errors on a near-identity orientation both forms agree (elsewhere they differ
+    /// by the Euler-rate Jacobian: 6 % at (30°, 10°, -20°)).
+    #[test]
+    fn e_r_agrees_with_literal_form_away_from_gimbal_lock() {
+        let r = Se3::from_euler_zyx_deg([3.0, 2.0, -1.0], Vector3::zeros());
+        let delta = crate::geometry::Perturbation { yaw_deg: 0.2, pitch_deg: 0.1, roll_deg: -0.15, translation_m: [0.0; 3] };
+        let est = delta.apply(&r);
+        let a = extrinsic_error(&est, &r).e_r_deg;
+        let b = euler_difference_deg(&est, &r);
+        assert!((a - b).abs() < 0.05 * a, "{a} vs {b}");
     }
 
     /// Values worked out by hand for two pixels.

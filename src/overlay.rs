@@ -26,14 +26,14 @@ pub fn draw_points(image: &mut RgbImage, points: &[PointXYZI], camera_from_lidar
     let mut zb = ZBuffer::for_camera(camera);
     let points_in_view = project_zbuffer(points, camera_from_lidar, camera, &mut zb);
     // Dots of 2x2 px on KITTI-sized images, 3x3 on larger ones.
-    let radius: i64 = if camera.width > 1500 { 1 } else { 0 };
+    let (lo, hi): (i64, i64) = if camera.width > 1500 { (-1, 1) } else { (0, 1) };
     let (w, h) = (i64::from(camera.width), i64::from(camera.height));
     let mut drawn = 0;
     for (pix, d, _) in zb.iter_filled() {
         let (u, v) = ((pix as i64) % w, (pix as i64) / w);
         let c = turbo(1.0 - (d / max_depth_m).sqrt());
-        for dv in -radius..=radius + 1 - (radius == 0) as i64 {
-            for du in -radius..=radius + 1 - (radius == 0) as i64 {
+        for dv in lo..=hi {
+            for du in lo..=hi {
                 let (x, y) = (u + du, v + dv);
                 if x >= 0 && y >= 0 && x < w && y < h {
                     image.put_pixel(x as u32, y as u32, Rgb(c));

@@ -35,7 +35,8 @@ pub struct OverlayArgs {
     /// Seed of the --perturb direction.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// A second extrinsic, drawn in a panel below the first.
+    /// A second extrinsic, drawn in a panel below the first (a file, or `reference` for the
+    /// recording's reference).
     #[arg(long)]
     pub compare: Option<PathBuf>,
     /// Depth at which the colour map ends, metres.
@@ -75,7 +76,11 @@ pub fn run(args: &OverlayArgs) -> Result<()> {
     };
     panels.push(describe("top panel", &extrinsic));
     if let Some(p) = &args.compare {
-        let other = read_extrinsic(p)?;
+        let other = if p.as_os_str() == "reference" {
+            reference.context("--compare reference: this recording has no reference extrinsic")?
+        } else {
+            read_extrinsic(p)?
+        };
         panels.push(describe("bottom panel (--compare)", &other));
     }
     if frame.dropped_nonfinite > 0 {
