@@ -7,7 +7,9 @@
 //! reference extrinsic, and at a seeded perturbation 2*[±5°, ±0.5 m] (two draws within
 //! [±5°, ±0.5 m] composed, as the double-sided test setting).
 
-use crate::dar::{collect_anchors, fit_dar, fit_disparity_lsq, fit_median_scale, fit_robust, Anchor, DarConfig, DepthMapping};
+use crate::dar::{
+    collect_anchors, fit_dar, fit_disparity_lsq, fit_median_scale, fit_robust, Anchor, DarConfig, DepthMapping,
+};
 use crate::depth::RelativeDepth;
 use crate::geometry::{project_zbuffer, sample_perturbation, PerturbRange, PinholeCamera, Se3, ZBuffer};
 use crate::metrics::{mean_depth_metrics, DepthMetrics, DepthMetricsAcc};
@@ -139,7 +141,15 @@ impl DarEvaluator {
     /// Evaluates one frame: `points` in the LiDAR frame, `relative` the d^C map of the
     /// undistorted image seen through `camera`, `reference` the true extrinsic and
     /// `perturbed` the extrinsic of the perturbed condition.
-    pub fn add_frame(&mut self, name: &str, points: &[PointXYZI], relative: &RelativeDepth, camera: &PinholeCamera, reference: &Se3, perturbed: &Se3) {
+    pub fn add_frame(
+        &mut self,
+        name: &str,
+        points: &[PointXYZI],
+        relative: &RelativeDepth,
+        camera: &PinholeCamera,
+        reference: &Se3,
+        perturbed: &Se3,
+    ) {
         project_zbuffer(points, reference, camera, &mut self.truth);
         let width = camera.width;
         let mut abs = [[f64::NAN; 4]; 2];
@@ -218,7 +228,9 @@ pub fn format_table(report: &DarEvalReport) -> String {
         "dar-eval: {} frames of {}, depth {} ({:.0} ms/frame), perturbed = {}\n",
         report.frames, report.source, report.depth, report.depth_ms_per_frame, report.perturbation
     ));
-    for (title, c) in [("at the reference extrinsic", &report.at_reference), ("at perturbed extrinsics", &report.perturbed)] {
+    for (title, c) in
+        [("at the reference extrinsic", &report.at_reference), ("at perturbed extrinsics", &report.perturbed)]
+    {
         s.push_str(&format!("\n{title}\n"));
         s.push_str(&format!(
             "{:<11} {:>7} {:>7} {:>7} {:>8} {:>7} {:>6} {:>6} {:>6} {:>8} {:>6}\n",
@@ -228,7 +240,17 @@ pub fn format_table(report: &DarEvalReport) -> String {
             let m = c.get(name);
             s.push_str(&format!(
                 "{:<11} {:>7.3} {:>7.3} {:>7.3} {:>8.3} {:>7.3} {:>6.3} {:>6.3} {:>6.3} {:>8.2} {:>6}\n",
-                name, m.abs_rel, m.sq_rel, m.rmse, m.rmse_log, m.mae, m.delta1, m.delta2, m.delta3, m.ms_per_frame, m.failed_frames
+                name,
+                m.abs_rel,
+                m.sq_rel,
+                m.rmse,
+                m.rmse_log,
+                m.mae,
+                m.delta1,
+                m.delta2,
+                m.delta3,
+                m.ms_per_frame,
+                m.failed_frames
             ));
         }
     }

@@ -76,7 +76,11 @@ pub struct AugmentConfig {
 
 impl Default for AugmentConfig {
     fn default() -> Self {
-        Self { mode: AugmentMode::DoubleSided, c_cam: PerturbRange::new(5.0, 0.5), c_lidar: PerturbRange::new(5.0, 0.5) }
+        Self {
+            mode: AugmentMode::DoubleSided,
+            c_cam: PerturbRange::new(5.0, 0.5),
+            c_lidar: PerturbRange::new(5.0, 0.5),
+        }
     }
 }
 
@@ -141,7 +145,9 @@ mod tests {
     #[test]
     fn target_transform_aligns_the_two_sides() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        let pts: Vec<PointXYZI> = (0..2000).map(|i| PointXYZI::new((i % 40) as f32 - 20.0, ((i / 40) % 10) as f32 - 5.0, 5.0 + (i % 17) as f32, 0.0)).collect();
+        let pts: Vec<PointXYZI> = (0..2000)
+            .map(|i| PointXYZI::new((i % 40) as f32 - 20.0, ((i / 40) % 10) as f32 - 5.0, 5.0 + (i % 17) as f32, 0.0))
+            .collect();
         let vc = PinholeCamera::virtual_camera();
         let (mut cdp, mut ldp) = (ZBuffer::for_camera(&vc), ZBuffer::for_camera(&vc));
         let draw = sample_training_pair(&mut rng, &pts, &pts, &AugmentConfig::default(), &vc, &mut cdp, &mut ldp);

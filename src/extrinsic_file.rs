@@ -19,7 +19,8 @@ pub enum ExtrinsicFileError {
 /// Reads a `camera_from_lidar` from `path`.
 pub fn read_extrinsic(path: &Path) -> Result<Se3, ExtrinsicFileError> {
     let p = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| ExtrinsicFileError::Read { path: p.clone(), detail: e.to_string() })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| ExtrinsicFileError::Read { path: p.clone(), detail: e.to_string() })?;
     parse_extrinsic(&p, &text)
 }
 
@@ -29,8 +30,12 @@ pub fn parse_extrinsic(path: &str, text: &str) -> Result<Se3, ExtrinsicFileError
         let v: serde_json::Value = serde_json::from_str(text).map_err(|e| fmt(format!("not valid JSON: {e}")))?;
         let m = v.get("camera_from_lidar").ok_or_else(|| fmt("JSON without a \"camera_from_lidar\" key".into()))?;
         let m = m.get("matrix").unwrap_or(m);
-        let rows = m.as_array().ok_or_else(|| fmt("camera_from_lidar must be a 4x4 array (or {\"matrix\": 4x4})".into()))?;
-        rows.iter().flat_map(|r| r.as_array().cloned().unwrap_or_default()).map(|x| x.as_f64().unwrap_or(f64::NAN)).collect()
+        let rows =
+            m.as_array().ok_or_else(|| fmt("camera_from_lidar must be a 4x4 array (or {\"matrix\": 4x4})".into()))?;
+        rows.iter()
+            .flat_map(|r| r.as_array().cloned().unwrap_or_default())
+            .map(|x| x.as_f64().unwrap_or(f64::NAN))
+            .collect()
     } else {
         text.split(|c: char| c.is_whitespace() || c == ',')
             .filter(|t| !t.is_empty())

@@ -174,7 +174,12 @@ mod tests {
     #[test]
     fn per_axis_errors_name_the_right_axis() {
         let reference = Se3::from_euler_zyx_deg([-90.0, 0.0, -90.0], Vector3::new(0.06, -0.08, -0.27));
-        let delta = crate::geometry::Perturbation { yaw_deg: 2.0, pitch_deg: 0.0, roll_deg: 0.0, translation_m: [0.1, 0.0, 0.0] };
+        let delta = crate::geometry::Perturbation {
+            yaw_deg: 2.0,
+            pitch_deg: 0.0,
+            roll_deg: 0.0,
+            translation_m: [0.1, 0.0, 0.0],
+        };
         let est = delta.apply(&reference);
         let e = extrinsic_error(&est, &reference);
         assert!((e.yaw_deg - 2.0).abs() < 1e-9, "{e:?}");
@@ -199,7 +204,8 @@ mod tests {
     #[test]
     fn e_r_is_sane_at_gimbal_lock() {
         let kitti = Se3::from_euler_zyx_deg([-90.0, -89.99, 0.0], Vector3::zeros());
-        let delta = crate::geometry::Perturbation { yaw_deg: 1.2, pitch_deg: -1.0, roll_deg: 1.0, translation_m: [0.0; 3] };
+        let delta =
+            crate::geometry::Perturbation { yaw_deg: 1.2, pitch_deg: -1.0, roll_deg: 1.0, translation_m: [0.0; 3] };
         let e = extrinsic_error(&delta.apply(&kitti), &kitti);
         assert!(e.e_r_deg < 2.0 && e.e_r_deg > 1.5, "{e:?}");
         assert!(euler_difference_deg(&delta.apply(&kitti), &kitti) > 10.0);
@@ -210,7 +216,8 @@ mod tests {
     #[test]
     fn e_r_agrees_with_literal_form_away_from_gimbal_lock() {
         let r = Se3::from_euler_zyx_deg([3.0, 2.0, -1.0], Vector3::zeros());
-        let delta = crate::geometry::Perturbation { yaw_deg: 0.2, pitch_deg: 0.1, roll_deg: -0.15, translation_m: [0.0; 3] };
+        let delta =
+            crate::geometry::Perturbation { yaw_deg: 0.2, pitch_deg: 0.1, roll_deg: -0.15, translation_m: [0.0; 3] };
         let est = delta.apply(&r);
         let a = extrinsic_error(&est, &r).e_r_deg;
         let b = euler_difference_deg(&est, &r);

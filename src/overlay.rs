@@ -8,7 +8,8 @@ use ipc_schemas::PointXYZI;
 pub fn turbo(t: f32) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
     let r = 0.135_721_3 + t * (4.615_392_6 + t * (-42.660_324 + t * (132.131_08 + t * (-152.942_4 + t * 59.286_38))));
-    let g = 0.091_402_61 + t * (2.194_188_4 + t * (4.842_966_6 + t * (-14.185_033 + t * (4.277_298_6 + t * 2.829_566))));
+    let g =
+        0.091_402_61 + t * (2.194_188_4 + t * (4.842_966_6 + t * (-14.185_033 + t * (4.277_298_6 + t * 2.829_566))));
     let b = 0.106_673_3 + t * (12.641_946 + t * (-60.582_05 + t * (110.362_77 + t * (-89.903_11 + t * 27.348_25))));
     [r, g, b].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8)
 }
@@ -22,7 +23,13 @@ pub struct OverlayStats {
 
 /// Draws `points` (LiDAR frame) on `image` (undistorted, seen through `camera`) with
 /// `camera_from_lidar`; near points red, far points blue (turbo over 0..`max_depth_m`).
-pub fn draw_points(image: &mut RgbImage, points: &[PointXYZI], camera_from_lidar: &Se3, camera: &PinholeCamera, max_depth_m: f32) -> OverlayStats {
+pub fn draw_points(
+    image: &mut RgbImage,
+    points: &[PointXYZI],
+    camera_from_lidar: &Se3,
+    camera: &PinholeCamera,
+    max_depth_m: f32,
+) -> OverlayStats {
     let mut zb = ZBuffer::for_camera(camera);
     let points_in_view = project_zbuffer(points, camera_from_lidar, camera, &mut zb);
     // Dots of 2x2 px on KITTI-sized images, 3x3 on larger ones.

@@ -42,7 +42,8 @@ pub struct DarEvalArgs {
 
 pub fn run(args: &DarEvalArgs) -> Result<()> {
     let range = PerturbRange::parse(&args.perturb_range).map_err(anyhow::Error::msg).context("--perturb-range")?;
-    let source = open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
+    let source =
+        open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
     let card = match &args.model_card {
         Some(p) => ModelCard::read(p)?,
         None => ModelCard::find_beside(&args.depth_model)?.0,
@@ -55,7 +56,10 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
     }
     let mut eval = DarEvaluator::new(DarConfig { target_anchors: args.anchors, ..Default::default() });
     let bar = ProgressBar::new(n as u64);
-    bar.set_style(ProgressStyle::with_template("dar-eval {bar:30} {pos}/{len} frames, {elapsed} ({eta} left) {msg}").expect("valid template"));
+    bar.set_style(
+        ProgressStyle::with_template("dar-eval {bar:30} {pos}/{len} frames, {elapsed} ({eta} left) {msg}")
+            .expect("valid template"),
+    );
     let mut relative = RelativeDepth::default();
     let mut depth_ms = 0.0;
     for i in 0..n {

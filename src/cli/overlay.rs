@@ -45,8 +45,10 @@ pub struct OverlayArgs {
 }
 
 pub fn run(args: &OverlayArgs) -> Result<()> {
-    let source = open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
-    let frame = source.frame(args.frame).with_context(|| format!("loading frame {} of {}", args.frame, source.describe()))?;
+    let source =
+        open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
+    let frame =
+        source.frame(args.frame).with_context(|| format!("loading frame {} of {}", args.frame, source.describe()))?;
     let reference = frame.reference.as_ref().map(|r| r.camera_from_lidar);
     let mut extrinsic = match (&args.extrinsic, reference) {
         (Some(p), _) => read_extrinsic(p)?,

@@ -176,7 +176,8 @@ mod tests {
         let (mut paper_short, mut out) = (0, Vec::new());
         for _ in 0..500 {
             let n = rng.gen_range(4..11);
-            let pairs: Vec<(f32, f32)> = (0..n).map(|i| (i as f32 + rng.gen_range(0.0..0.5), rng.gen_range(0.0..10.0))).collect();
+            let pairs: Vec<(f32, f32)> =
+                (0..n).map(|i| (i as f32 + rng.gen_range(0.0..0.5), rng.gen_range(0.0..10.0))).collect();
             let c = anchors(&pairs);
             longest_convex_chain(&c, &mut ChainScratch::default(), &mut out);
             let best = longest_convex_chain_brute(&c);

@@ -333,23 +333,26 @@ pub struct RobustFit {
 /// refit it on all anchors.
 pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
     let every = config.holdout_every.max(2);
-    let is_heldout = |a: &Anchor| splitmix(a.pixel) % every == 0;
+    let is_heldout = |a: &Anchor| splitmix(a.pixel).is_multiple_of(every);
     let fit_set: Vec<Anchor> = anchors.iter().filter(|a| !is_heldout(a)).copied().collect();
     let held: Vec<Anchor> = anchors.iter().filter(|a| is_heldout(a)).copied().collect();
     let dar_fit = fit_dar(&fit_set, config);
     let lsq_fit = fit_disparity_lsq(&fit_set).ok();
     let chain_m = dar_fit.mapping.clone();
     let blend = match (&chain_m, &lsq_fit) {
-        (Some(a), Some(b)) => Some(DepthMapping::Blend { a: Box::new(a.clone()), b: Box::new(b.clone()), weight_a: 0.5 }),
+        (Some(a), Some(b)) => {
+            Some(DepthMapping::Blend { a: Box::new(a.clone()), b: Box::new(b.clone()), weight_a: 0.5 })
+        }
         _ => None,
     };
     let score = |m: &Option<DepthMapping>| m.as_ref().map_or(f64::INFINITY, |m| m.abs_rel_on(&held));
     let scores = [score(&chain_m), score(&lsq_fit), score(&blend)];
     let choices = [RobustChoice::Chain, RobustChoice::LeastSquares, RobustChoice::Blend];
-    let (best_i, best_score) = scores
-        .iter()
-        .enumerate()
-        .fold((usize::MAX, f64::INFINITY), |acc, (i, &s)| if s < acc.1 { (i, s) } else { acc });
+    let (best_i, best_score) =
+        scores
+            .iter()
+            .enumerate()
+            .fold((usize::MAX, f64::INFINITY), |acc, (i, &s)| if s < acc.1 { (i, s) } else { acc });
     if best_i == usize::MAX {
         let reason = dar_fit.diagnostics.reason.or(Some(DegenerateReason::TooFewAnchors));
         return RobustFit {

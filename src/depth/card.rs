@@ -96,18 +96,22 @@ pub enum ModelCardError {
 
 impl ModelCard {
     pub fn read(path: &Path) -> Result<Self, ModelCardError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ModelCardError::Read { path: path.to_path_buf(), detail: e.to_string() })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ModelCardError::Read { path: path.to_path_buf(), detail: e.to_string() })?;
         Self::parse(path, &text)
     }
 
     pub fn parse(path: &Path, text: &str) -> Result<Self, ModelCardError> {
-        let card: ModelCard = toml::from_str(text).map_err(|e| ModelCardError::Parse { path: path.to_path_buf(), detail: e.to_string() })?;
+        let card: ModelCard = toml::from_str(text)
+            .map_err(|e| ModelCardError::Parse { path: path.to_path_buf(), detail: e.to_string() })?;
         card.validate(path)?;
         Ok(card)
     }
 
     fn validate(&self, path: &Path) -> Result<(), ModelCardError> {
-        let bad = |key, value: String, expected| Err(ModelCardError::Invalid { path: path.to_path_buf(), key, value, expected });
+        let bad = |key, value: String, expected| {
+            Err(ModelCardError::Invalid { path: path.to_path_buf(), key, value, expected })
+        };
         let i = &self.input;
         if !(8..=4096).contains(&i.width) {
             return bad("input.width", i.width.to_string(), "expected 8-4096 pixels");
@@ -166,11 +170,14 @@ sign = -1.0
     fn card_parses_and_bad_values_name_the_key() {
         let c = ModelCard::parse(Path::new("m.toml"), CARD).unwrap();
         assert_eq!(c.input.layout, Layout::Nchw);
-        let e = ModelCard::parse(Path::new("m.toml"), &CARD.replace("sign = -1.0", "sign = 2.0")).unwrap_err().to_string();
+        let e =
+            ModelCard::parse(Path::new("m.toml"), &CARD.replace("sign = -1.0", "sign = 2.0")).unwrap_err().to_string();
         assert!(e.contains("output.sign") && e.contains("m.toml"), "{e}");
         let e = ModelCard::parse(Path::new("m.toml"), &CARD.replace("\"nchw\"", "\"chw\"")).unwrap_err().to_string();
         assert!(e.contains("m.toml") && e.contains("chw"), "{e}");
-        let e = ModelCard::parse(Path::new("m.toml"), &CARD.replace("id = \"m\"", "id = \"m\"\ncolor = 1")).unwrap_err().to_string();
+        let e = ModelCard::parse(Path::new("m.toml"), &CARD.replace("id = \"m\"", "id = \"m\"\ncolor = 1"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("unknown field"), "{e}");
     }
 }

@@ -15,7 +15,9 @@ pub enum DepthModelError {
     Load { path: PathBuf, detail: String },
     #[error("input tensor has shape {found:?}, the model card says {expected:?}")]
     InputShape { found: Vec<usize>, expected: Vec<usize> },
-    #[error("image is {found_w}x{found_h}, the model takes {expected_w}x{expected_h} and its card says resize = \"none\"")]
+    #[error(
+        "image is {found_w}x{found_h}, the model takes {expected_w}x{expected_h} and its card says resize = \"none\""
+    )]
     ImageSize { found_w: u32, found_h: u32, expected_w: u32, expected_h: u32 },
     #[error("running the model: {0}")]
     Run(String),
@@ -67,7 +69,15 @@ impl DepthModel {
             .into_runnable()
             .map_err(err)?;
         let n = input_shape.iter().product();
-        Ok(Self { card, onnx_path: onnx.to_path_buf(), plan, input_shape, input: vec![0.0; n], lowres: Vec::new(), scratch: Vec::new() })
+        Ok(Self {
+            card,
+            onnx_path: onnx.to_path_buf(),
+            plan,
+            input_shape,
+            input: vec![0.0; n],
+            lowres: Vec::new(),
+            scratch: Vec::new(),
+        })
     }
 
     pub fn input_shape(&self) -> &[usize] {
@@ -92,7 +102,12 @@ impl DepthModel {
     pub fn relative_depth(&mut self, image: &RgbImage, out: &mut RelativeDepth) -> Result<(), DepthModelError> {
         let c = &self.card.input;
         if c.resize == Resize::None && image.dimensions() != (c.width, c.height) {
-            return Err(DepthModelError::ImageSize { found_w: image.width(), found_h: image.height(), expected_w: c.width, expected_h: c.height });
+            return Err(DepthModelError::ImageSize {
+                found_w: image.width(),
+                found_h: image.height(),
+                expected_w: c.width,
+                expected_h: c.height,
+            });
         }
         let mut input = std::mem::take(&mut self.input);
         fill_input(image, &self.card, &mut input);

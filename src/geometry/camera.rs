@@ -37,7 +37,9 @@ pub enum IntrinsicsError {
     AbsurdFieldOfView { f: f64, width: u32, fov_deg: f64 },
     #[error("fx/fy = {ratio:.3}: pixels this far from square are not plausible (expected 0.5-2)")]
     AbsurdAspect { ratio: f64 },
-    #[error("principal point ({cx:.1}, {cy:.1}) lies outside the {width}x{height} image (is it for another resolution?)")]
+    #[error(
+        "principal point ({cx:.1}, {cy:.1}) lies outside the {width}x{height} image (is it for another resolution?)"
+    )]
     PrincipalPointOutside { cx: f64, cy: f64, width: u32, height: u32 },
     #[error("distortion coefficient {name} = {value} is not finite or beyond ±50")]
     BadDistortion { name: &'static str, value: f64 },
@@ -283,7 +285,11 @@ mod tests {
         let mut img = RgbImage::new(320, 200);
         for dv in -2i32..=2 {
             for du in -2i32..=2 {
-                img.put_pixel((ud.round() as i32 + du) as u32, (vd.round() as i32 + dv) as u32, image::Rgb([255, 255, 255]));
+                img.put_pixel(
+                    (ud.round() as i32 + du) as u32,
+                    (vd.round() as i32 + dv) as u32,
+                    image::Rgb([255, 255, 255]),
+                );
             }
         }
         let out = undistort_image(&cam, &img).unwrap();

@@ -84,12 +84,7 @@ impl Perturbation {
 pub fn sample_perturbation<R: Rng + ?Sized>(rng: &mut R, range: PerturbRange) -> Perturbation {
     let (r, t) = range.limits();
     let mut u = |lim: f64| if lim > 0.0 { rng.gen_range(-lim..=lim) } else { 0.0 };
-    Perturbation {
-        yaw_deg: u(r[0]),
-        pitch_deg: u(r[1]),
-        roll_deg: u(r[2]),
-        translation_m: [u(t[0]), u(t[1]), u(t[2])],
-    }
+    Perturbation { yaw_deg: u(r[0]), pitch_deg: u(r[1]), roll_deg: u(r[2]), translation_m: [u(t[0]), u(t[1]), u(t[2])] }
 }
 
 /// A perturbation of an exact size in a seeded direction: rotation of `angle_deg` about a

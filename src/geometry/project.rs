@@ -149,7 +149,9 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let cam = PinholeCamera::new(160, 90, 120.0, 118.0, 80.3, 44.7);
         let pts: Vec<PointXYZI> = (0..20_000)
-            .map(|_| PointXYZI::new(rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0), rng.gen_range(-5.0..40.0), 0.5))
+            .map(|_| {
+                PointXYZI::new(rng.gen_range(-20.0..20.0), rng.gen_range(-20.0..20.0), rng.gen_range(-5.0..40.0), 0.5)
+            })
             .collect();
         let t = Se3::from_euler_zyx_deg([3.0, -2.0, 1.0], Vector3::new(0.1, -0.2, 0.3));
         let mut zb = ZBuffer::new(1, 1);

@@ -73,7 +73,10 @@ impl Se3 {
         if bottom.iter().any(|v| !v.is_finite()) {
             return Err(Se3Error::NonFinite);
         }
-        let ok = bottom[0].abs() < 1e-9 && bottom[1].abs() < 1e-9 && bottom[2].abs() < 1e-9 && (bottom[3] - 1.0).abs() < 1e-9;
+        let ok = bottom[0].abs() < 1e-9
+            && bottom[1].abs() < 1e-9
+            && bottom[2].abs() < 1e-9
+            && (bottom[3] - 1.0).abs() < 1e-9;
         if !ok {
             return Err(Se3Error::BadBottomRow(bottom));
         }
@@ -248,8 +251,9 @@ mod tests {
     }
 
     fn arb_se3() -> impl Strategy<Value = Se3> {
-        (-3.0f64..3.0, -3.0f64..3.0, -3.0f64..3.0, -10.0f64..10.0, -10.0f64..10.0, -10.0f64..10.0)
-            .prop_map(|(a, b, c, x, y, z)| Se3::from_rotation_vector(Vector3::new(a, b, c) * 0.5, Vector3::new(x, y, z)))
+        (-3.0f64..3.0, -3.0f64..3.0, -3.0f64..3.0, -10.0f64..10.0, -10.0f64..10.0, -10.0f64..10.0).prop_map(
+            |(a, b, c, x, y, z)| Se3::from_rotation_vector(Vector3::new(a, b, c) * 0.5, Vector3::new(x, y, z)),
+        )
     }
 
     proptest! {

@@ -62,17 +62,24 @@ pub struct FolderSource {
 impl FolderSource {
     pub fn open(dir: &Path, camera: Option<&str>) -> Result<Self, SourceError> {
         if let Some(name) = camera {
-            return Err(SourceError::UnknownCamera { name: name.to_string(), available: vec!["(one camera; leave --camera out)".into()] });
+            return Err(SourceError::UnknownCamera {
+                name: name.to_string(),
+                available: vec!["(one camera; leave --camera out)".into()],
+            });
         }
         let path = dir.join("calib.toml");
         let text = std::fs::read_to_string(&path).map_err(|e| SourceError::io(&path, &e))?;
-        let calib: FolderCalib = toml::from_str(&text).map_err(|e| SourceError::Toml { path: path.clone(), detail: e.to_string() })?;
+        let calib: FolderCalib =
+            toml::from_str(&text).map_err(|e| SourceError::Toml { path: path.clone(), detail: e.to_string() })?;
         calib.camera.validate().map_err(|source| SourceError::Intrinsics { path: path.clone(), source })?;
         let reference = match &calib.reference {
             Some(r) => {
                 let m = Matrix4::from_fn(|i, j| r.camera_from_lidar[i][j]);
-                let t = Se3::from_matrix4(&m)
-                    .map_err(|source| SourceError::Extrinsic { path: path.clone(), what: "reference.camera-from-lidar".into(), source })?;
+                let t = Se3::from_matrix4(&m).map_err(|source| SourceError::Extrinsic {
+                    path: path.clone(),
+                    what: "reference.camera-from-lidar".into(),
+                    source,
+                })?;
                 Some(Reference {
                     camera_from_lidar: t,
                     convention: r.convention.clone().unwrap_or_else(|| "folder calib.toml".into()),
@@ -93,7 +100,13 @@ impl FolderSource {
         if frames.is_empty() {
             return Err(SourceError::NoFrames {
                 dir: dir.to_path_buf(),
-                detail: format!("{} scans in {}/ and {} images in {}/, none with the same stem", lidar.len(), calib.lidar_dir, images.len(), calib.image_dir),
+                detail: format!(
+                    "{} scans in {}/ and {} images in {}/, none with the same stem",
+                    lidar.len(),
+                    calib.lidar_dir,
+                    images.len(),
+                    calib.image_dir
+                ),
             });
         }
         Ok(Self { dir: dir.to_path_buf(), frames, camera: calib.camera, reference })
@@ -108,7 +121,8 @@ impl Source for FolderSource {
         self.frames.len()
     }
     fn frame(&self, index: usize) -> Result<Frame, SourceError> {
-        let (name, scan, img) = self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
+        let (name, scan, img) =
+            self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
         let is_pcd = scan.extension().is_some_and(|e| e.eq_ignore_ascii_case("pcd"));
         let (points, dropped_nonfinite) = if is_pcd { read_pcd(scan)? } else { read_kitti_bin(scan)? };
         let image = load_rgb(img)?;

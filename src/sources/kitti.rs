@@ -27,7 +27,11 @@ fn rectified_reference(p: &[f64; 12], rect_from_velo: &Se3) -> Reference {
 }
 
 /// Pairs files of two folders by stem.
-fn pair_by_stem(dir: &Path, lidar: &[PathBuf], images: &[PathBuf]) -> Result<Vec<(String, PathBuf, PathBuf)>, SourceError> {
+fn pair_by_stem(
+    dir: &Path,
+    lidar: &[PathBuf],
+    images: &[PathBuf],
+) -> Result<Vec<(String, PathBuf, PathBuf)>, SourceError> {
     let mut out = Vec::new();
     for l in lidar {
         let s = stem_of(l);
@@ -53,10 +57,20 @@ fn pick_camera(camera: Option<&str>, options: &[(&str, &[&str])]) -> Result<Stri
             return Ok(canonical.to_string());
         }
     }
-    Err(SourceError::UnknownCamera { name: name.to_string(), available: options.iter().map(|(c, _)| c.to_string()).collect() })
+    Err(SourceError::UnknownCamera {
+        name: name.to_string(),
+        available: options.iter().map(|(c, _)| c.to_string()).collect(),
+    })
 }
 
-fn load_frame(index: usize, name: &str, bin: &Path, png: &Path, camera: PinholeCamera, reference: Reference) -> Result<Frame, SourceError> {
+fn load_frame(
+    index: usize,
+    name: &str,
+    bin: &Path,
+    png: &Path,
+    camera: PinholeCamera,
+    reference: Reference,
+) -> Result<Frame, SourceError> {
     let (points, dropped_nonfinite) = read_kitti_bin(bin)?;
     let image = load_rgb(png)?;
     check_image_size(png, &image, &camera)?;
@@ -86,7 +100,8 @@ pub struct KittiRaw {
 
 impl KittiRaw {
     pub fn open(dir: &Path, camera: Option<&str>) -> Result<Self, SourceError> {
-        let camera_name = pick_camera(camera, &[("image_02", &["cam2", "2", "left"]), ("image_03", &["cam3", "3", "right"])])?;
+        let camera_name =
+            pick_camera(camera, &[("image_02", &["cam2", "2", "left"]), ("image_03", &["cam3", "3", "right"])])?;
         let cam_idx = &camera_name[6..];
         let calib_dir = [dir.join("calib"), dir.to_path_buf(), dir.parent().map(Path::to_path_buf).unwrap_or_default()]
             .into_iter()
@@ -119,7 +134,8 @@ impl Source for KittiRaw {
         self.frames.len()
     }
     fn frame(&self, index: usize) -> Result<Frame, SourceError> {
-        let (name, bin, png) = self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
+        let (name, bin, png) =
+            self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
         load_frame(index, name, bin, png, self.camera, self.reference.clone())
     }
 }
@@ -137,7 +153,10 @@ pub struct KittiOdometry {
 
 impl KittiOdometry {
     pub fn open(dir: &Path, camera: Option<&str>) -> Result<Self, SourceError> {
-        let camera_name = pick_camera(camera, &[("image_2", &["cam2", "2", "left", "image_02"]), ("image_3", &["cam3", "3", "right", "image_03"])])?;
+        let camera_name = pick_camera(
+            camera,
+            &[("image_2", &["cam2", "2", "left", "image_02"]), ("image_3", &["cam3", "3", "right", "image_03"])],
+        )?;
         let calib = CalibFile::read(&dir.join("calib.txt"))?;
         let p = calib.mat3x4(&format!("P{}", &camera_name[6..]))?;
         let rect_from_velo = calib.se3_3x4("Tr")?;
@@ -157,9 +176,11 @@ impl Source for KittiOdometry {
         self.frames.len()
     }
     fn frame(&self, index: usize) -> Result<Frame, SourceError> {
-        let (name, bin, png) = self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
+        let (name, bin, png) =
+            self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
         // The calibration has no image size: take it from the image.
-        let (w, h) = image::image_dimensions(png).map_err(|e| SourceError::Image { path: png.clone(), detail: e.to_string() })?;
+        let (w, h) = image::image_dimensions(png)
+            .map_err(|e| SourceError::Image { path: png.clone(), detail: e.to_string() })?;
         let cam = camera_from_p(&self.p, w, h);
         cam.validate().map_err(|source| SourceError::Intrinsics { path: self.calib_path.clone(), source })?;
         load_frame(index, name, bin, png, cam, self.reference.clone())
@@ -176,7 +197,10 @@ pub struct KittiObject {
 
 impl KittiObject {
     pub fn open(dir: &Path, camera: Option<&str>) -> Result<Self, SourceError> {
-        let camera_name = pick_camera(camera, &[("image_2", &["cam2", "2", "left", "image_02"]), ("image_3", &["cam3", "3", "right", "image_03"])])?;
+        let camera_name = pick_camera(
+            camera,
+            &[("image_2", &["cam2", "2", "left", "image_02"]), ("image_3", &["cam3", "3", "right", "image_03"])],
+        )?;
         let lidar = list_files(&dir.join("velodyne"), &["bin"])?;
         let images = list_files(&dir.join(&camera_name), &["png"])?;
         let frames = pair_by_stem(dir, &lidar, &images)?;
@@ -192,12 +216,14 @@ impl Source for KittiObject {
         self.frames.len()
     }
     fn frame(&self, index: usize) -> Result<Frame, SourceError> {
-        let (name, bin, png) = self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
+        let (name, bin, png) =
+            self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
         let calib = CalibFile::read(&self.dir.join("calib").join(format!("{name}.txt")))?;
         let p = calib.mat3x4(&format!("P{}", &self.camera_name[6..]))?;
         let rect = calib.rotation("R0_rect")?;
         let velo = calib.se3_3x4("Tr_velo_to_cam")?;
-        let (w, h) = image::image_dimensions(png).map_err(|e| SourceError::Image { path: png.clone(), detail: e.to_string() })?;
+        let (w, h) = image::image_dimensions(png)
+            .map_err(|e| SourceError::Image { path: png.clone(), detail: e.to_string() })?;
         let cam = camera_from_p(&p, w, h);
         cam.validate().map_err(|source| SourceError::Intrinsics { path: calib.path().to_path_buf(), source })?;
         load_frame(index, name, bin, png, cam, rectified_reference(&p, &(rect * velo)))

@@ -44,7 +44,12 @@ impl CalibFile {
         let Some((line, _, raw)) = self.entries.iter().find(|(_, k, _)| k == key) else {
             return Err(SourceError::MissingKey { path: self.path.clone(), key: key.to_string() });
         };
-        let err = |detail: String| SourceError::CalibLine { path: self.path.clone(), line: *line, key: key.to_string(), detail };
+        let err = |detail: String| SourceError::CalibLine {
+            path: self.path.clone(),
+            line: *line,
+            key: key.to_string(),
+            detail,
+        };
         let mut out = Vec::with_capacity(n);
         for tok in raw.split_whitespace() {
             let v: f64 = tok.parse().map_err(|_| err(format!("{tok:?} is not a number")))?;
@@ -74,21 +79,32 @@ impl CalibFile {
     /// A rigid transform from a 3x4 entry.
     pub fn se3_3x4(&self, key: &str) -> Result<Se3, SourceError> {
         let m = self.mat3x4(key)?;
-        Se3::from_3x4_row_major(&m).map_err(|source| SourceError::Extrinsic { path: self.path.clone(), what: key.to_string(), source })
+        Se3::from_3x4_row_major(&m).map_err(|source| SourceError::Extrinsic {
+            path: self.path.clone(),
+            what: key.to_string(),
+            source,
+        })
     }
 
     /// A rigid transform from separate `R` (9 numbers) and `T` (3 numbers) entries.
     pub fn se3_r_t(&self, r_key: &str, t_key: &str) -> Result<Se3, SourceError> {
         let r = self.mat3(r_key)?;
         let t = self.numbers(t_key, 3)?;
-        Se3::from_rt(&r, &Vector3::new(t[0], t[1], t[2]))
-            .map_err(|source| SourceError::Extrinsic { path: self.path.clone(), what: format!("{r_key}/{t_key}"), source })
+        Se3::from_rt(&r, &Vector3::new(t[0], t[1], t[2])).map_err(|source| SourceError::Extrinsic {
+            path: self.path.clone(),
+            what: format!("{r_key}/{t_key}"),
+            source,
+        })
     }
 
     /// A rectifying rotation (`R_rect_00`, `R0_rect`) as a transform.
     pub fn rotation(&self, key: &str) -> Result<Se3, SourceError> {
         let r = self.mat3(key)?;
-        Se3::from_rt(&r, &Vector3::zeros()).map_err(|source| SourceError::Extrinsic { path: self.path.clone(), what: key.to_string(), source })
+        Se3::from_rt(&r, &Vector3::zeros()).map_err(|source| SourceError::Extrinsic {
+            path: self.path.clone(),
+            what: key.to_string(),
+            source,
+        })
     }
 }
 
@@ -113,7 +129,13 @@ mod tests {
         let text = "calib_time: 09-Jan-2012\nP2: 1 2 3 4 5 6 7 8 9 10 11\n";
         let c = CalibFile::parse(Path::new("calib.txt"), text);
         let e = c.mat3x4("P2").unwrap_err().to_string();
-        assert!(e.contains("calib.txt") && e.contains("line 2") && e.contains("P2") && e.contains("11 numbers, expected 12"), "{e}");
+        assert!(
+            e.contains("calib.txt")
+                && e.contains("line 2")
+                && e.contains("P2")
+                && e.contains("11 numbers, expected 12"),
+            "{e}"
+        );
         let e = c.mat3x4("P3").unwrap_err().to_string();
         assert!(e.contains("no \"P3\" entry"), "{e}");
         let c = CalibFile::parse(Path::new("c.txt"), "T: 1 x 3\n");
@@ -122,7 +144,20 @@ mod tests {
 
     #[test]
     fn kitti_cam2_offsets_match_the_documented_values() {
-        let p = [7.215377e+02, 0.0, 6.095593e+02, 4.485728e+01, 0.0, 7.215377e+02, 1.728540e+02, 2.163791e-01, 0.0, 0.0, 1.0, 2.745884e-03];
+        let p = [
+            7.215377e+02,
+            0.0,
+            6.095593e+02,
+            4.485728e+01,
+            0.0,
+            7.215377e+02,
+            1.728540e+02,
+            2.163791e-01,
+            0.0,
+            0.0,
+            1.0,
+            2.745884e-03,
+        ];
         let (full, fx) = rect_offsets(&p);
         assert!((full - Vector3::new(0.05985, -0.00036, 0.00275)).abs().max() < 2e-5, "{full}");
         assert!((fx.x - 0.06217).abs() < 1e-4 && fx.y == 0.0);

@@ -9,7 +9,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 pub const NUSCENES_STATIC: &str = "nuscenes-static: inv(cam2ego) * lidar2ego";
-pub const NUSCENES_MOTION: &str = "mmdet3d-lidar2cam: static extrinsic plus ego motion between the LiDAR and camera stamps";
+pub const NUSCENES_MOTION: &str =
+    "mmdet3d-lidar2cam: static extrinsic plus ego motion between the LiDAR and camera stamps";
 
 #[derive(Debug, Deserialize)]
 struct CalibJson {
@@ -47,17 +48,22 @@ impl NuScenesSample {
     pub fn open(dir: &Path, camera: Option<&str>) -> Result<Self, SourceError> {
         let path = dir.join("calib.json");
         let text = std::fs::read_to_string(&path).map_err(|e| SourceError::io(&path, &e))?;
-        let calib: CalibJson = serde_json::from_str(&text).map_err(|e| SourceError::Json { path: path.clone(), detail: e.to_string() })?;
+        let calib: CalibJson =
+            serde_json::from_str(&text).map_err(|e| SourceError::Json { path: path.clone(), detail: e.to_string() })?;
         let camera_name = camera.unwrap_or("CAM_FRONT").to_string();
         let Some(cam) = calib.cameras.get(&camera_name) else {
-            return Err(SourceError::UnknownCamera { name: camera_name, available: calib.cameras.keys().cloned().collect() });
+            return Err(SourceError::UnknownCamera {
+                name: camera_name,
+                available: calib.cameras.keys().cloned().collect(),
+            });
         };
         let bad = |what: &str, source| SourceError::Extrinsic { path: path.clone(), what: what.to_string(), source };
         let ego_from_lidar = Se3::from_matrix4(&mat(&calib.lidar2ego)).map_err(|e| bad("lidar2ego", e))?;
         let ego_from_cam = Se3::from_matrix4(&mat(&cam.cam2ego)).map_err(|e| bad("cam2ego", e))?;
         let mut alternatives = Vec::new();
         if let Some(m) = &cam.lidar2cam_mmdet3d_motion_compensated {
-            alternatives.push((NUSCENES_MOTION.to_string(), Se3::from_matrix4(&mat(m)).map_err(|e| bad("lidar2cam", e))?));
+            alternatives
+                .push((NUSCENES_MOTION.to_string(), Se3::from_matrix4(&mat(m)).map_err(|e| bad("lidar2cam", e))?));
         }
         let reference = Reference {
             camera_from_lidar: ego_from_cam.inverse() * ego_from_lidar,
@@ -65,7 +71,8 @@ impl NuScenesSample {
             alternatives,
         };
         let image = dir.join(&cam.img_path);
-        let (w, h) = image::image_dimensions(&image).map_err(|e| SourceError::Image { path: image.clone(), detail: e.to_string() })?;
+        let (w, h) = image::image_dimensions(&image)
+            .map_err(|e| SourceError::Image { path: image.clone(), detail: e.to_string() })?;
         let k = cam.cam2img;
         let camera = PinholeCamera::new(w, h, k[0][0], k[1][1], k[0][2], k[1][2]);
         camera.validate().map_err(|source| SourceError::Intrinsics { path: path.clone(), source })?;

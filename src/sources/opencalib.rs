@@ -29,7 +29,11 @@ pub struct OpenCalibSource {
 fn json_matrix(path: &Path, v: &Value, what: &str, rows: usize, cols: usize) -> Result<Vec<f64>, SourceError> {
     let err = |detail: String| SourceError::Json { path: path.to_path_buf(), detail };
     let data = v.get("data").and_then(Value::as_array).ok_or_else(|| err(format!("{what}: no \"data\" array")))?;
-    let flat: Vec<f64> = data.iter().flat_map(|r| r.as_array().cloned().unwrap_or_else(|| vec![r.clone()])).map(|x| x.as_f64().unwrap_or(f64::NAN)).collect();
+    let flat: Vec<f64> = data
+        .iter()
+        .flat_map(|r| r.as_array().cloned().unwrap_or_else(|| vec![r.clone()]))
+        .map(|x| x.as_f64().unwrap_or(f64::NAN))
+        .collect();
     if flat.len() < rows * cols || flat.iter().any(|x| !x.is_finite()) {
         return Err(err(format!("{what}: expected {rows}x{cols} finite numbers, found {} entries", flat.len())));
     }
@@ -52,34 +56,46 @@ fn read_json(path: &Path) -> Result<Value, SourceError> {
 impl OpenCalibSource {
     pub fn open(dir: &Path, camera: Option<&str>) -> Result<Self, SourceError> {
         if let Some(name) = camera {
-            return Err(SourceError::UnknownCamera { name: name.to_string(), available: vec!["(one camera; leave --camera out)".into()] });
+            return Err(SourceError::UnknownCamera {
+                name: name.to_string(),
+                available: vec!["(one camera; leave --camera out)".into()],
+            });
         }
         let txt = dir.join("calib.txt");
-        let (intrinsics, distortion, calib_path, camera_from_lidar) = if txt.is_file() {
-            let c = CalibFile::read(&txt)?;
-            let k = c.numbers("K", 9)?;
-            let d = c.numbers("D", 4).or_else(|_| c.numbers("D", 5))?;
-            let t = c.se3_3x4("T")?;
-            ([k[0], k[4], k[2], k[5]], [d[0], d[1], d[2], d[3], d.get(4).copied().unwrap_or(0.0)], txt.clone(), t)
-        } else {
-            let files = list_files(dir, &["json"])?;
-            let intr = files.iter().find(|p| p.to_string_lossy().contains("intrinsic")).ok_or_else(|| SourceError::NoFrames {
-                dir: dir.to_path_buf(),
-                detail: "neither calib.txt nor an *-intrinsic.json file".into(),
-            })?;
-            let extr = files.iter().find(|p| p.to_string_lossy().contains("extrinsic")).ok_or_else(|| SourceError::NoFrames {
-                dir: dir.to_path_buf(),
-                detail: "no *-extrinsic.json file".into(),
-            })?;
-            let iv = read_json(intr)?;
-            let k = json_matrix(intr, find_key(&iv, "cam_K").unwrap_or(&Value::Null), "cam_K", 3, 3)?;
-            let dist = find_key(&iv, "cam_dist").map_or(Ok(vec![0.0; 4]), |d| json_matrix(intr, d, "cam_dist", 1, 4))?;
-            let ev = read_json(extr)?;
-            let m = json_matrix(extr, find_key(&ev, "sensor_calib").unwrap_or(&Value::Null), "sensor_calib", 4, 4)?;
-            let t = Se3::from_matrix4(&Matrix4::from_row_slice(&m[..16]))
-                .map_err(|source| SourceError::Extrinsic { path: extr.clone(), what: "sensor_calib".into(), source })?;
-            ([k[0], k[4], k[2], k[5]], [dist[0], dist[1], dist[2], dist[3], dist.get(4).copied().unwrap_or(0.0)], intr.clone(), t)
-        };
+        let (intrinsics, distortion, calib_path, camera_from_lidar) =
+            if txt.is_file() {
+                let c = CalibFile::read(&txt)?;
+                let k = c.numbers("K", 9)?;
+                let d = c.numbers("D", 4).or_else(|_| c.numbers("D", 5))?;
+                let t = c.se3_3x4("T")?;
+                ([k[0], k[4], k[2], k[5]], [d[0], d[1], d[2], d[3], d.get(4).copied().unwrap_or(0.0)], txt.clone(), t)
+            } else {
+                let files = list_files(dir, &["json"])?;
+                let intr = files.iter().find(|p| p.to_string_lossy().contains("intrinsic")).ok_or_else(|| {
+                    SourceError::NoFrames {
+                        dir: dir.to_path_buf(),
+                        detail: "neither calib.txt nor an *-intrinsic.json file".into(),
+                    }
+                })?;
+                let extr = files.iter().find(|p| p.to_string_lossy().contains("extrinsic")).ok_or_else(|| {
+                    SourceError::NoFrames { dir: dir.to_path_buf(), detail: "no *-extrinsic.json file".into() }
+                })?;
+                let iv = read_json(intr)?;
+                let k = json_matrix(intr, find_key(&iv, "cam_K").unwrap_or(&Value::Null), "cam_K", 3, 3)?;
+                let dist =
+                    find_key(&iv, "cam_dist").map_or(Ok(vec![0.0; 4]), |d| json_matrix(intr, d, "cam_dist", 1, 4))?;
+                let ev = read_json(extr)?;
+                let m = json_matrix(extr, find_key(&ev, "sensor_calib").unwrap_or(&Value::Null), "sensor_calib", 4, 4)?;
+                let t = Se3::from_matrix4(&Matrix4::from_row_slice(&m[..16])).map_err(|source| {
+                    SourceError::Extrinsic { path: extr.clone(), what: "sensor_calib".into(), source }
+                })?;
+                (
+                    [k[0], k[4], k[2], k[5]],
+                    [dist[0], dist[1], dist[2], dist[3], dist.get(4).copied().unwrap_or(0.0)],
+                    intr.clone(),
+                    t,
+                )
+            };
         let clouds = list_files(dir, &["pcd"])?;
         let images = list_files(dir, &["png", "jpg", "jpeg"])?;
         let mut frames = Vec::new();
@@ -90,7 +106,10 @@ impl OpenCalibSource {
             }
         }
         if frames.is_empty() {
-            return Err(SourceError::NoFrames { dir: dir.to_path_buf(), detail: "no .pcd file with an image of the same name".into() });
+            return Err(SourceError::NoFrames {
+                dir: dir.to_path_buf(),
+                detail: "no .pcd file with an image of the same name".into(),
+            });
         }
         Ok(Self {
             dir: dir.to_path_buf(),
@@ -111,7 +130,8 @@ impl Source for OpenCalibSource {
         self.frames.len()
     }
     fn frame(&self, index: usize) -> Result<Frame, SourceError> {
-        let (name, pcd, img) = self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
+        let (name, pcd, img) =
+            self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
         let (points, dropped_nonfinite) = read_pcd(pcd)?;
         let image = load_rgb(img)?;
         let [fx, fy, cx, cy] = self.intrinsics;

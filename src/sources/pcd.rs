@@ -40,7 +40,8 @@ pub fn parse_pcd(path: &Path, bytes: &[u8]) -> Result<(Vec<PointXYZI>, usize), S
             return Err(err("header ends before a DATA line".into()));
         };
         line_no += 1;
-        let line = std::str::from_utf8(&bytes[pos..pos + end]).map_err(|_| err(format!("header line {line_no} is not text")))?;
+        let line = std::str::from_utf8(&bytes[pos..pos + end])
+            .map_err(|_| err(format!("header line {line_no} is not text")))?;
         pos += end + 1;
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
@@ -50,7 +51,9 @@ pub fn parse_pcd(path: &Path, bytes: &[u8]) -> Result<(Vec<PointXYZI>, usize), S
         let key = it.next().unwrap_or_default().to_ascii_uppercase();
         let rest: Vec<String> = it.map(str::to_string).collect();
         let one = |what: &str| -> Result<usize, SourceError> {
-            rest.first().and_then(|v| v.parse().ok()).ok_or_else(|| err(format!("header line {line_no}: {what} needs a whole number, got {rest:?}")))
+            rest.first()
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| err(format!("header line {line_no}: {what} needs a whole number, got {rest:?}")))
         };
         match key.as_str() {
             "VERSION" | "VIEWPOINT" => {}
@@ -72,7 +75,12 @@ pub fn parse_pcd(path: &Path, bytes: &[u8]) -> Result<(Vec<PointXYZI>, usize), S
         return Err(err("no FIELDS line in the header".into()));
     }
     if sizes.len() != names.len() || types.len() != names.len() {
-        return Err(err(format!("FIELDS has {} names but SIZE {} and TYPE {} entries", names.len(), sizes.len(), types.len())));
+        return Err(err(format!(
+            "FIELDS has {} names but SIZE {} and TYPE {} entries",
+            names.len(),
+            sizes.len(),
+            types.len()
+        )));
     }
     if counts.is_empty() {
         counts = vec!["1".into(); names.len()];
@@ -89,15 +97,23 @@ pub fn parse_pcd(path: &Path, bytes: &[u8]) -> Result<(Vec<PointXYZI>, usize), S
             "U" => Kind::U,
             t => return Err(err(format!("field {name:?} has unknown TYPE {t:?} (expected F, I or U)"))),
         };
-        let size: usize = sizes[i].parse().map_err(|_| err(format!("field {name:?} has SIZE {:?}, not a number", sizes[i])))?;
+        let size: usize =
+            sizes[i].parse().map_err(|_| err(format!("field {name:?} has SIZE {:?}, not a number", sizes[i])))?;
         let valid = match kind {
             Kind::F => size == 4 || size == 8,
             _ => matches!(size, 1 | 2 | 4 | 8),
         };
         if !valid {
-            return Err(err(format!("field {name:?} has TYPE {} with SIZE {size}, which PCD does not define", types[i])));
+            return Err(err(format!(
+                "field {name:?} has TYPE {} with SIZE {size}, which PCD does not define",
+                types[i]
+            )));
         }
-        let count: usize = counts[i].parse().ok().filter(|c| (1..=4096).contains(c)).ok_or_else(|| err(format!("field {name:?} has COUNT {:?}", counts[i])))?;
+        let count: usize = counts[i]
+            .parse()
+            .ok()
+            .filter(|c| (1..=4096).contains(c))
+            .ok_or_else(|| err(format!("field {name:?} has COUNT {:?}", counts[i])))?;
         fields.push(Field { name, size, kind, count });
     }
     let find = |names: &[&str]| fields.iter().position(|f| names.contains(&f.name.as_str()));
@@ -138,7 +154,9 @@ pub fn parse_pcd(path: &Path, bytes: &[u8]) -> Result<(Vec<PointXYZI>, usize), S
                 let get = |fi: usize| -> Result<f32, SourceError> {
                     let s = vals[offsets[fi]];
                     // "nan" parses as NaN: dropped below and counted.
-                    s.parse::<f64>().map(|v| v as f32).map_err(|_| err(format!("data line {}: {s:?} in field {:?} is not a number", k + 1, fields[fi].name)))
+                    s.parse::<f64>().map(|v| v as f32).map_err(|_| {
+                        err(format!("data line {}: {s:?} in field {:?} is not a number", k + 1, fields[fi].name))
+                    })
                 };
                 let intensity = ii.map_or(Ok(0.0), get)?;
                 points.push(PointXYZI::new(get(ix)?, get(iy)?, get(iz)?, intensity));
@@ -150,7 +168,10 @@ pub fn parse_pcd(path: &Path, bytes: &[u8]) -> Result<(Vec<PointXYZI>, usize), S
         "binary" => {
             let need = n * record;
             if data.len() < need {
-                return Err(err(format!("binary data is {} bytes, {n} points of {record} bytes need {need} (truncated)", data.len())));
+                return Err(err(format!(
+                    "binary data is {} bytes, {n} points of {record} bytes need {need} (truncated)",
+                    data.len()
+                )));
             }
             let off = |fi: usize| fields[..fi].iter().map(|f| f.size * f.count).sum::<usize>();
             let (ox, oy, oz) = (off(ix), off(iy), off(iz));
@@ -160,7 +181,12 @@ pub fn parse_pcd(path: &Path, bytes: &[u8]) -> Result<(Vec<PointXYZI>, usize), S
                     (Some(fi), Some(o)) => value(&r[o..], &fields[fi]),
                     _ => 0.0,
                 };
-                points.push(PointXYZI::new(value(&r[ox..], &fields[ix]), value(&r[oy..], &fields[iy]), value(&r[oz..], &fields[iz]), intensity));
+                points.push(PointXYZI::new(
+                    value(&r[ox..], &fields[ix]),
+                    value(&r[oy..], &fields[iy]),
+                    value(&r[oz..], &fields[iz]),
+                    intensity,
+                ));
             }
         }
         "binary_compressed" => {
@@ -170,12 +196,16 @@ pub fn parse_pcd(path: &Path, bytes: &[u8]) -> Result<(Vec<PointXYZI>, usize), S
             let compressed = u32::from_le_bytes([data[0], data[1], data[2], data[3]]) as usize;
             let raw_len = u32::from_le_bytes([data[4], data[5], data[6], data[7]]) as usize;
             if data.len() - 8 < compressed {
-                return Err(err(format!("compressed block says {compressed} bytes, the file has {} (truncated)", data.len() - 8)));
+                return Err(err(format!(
+                    "compressed block says {compressed} bytes, the file has {} (truncated)",
+                    data.len() - 8
+                )));
             }
             if raw_len != n * record {
                 return Err(err(format!("uncompressed size {raw_len} does not match {n} points of {record} bytes")));
             }
-            let raw = lzf::decompress(&data[8..8 + compressed], raw_len).map_err(|e| err(format!("LZF data is corrupt: {e}")))?;
+            let raw = lzf::decompress(&data[8..8 + compressed], raw_len)
+                .map_err(|e| err(format!("LZF data is corrupt: {e}")))?;
             // Column-major: all values of field 0, then field 1, ...
             let col = |fi: usize| fields[..fi].iter().map(|f| f.size * f.count).sum::<usize>() * n;
             let (cx, cy, cz) = (col(ix), col(iy), col(iz));

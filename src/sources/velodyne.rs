@@ -7,7 +7,11 @@ use std::path::Path;
 
 /// Reads little-endian float32 records of `floats_per_point` values, taking the first four
 /// as x, y, z, intensity. Returns the finite points and how many were dropped.
-pub fn read_float_points(path: &Path, floats_per_point: usize, layout: &'static str) -> Result<(Vec<PointXYZI>, usize), SourceError> {
+pub fn read_float_points(
+    path: &Path,
+    floats_per_point: usize,
+    layout: &'static str,
+) -> Result<(Vec<PointXYZI>, usize), SourceError> {
     let bytes = std::fs::read(path).map_err(|e| SourceError::io(path, &e))?;
     let record = 4 * floats_per_point;
     if bytes.len() % record != 0 {

@@ -1,0 +1,73 @@
+//! The binary end to end: `overlay` and `dar-eval` on real data, and clear errors.
+
+mod common;
+
+use common::{data_dir, pydnet, pydnet_card};
+use std::process::Command;
+
+fn dstcalib() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+}
+
+#[test]
+fn dar_eval_writes_the_documented_json() {
+    let Some(d) = data_dir("dar_eval_writes_the_documented_json") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let json = tmp.path().join("r.json");
+    let out = dstcalib()
+        .args(["dar-eval", "--source"])
+        .arg(format!("kitti-object:{}", d.join("kitti_object").display()))
+        .arg("--depth-model")
+        .arg(pydnet(&d))
+        .arg("--model-card")
+        .arg(pydnet_card())
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("dar_robust") && stdout.contains("AbsRel"), "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["frames"], 2);
+    for cond in ["at_reference", "perturbed"] {
+        for m in ["affine", "median", "dar", "dar_robust"] {
+            for k in ["abs_rel", "sq_rel", "rmse", "rmse_log", "mae", "delta1", "delta2", "delta3", "ms_per_frame"] {
+                assert!(v[cond][m][k].is_number(), "{cond}.{m}.{k} missing");
+            }
+        }
+    }
+    // On the object frames the model ranks depth well: robust DAR is at least as good as
+    // the best baseline at the reference (issue 2).
+    let r = &v["at_reference"];
+    let best = r["affine"]["abs_rel"].as_f64().unwrap().min(r["median"]["abs_rel"].as_f64().unwrap());
+    assert!(r["dar_robust"]["abs_rel"].as_f64().unwrap() <= best + 1e-9, "{r}");
+}
+
+#[test]
+fn overlay_writes_a_png_of_the_image_size() {
+    let Some(d) = data_dir("overlay_writes_a_png_of_the_image_size") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let png = tmp.path().join("o.png");
+    let out = dstcalib()
+        .args(["overlay", "--perturb", "2,0", "--compare", "reference", "--source"])
+        .arg(format!("nuscenes:{}", d.join("nuscenes_sample").display()))
+        .args(["--camera", "CAM_BACK_LEFT", "--out"])
+        .arg(&png)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("e_r = 1.99") || stdout.contains("e_r = 2.00"), "{stdout}");
+    assert_eq!(image::image_dimensions(&png).unwrap(), (1600, 900 * 2 + 6));
+}
+
+#[test]
+fn bad_arguments_give_one_clear_error() {
+    let out = dstcalib().args(["overlay", "--source", "kitti:/nowhere", "--out", "/tmp/x.png"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("unknown kind \"kitti\"") && err.contains("kitti-raw"), "{err}");
+    let out = dstcalib().args(["overlay", "--source", "kitti-raw:/nowhere", "--out", "/tmp/x.png"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nowhere: no such directory"));
+}
