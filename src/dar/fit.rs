@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 pub struct DarConfig {
     /// T: the target anchor count; Stage I uses B = 2T bins.
     pub target_anchors: usize,
-    /// Robust mode: one anchor in `holdout_every` (by pixel hash) is held out.
+    /// Robust mode: k of the k-fold cross-validation (each fold holds out 1/k of the
+    /// anchors, by pixel hash).
     pub holdout_every: u32,
 }
 
@@ -77,10 +78,27 @@ impl DepthMapping {
         }
     }
 
-    /// Applies the map to a whole relative-depth image (no allocation).
+    /// Applies the map to a whole relative-depth image. Values in [0, 1] (all of d^C) go
+    /// through a 4096-bin table of the map with linear interpolation inside a bin: exact
+    /// wherever the map is linear across the bin, and at most a bin's curvature off near a
+    /// knot (tested below); others are evaluated directly. Non-finite values give 0.
     pub fn apply(&self, relative: &[f32], out_m: &mut [f32]) {
+        const BINS: usize = 4096;
+        let mut table = [0.0f32; BINS + 1];
+        for (i, t) in table.iter_mut().enumerate() {
+            *t = self.eval(i as f32 / BINS as f32);
+        }
         for (o, &x) in out_m.iter_mut().zip(relative) {
-            *o = if x.is_finite() { self.eval(x) } else { 0.0 };
+            *o = if (0.0..=1.0).contains(&x) {
+                let f = x * BINS as f32;
+                let i = (f as usize).min(BINS - 1);
+                let w = f - i as f32;
+                table[i] + (table[i + 1] - table[i]) * w
+            } else if x.is_finite() {
+                self.eval(x)
+            } else {
+                0.0
+            };
         }
     }
 
@@ -314,74 +332,114 @@ pub enum RobustChoice {
     Blend,
 }
 
+/// The candidate maps of the robust mode, as the weight of the convex chain in a blend
+/// with the least-squares disparity map (1 = chain only, 0 = least squares only).
+pub const ROBUST_CHAIN_WEIGHTS: [f32; 5] = [1.0, 0.75, 0.5, 0.25, 0.0];
+
 /// Robust DAR: the choice, the map refitted on all anchors, and the frame's depth quality.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RobustFit {
     pub mapping: Option<DepthMapping>,
     pub choice: Option<RobustChoice>,
-    /// AbsRel of the chosen map on the held-out anchors: the frame's depth-quality score
-    /// (lower is better; infinity when nothing could be fitted).
+    /// Weight of the chain in the chosen map (see [`ROBUST_CHAIN_WEIGHTS`]).
+    pub chain_weight: f32,
+    /// Cross-validated AbsRel of the chosen map on held-out anchors: the frame's
+    /// depth-quality score (lower is better; infinity when nothing could be fitted).
     pub heldout_abs_rel: f64,
-    /// Held-out AbsRel of each candidate, for diagnostics: chain, least squares, blend.
-    pub candidates_abs_rel: [f64; 3],
+    /// Cross-validated AbsRel of each candidate of [`ROBUST_CHAIN_WEIGHTS`].
+    pub candidates_abs_rel: [f64; 5],
     pub dar: DarDiagnostics,
     pub reason: Option<DegenerateReason>,
 }
 
-/// Robust mode (METHOD §3, beyond): fit the convex chain and the least-squares disparity
-/// map on most anchors, score them and their blend on the held-out ones, keep the best and
-/// refit it on all anchors.
+fn blend_of(chain: Option<DepthMapping>, lsq: Option<DepthMapping>, chain_weight: f32) -> Option<DepthMapping> {
+    if chain_weight >= 1.0 {
+        return chain;
+    }
+    if chain_weight <= 0.0 {
+        return lsq;
+    }
+    Some(DepthMapping::Blend { a: Box::new(chain?), b: Box::new(lsq?), weight_a: chain_weight })
+}
+
+/// Robust mode (METHOD §3, beyond): k-fold cross-validation (k = `holdout_every`, folds by
+/// pixel hash) of the convex chain, the least-squares disparity map and their blends; the
+/// candidate with the lowest held-out AbsRel is refitted on all anchors. Its held-out AbsRel
+/// is the frame's depth-quality score.
 pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
-    let every = config.holdout_every.max(2);
-    let is_heldout = |a: &Anchor| splitmix(a.pixel).is_multiple_of(every);
-    let fit_set: Vec<Anchor> = anchors.iter().filter(|a| !is_heldout(a)).copied().collect();
-    let held: Vec<Anchor> = anchors.iter().filter(|a| is_heldout(a)).copied().collect();
-    let dar_fit = fit_dar(&fit_set, config);
-    let lsq_fit = fit_disparity_lsq(&fit_set).ok();
-    let chain_m = dar_fit.mapping.clone();
-    let blend = match (&chain_m, &lsq_fit) {
-        (Some(a), Some(b)) => {
-            Some(DepthMapping::Blend { a: Box::new(a.clone()), b: Box::new(b.clone()), weight_a: 0.5 })
+    let k = config.holdout_every.max(2);
+    let n_cand = ROBUST_CHAIN_WEIGHTS.len();
+    let mut err_sum = [0.0f64; 5];
+    let mut err_n = [0usize; 5];
+    let mut valid = [true; 5];
+    let mut train = Vec::with_capacity(anchors.len());
+    let mut held = Vec::with_capacity(anchors.len() / k as usize + 1);
+    for fold in 0..k {
+        train.clear();
+        held.clear();
+        for a in anchors {
+            if splitmix(a.pixel) % k == fold {
+                held.push(*a);
+            } else {
+                train.push(*a);
+            }
         }
-        _ => None,
-    };
-    let score = |m: &Option<DepthMapping>| m.as_ref().map_or(f64::INFINITY, |m| m.abs_rel_on(&held));
-    let scores = [score(&chain_m), score(&lsq_fit), score(&blend)];
-    let choices = [RobustChoice::Chain, RobustChoice::LeastSquares, RobustChoice::Blend];
-    let (best_i, best_score) =
+        if held.is_empty() {
+            continue;
+        }
+        let chain = fit_dar(&train, config).mapping;
+        let lsq = fit_disparity_lsq(&train).ok();
+        for (c, &w) in ROBUST_CHAIN_WEIGHTS.iter().enumerate() {
+            match blend_of(chain.clone(), lsq.clone(), w) {
+                Some(m) => {
+                    err_sum[c] += m.abs_rel_on(&held) * held.len() as f64;
+                    err_n[c] += held.len();
+                }
+                None => valid[c] = false,
+            }
+        }
+    }
+    let mut scores = [f64::INFINITY; 5];
+    for c in 0..n_cand {
+        if valid[c] && err_n[c] > 0 {
+            scores[c] = err_sum[c] / err_n[c] as f64;
+        }
+    }
+    let (best, best_score) =
         scores
             .iter()
             .enumerate()
             .fold((usize::MAX, f64::INFINITY), |acc, (i, &s)| if s < acc.1 { (i, s) } else { acc });
-    if best_i == usize::MAX {
-        let reason = dar_fit.diagnostics.reason.or(Some(DegenerateReason::TooFewAnchors));
+    let full_dar = fit_dar(anchors, config);
+    if best == usize::MAX {
+        let reason = full_dar.diagnostics.reason.or(Some(DegenerateReason::TooFewAnchors));
         return RobustFit {
             mapping: None,
             choice: None,
+            chain_weight: 0.0,
             heldout_abs_rel: f64::INFINITY,
             candidates_abs_rel: scores,
-            dar: dar_fit.diagnostics,
+            dar: full_dar.diagnostics,
             reason,
         };
     }
-    // Refit the chosen kind on all anchors (fall back to the held-out-fitted map).
-    let full_dar = fit_dar(anchors, config);
-    let full_lsq = fit_disparity_lsq(anchors).ok();
-    let mapping = match choices[best_i] {
-        RobustChoice::Chain => full_dar.mapping.clone().or(chain_m),
-        RobustChoice::LeastSquares => full_lsq.or(lsq_fit),
-        RobustChoice::Blend => match (full_dar.mapping.clone(), full_lsq) {
-            (Some(a), Some(b)) => Some(DepthMapping::Blend { a: Box::new(a), b: Box::new(b), weight_a: 0.5 }),
-            _ => blend,
-        },
+    let w = ROBUST_CHAIN_WEIGHTS[best];
+    let mapping = blend_of(full_dar.mapping.clone(), fit_disparity_lsq(anchors).ok(), w);
+    let choice = if w >= 1.0 {
+        RobustChoice::Chain
+    } else if w <= 0.0 {
+        RobustChoice::LeastSquares
+    } else {
+        RobustChoice::Blend
     };
     RobustFit {
+        reason: if mapping.is_none() { full_dar.diagnostics.reason } else { None },
         mapping,
-        choice: Some(choices[best_i]),
+        choice: Some(choice),
+        chain_weight: w,
         heldout_abs_rel: best_score,
         candidates_abs_rel: scores,
         dar: full_dar.diagnostics,
-        reason: None,
     }
 }
 
@@ -459,6 +517,25 @@ mod tests {
         let affine = synthetic(4000, |x| 1.0 / (0.4 * (1.0 - x) + 0.02));
         let r = fit_robust(&affine, &DarConfig::default());
         assert!(r.heldout_abs_rel < 0.01);
+    }
+
+    /// The table-driven `apply` agrees with `eval` on every kind of map.
+    #[test]
+    fn apply_matches_eval() {
+        let maps = [
+            DepthMapping::Piecewise(vec![(0.05, 2.0), (0.3, 4.0), (0.61, 9.0), (0.97, 70.0)]),
+            DepthMapping::Disparity { scale: 0.45, shift: 0.012, min_m: 2.0, max_m: 80.0 },
+            DepthMapping::Median { scale: 40.0, min_m: 2.0, max_m: 80.0 },
+        ];
+        let xs: Vec<f32> = (0..=20_000).map(|i| i as f32 / 20_000.0).chain([1.5, -0.2, f32::NAN]).collect();
+        for m in maps {
+            let mut out = vec![0.0; xs.len()];
+            m.apply(&xs, &mut out);
+            for (&x, &o) in xs.iter().zip(&out) {
+                let e = if x.is_nan() { 0.0 } else { m.eval(x) };
+                assert!((o - e).abs() <= 2e-3 * e.max(1.0), "{m:?} at {x}: {o} vs {e}");
+            }
+        }
     }
 
     #[test]
