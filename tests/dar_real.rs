@@ -39,6 +39,10 @@ fn dar_with_oracle_depth_reaches_abs_rel_below_one_percent() {
             eval.add_frame(&frame.name, &frame.points, &rel, &frame.camera, &reference, &reference);
         }
         let (at_ref, _, rows) = eval.finish();
+        eprintln!(
+            "oracle {name}: paper DAR AbsRel {:.4}, robust {:.4}, least squares {:.4}",
+            at_ref.dar.abs_rel, at_ref.dar_robust.abs_rel, at_ref.affine.abs_rel
+        );
         assert!(at_ref.dar.abs_rel < 0.01, "{name}: paper DAR AbsRel {} ({rows:?})", at_ref.dar.abs_rel);
         assert!(at_ref.dar_robust.abs_rel < 0.01, "{name}: robust DAR AbsRel {}", at_ref.dar_robust.abs_rel);
         assert_eq!(at_ref.dar.failed_frames, 0);

@@ -78,27 +78,25 @@ impl DepthMapping {
         }
     }
 
-    /// Applies the map to a whole relative-depth image. Values in [0, 1] (all of d^C) go
-    /// through a 4096-bin table of the map with linear interpolation inside a bin: exact
-    /// wherever the map is linear across the bin, and at most a bin's curvature off near a
-    /// knot (tested below); others are evaluated directly. Non-finite values give 0.
+    /// Applies the map to a whole relative-depth image. d^C lives in [0, 1]; values outside
+    /// are clamped to it, and NaN gives 0 (no depth). The map goes through a 4096-bin table
+    /// with linear interpolation inside a bin: exact wherever the map is linear across the
+    /// bin, and off by at most a bin's curvature near a knot (tested below). Branch-free so
+    /// the loop vectorises: ~465k pixels of a KITTI image in well under a millisecond.
     pub fn apply(&self, relative: &[f32], out_m: &mut [f32]) {
         const BINS: usize = 4096;
-        let mut table = [0.0f32; BINS + 1];
-        for (i, t) in table.iter_mut().enumerate() {
+        let mut table = [0.0f32; BINS + 2];
+        for (i, t) in table.iter_mut().enumerate().take(BINS + 1) {
             *t = self.eval(i as f32 / BINS as f32);
         }
+        table[BINS + 1] = table[BINS];
         for (o, &x) in out_m.iter_mut().zip(relative) {
-            *o = if (0.0..=1.0).contains(&x) {
-                let f = x * BINS as f32;
-                let i = (f as usize).min(BINS - 1);
-                let w = f - i as f32;
-                table[i] + (table[i + 1] - table[i]) * w
-            } else if x.is_finite() {
-                self.eval(x)
-            } else {
-                0.0
-            };
+            // NaN.clamp is NaN, and NaN as usize is 0: the select below zeroes it.
+            let f = (x * BINS as f32).clamp(0.0, BINS as f32);
+            let i = (f as usize).min(BINS);
+            let w = f - i as f32;
+            let v = table[i] + (table[i + 1] - table[i]) * w;
+            *o = if x.is_nan() { 0.0 } else { v };
         }
     }
 
@@ -527,12 +525,13 @@ mod tests {
             DepthMapping::Disparity { scale: 0.45, shift: 0.012, min_m: 2.0, max_m: 80.0 },
             DepthMapping::Median { scale: 40.0, min_m: 2.0, max_m: 80.0 },
         ];
-        let xs: Vec<f32> = (0..=20_000).map(|i| i as f32 / 20_000.0).chain([1.5, -0.2, f32::NAN]).collect();
+        let xs: Vec<f32> =
+            (0..=20_000).map(|i| i as f32 / 20_000.0).chain([1.5, -0.2, f32::NAN, f32::INFINITY]).collect();
         for m in maps {
             let mut out = vec![0.0; xs.len()];
             m.apply(&xs, &mut out);
             for (&x, &o) in xs.iter().zip(&out) {
-                let e = if x.is_nan() { 0.0 } else { m.eval(x) };
+                let e = if x.is_nan() { 0.0 } else { m.eval(x.clamp(0.0, 1.0)) };
                 assert!((o - e).abs() <= 2e-3 * e.max(1.0), "{m:?} at {x}: {o} vs {e}");
             }
         }

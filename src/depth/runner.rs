@@ -91,7 +91,9 @@ impl DepthModel {
             return Err(DepthModelError::InputShape { found: shape.to_vec(), expected: self.input_shape.clone() });
         }
         let t = Tensor::from_shape(shape, data).map_err(|e| DepthModelError::Run(format!("{e:#}")))?;
-        let out = self.plan.run(tvec!(t.into())).map_err(|e| DepthModelError::Run(format!("{e:#}")))?;
+        let out = self.plan.run(tvec!(t.into()));
+        clear_upper_vector_state();
+        let out = out.map_err(|e| DepthModelError::Run(format!("{e:#}")))?;
         let first = out.first().ok_or_else(|| DepthModelError::Run("the model returned no output".into()))?;
         let oshape = first.shape().to_vec();
         let view = first.to_plain_array_view::<f32>().map_err(|e| DepthModelError::Run(format!("{e:#}")))?;
@@ -130,6 +132,26 @@ impl DepthModel {
         out.values.resize((image.width() * image.height()) as usize, 0.0);
         upsample_bilinear(&self.lowres, ow, oh, &mut out.values, image.width() as usize, image.height() as usize);
         Ok(())
+    }
+}
+
+/// tract's AVX/AVX-512 kernels return with the upper halves of the vector registers dirty.
+/// On this machine (AMD EPYC, AVX-512) every SSE instruction on the same thread then runs
+/// ~4x slower until a `vzeroupper`: measured with `examples/dar_timing --with-model`, the
+/// map application went from 1.3 ms to 5.3 ms per KITTI frame and the least-squares fit
+/// from 0.04 to 0.14 ms. Clearing the state after each inference restores the speed.
+pub fn clear_upper_vector_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx") {
+            #[target_feature(enable = "avx")]
+            unsafe fn zeroupper() {
+                std::arch::x86_64::_mm256_zeroupper();
+            }
+            // SAFETY: AVX is present (checked above). vzeroupper only zeroes the upper halves
+            // of the vector registers, which the ABI treats as clobbered across this call.
+            unsafe { zeroupper() }
+        }
     }
 }
 
