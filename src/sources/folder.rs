@@ -21,7 +21,9 @@
 //! ```
 
 use super::pcd::read_pcd;
-use super::{check_image_size, list_files, load_rgb, read_kitti_bin, stem_of, Frame, Reference, Source, SourceError};
+use super::{
+    check_image_size, list_files, load_rgb, pair_by_stem, read_kitti_bin, Frame, Reference, Source, SourceError,
+};
 use crate::geometry::{PinholeCamera, Se3};
 use nalgebra::Matrix4;
 use serde::Deserialize;
@@ -90,25 +92,7 @@ impl FolderSource {
         };
         let lidar = list_files(&dir.join(&calib.lidar_dir), &["bin", "pcd"])?;
         let images = list_files(&dir.join(&calib.image_dir), &["png", "jpg", "jpeg"])?;
-        let mut frames = Vec::new();
-        for l in &lidar {
-            let s = stem_of(l);
-            if let Some(i) = images.iter().find(|i| stem_of(i) == s) {
-                frames.push((s, l.clone(), i.clone()));
-            }
-        }
-        if frames.is_empty() {
-            return Err(SourceError::NoFrames {
-                dir: dir.to_path_buf(),
-                detail: format!(
-                    "{} scans in {}/ and {} images in {}/, none with the same stem",
-                    lidar.len(),
-                    calib.lidar_dir,
-                    images.len(),
-                    calib.image_dir
-                ),
-            });
-        }
+        let frames = pair_by_stem(dir, &lidar, &images)?;
         Ok(Self { dir: dir.to_path_buf(), frames, camera: calib.camera, reference })
     }
 }

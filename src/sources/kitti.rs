@@ -1,7 +1,9 @@
 //! KITTI readers: raw drives, odometry sequences and the object benchmark.
 
 use super::kitti_calib::{rect_offsets, CalibFile};
-use super::{check_image_size, list_files, load_rgb, read_kitti_bin, stem_of, Frame, Reference, Source, SourceError};
+use super::{
+    check_image_size, list_files, load_rgb, pair_by_stem, read_kitti_bin, Frame, Reference, Source, SourceError,
+};
 use crate::geometry::{PinholeCamera, Se3};
 use nalgebra::Vector3;
 use std::path::{Path, PathBuf};
@@ -24,28 +26,6 @@ fn rectified_reference(p: &[f64; 12], rect_from_velo: &Se3) -> Reference {
         convention: KITTI_FULL_OFFSET.to_string(),
         alternatives: vec![(KITTI_FX_ONLY.to_string(), offset(fx_only) * *rect_from_velo)],
     }
-}
-
-/// Pairs files of two folders by stem.
-fn pair_by_stem(
-    dir: &Path,
-    lidar: &[PathBuf],
-    images: &[PathBuf],
-) -> Result<Vec<(String, PathBuf, PathBuf)>, SourceError> {
-    let mut out = Vec::new();
-    for l in lidar {
-        let s = stem_of(l);
-        if let Some(i) = images.iter().find(|i| stem_of(i) == s) {
-            out.push((s, l.clone(), i.clone()));
-        }
-    }
-    if out.is_empty() {
-        return Err(SourceError::NoFrames {
-            dir: dir.to_path_buf(),
-            detail: format!("{} scans and {} images, none with the same file stem", lidar.len(), images.len()),
-        });
-    }
-    Ok(out)
 }
 
 fn pick_camera(camera: Option<&str>, options: &[(&str, &[&str])]) -> Result<String, SourceError> {

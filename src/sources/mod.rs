@@ -148,6 +148,29 @@ pub(crate) fn stem_of(path: &Path) -> String {
     name.split('.').next().unwrap_or(name).to_string()
 }
 
+/// Pairs scans with images of the same file stem: (stem, scan, image), in scan order.
+/// None paired is an error that says what was found.
+pub(crate) fn pair_by_stem(
+    dir: &Path,
+    lidar: &[PathBuf],
+    images: &[PathBuf],
+) -> Result<Vec<(String, PathBuf, PathBuf)>, SourceError> {
+    let mut out = Vec::new();
+    for l in lidar {
+        let s = stem_of(l);
+        if let Some(i) = images.iter().find(|i| stem_of(i) == s) {
+            out.push((s, l.clone(), i.clone()));
+        }
+    }
+    if out.is_empty() {
+        return Err(SourceError::NoFrames {
+            dir: dir.to_path_buf(),
+            detail: format!("{} scans and {} images, none with the same file stem", lidar.len(), images.len()),
+        });
+    }
+    Ok(out)
+}
+
 /// Keeps finite points, counting the others.
 pub(crate) fn drop_nonfinite(points: &mut Vec<PointXYZI>) -> usize {
     let before = points.len();

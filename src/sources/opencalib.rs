@@ -8,7 +8,7 @@
 
 use super::kitti_calib::CalibFile;
 use super::pcd::read_pcd;
-use super::{check_image_size, list_files, load_rgb, stem_of, Frame, Reference, Source, SourceError};
+use super::{check_image_size, list_files, load_rgb, pair_by_stem, Frame, Reference, Source, SourceError};
 use crate::geometry::{PinholeCamera, Se3};
 use nalgebra::Matrix4;
 use serde_json::Value;
@@ -98,19 +98,7 @@ impl OpenCalibSource {
             };
         let clouds = list_files(dir, &["pcd"])?;
         let images = list_files(dir, &["png", "jpg", "jpeg"])?;
-        let mut frames = Vec::new();
-        for c in &clouds {
-            let s = stem_of(c);
-            if let Some(i) = images.iter().find(|i| stem_of(i) == s) {
-                frames.push((s, c.clone(), i.clone()));
-            }
-        }
-        if frames.is_empty() {
-            return Err(SourceError::NoFrames {
-                dir: dir.to_path_buf(),
-                detail: "no .pcd file with an image of the same name".into(),
-            });
-        }
+        let frames = pair_by_stem(dir, &clouds, &images)?;
         Ok(Self {
             dir: dir.to_path_buf(),
             frames,
