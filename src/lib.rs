@@ -13,5 +13,6 @@ pub mod geometry;
 pub mod metrics;
 pub mod overlay;
 pub mod sources;
+pub mod synth;
 
 pub use ipc_schemas::PointXYZI;

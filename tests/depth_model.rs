@@ -6,26 +6,8 @@ mod common;
 use common::{data_dir, pydnet, pydnet_card};
 use dstcalib::depth::{DepthModel, DepthModelError, ModelCard, ModelCardError, RelativeDepth, Resize};
 use dstcalib::geometry::{project_zbuffer, ZBuffer};
+use dstcalib::metrics::spearman;
 use dstcalib::sources::open_source;
-
-fn spearman(a: &[f64], b: &[f64]) -> f64 {
-    let rank = |v: &[f64]| {
-        let mut idx: Vec<usize> = (0..v.len()).collect();
-        idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
-        let mut r = vec![0.0; v.len()];
-        for (k, &i) in idx.iter().enumerate() {
-            r[i] = k as f64;
-        }
-        r
-    };
-    let (ra, rb) = (rank(a), rank(b));
-    let n = a.len() as f64;
-    let (ma, mb) = (ra.iter().sum::<f64>() / n, rb.iter().sum::<f64>() / n);
-    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
-    let va: f64 = ra.iter().map(|x| (x - ma).powi(2)).sum();
-    let vb: f64 = rb.iter().map(|y| (y - mb).powi(2)).sum();
-    cov / (va * vb).sqrt()
-}
 
 #[test]
 fn pydnet_relative_depth_grows_with_distance() {

@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::dar::DarConfig;
 use dstcalib::dar_eval::{format_table, perturbed_extrinsic, DarEvalReport, DarEvaluator};
-use dstcalib::depth::{DepthModel, ModelCard, RelativeDepth};
+use dstcalib::depth::{DepthModel, DepthSource, ModelCard, RelativeDepth};
 use dstcalib::geometry::{undistort_image, PerturbRange};
 use dstcalib::sources::open_source;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -19,8 +19,12 @@ pub struct DarEvalArgs {
     #[arg(long)]
     pub camera: Option<String>,
     /// The depth network (ONNX). Its model card is X.toml or X.card.toml beside it, or --model-card.
+    #[arg(long, required_unless_present = "depth", conflicts_with = "depth")]
+    pub depth_model: Option<PathBuf>,
+    /// `simulated[:PRESET]` (ideal, good, weak; default good): the synthetic world's simulated
+    /// monocular depth instead of a network (synthetic recordings only).
     #[arg(long)]
-    pub depth_model: PathBuf,
+    pub depth: Option<String>,
     #[arg(long)]
     pub model_card: Option<PathBuf>,
     /// Frames to evaluate (default: all).
@@ -44,12 +48,18 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
     let range = PerturbRange::parse(&args.perturb_range).map_err(anyhow::Error::msg).context("--perturb-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
-    let card = match &args.model_card {
-        Some(p) => ModelCard::read(p)?,
-        None => ModelCard::find_beside(&args.depth_model)?.0,
+    let mut depth = match (&args.depth_model, &args.depth) {
+        (Some(onnx), _) => {
+            let card = match &args.model_card {
+                Some(p) => ModelCard::read(p)?,
+                None => ModelCard::find_beside(onnx)?.0,
+            };
+            eprintln!("loading and optimising {} ...", onnx.display());
+            DepthSource::Model(Box::new(DepthModel::load(onnx, card)?))
+        }
+        (None, Some(spec)) => DepthSource::simulated(spec, args.seed)?,
+        (None, None) => bail!("give --depth-model ONNX or --depth simulated[:PRESET]"),
     };
-    eprintln!("loading and optimising {} ...", args.depth_model.display());
-    let mut model = DepthModel::load(&args.depth_model, card)?;
     let n = args.frames.unwrap_or(source.len()).min(source.len());
     if n == 0 {
         bail!("{} has no frames", source.describe());
@@ -70,7 +80,9 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
         let camera = frame.camera.undistorted();
         let image = undistort_image(&frame.camera, &frame.image).map_err(anyhow::Error::msg)?;
         let start = Instant::now();
-        model.relative_depth(&image, &mut relative).with_context(|| format!("depth on frame {}", frame.name))?;
+        depth
+            .relative_depth(i, &image, frame.synthetic.as_ref(), &mut relative)
+            .with_context(|| format!("depth on frame {}", frame.name))?;
         depth_ms += start.elapsed().as_secs_f64() * 1e3;
         let perturbed = perturbed_extrinsic(&reference, range, args.seed, i);
         eval.add_frame(&frame.name, &frame.points, &relative, &camera, &reference, &perturbed);
@@ -81,7 +93,7 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
     let report = DarEvalReport {
         frames: n,
         source: source.describe(),
-        depth: model.card.id.clone(),
+        depth: depth.id(),
         seed: args.seed,
         perturbation: format!("2*[±{}°, ±{} m]", range.rotation_deg, range.translation_m),
         at_reference,

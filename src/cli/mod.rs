@@ -2,6 +2,7 @@
 
 mod dar_eval;
 mod overlay;
+mod synth;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -20,7 +21,8 @@ pub const SOURCES_HELP: &str = "Source specs (KIND:PATH):
   kitti-object:DIR    the KITTI object layout (calib/N.txt, image_2, velodyne)
   nuscenes:DIR        a nuScenes sample exported with calib.json (--camera CAM_FRONT, CAM_BACK_LEFT, ...)
   opencalib:DIR       OpenCalib: calib.txt + calib.pcd + calib.jpg, or *-intrinsic/extrinsic.json + N.pcd + N.png
-  folder:DIR          calib.toml + lidar/*.bin|*.pcd + images/*.png|*.jpg (format in the README)";
+  folder:DIR          calib.toml + lidar/*.bin|*.pcd + images/*.png|*.jpg (format in the README)
+  synth:RIG[,seed=S][,frames=N]  frames generated on the fly by the synthetic world (see `dstcalib synth --help`)";
 
 #[derive(Debug, Subcommand)]
 pub enum Command {
@@ -28,6 +30,8 @@ pub enum Command {
     Overlay(overlay::OverlayArgs),
     /// Depth metrics of DAR against least-squares and median scaling over a recording.
     DarEval(dar_eval::DarEvalArgs),
+    /// Write a synthetic recording (KITTI raw layout) from a rig preset.
+    Synth(synth::SynthArgs),
 }
 
 /// Parses the arguments, runs the command, prints an error chain once.
@@ -38,6 +42,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Overlay(args) => overlay::run(&args),
         Command::DarEval(args) => dar_eval::run(&args),
+        Command::Synth(args) => synth::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -3,6 +3,8 @@
 
 mod card;
 mod runner;
+mod source;
 
 pub use card::{ColourOrder, InputContract, Layout, ModelCard, ModelCardError, OutputContract, OutputKind, Resize};
 pub use runner::{normalise_relative, upsample_bilinear, DepthModel, DepthModelError, RelativeDepth};
+pub use source::{DepthSource, DepthSourceError};

@@ -121,6 +121,7 @@ impl Source for FolderSource {
             reference: self.reference.clone(),
             lidar_stamp_ns: None,
             camera_stamp_ns: None,
+            synthetic: None,
         })
     }
 }

@@ -64,6 +64,7 @@ fn load_frame(
         reference: Some(reference),
         lidar_stamp_ns: None,
         camera_stamp_ns: None,
+        synthetic: None,
     })
 }
 
@@ -116,7 +117,10 @@ impl Source for KittiRaw {
     fn frame(&self, index: usize) -> Result<Frame, SourceError> {
         let (name, bin, png) =
             self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
-        load_frame(index, name, bin, png, self.camera, self.reference.clone())
+        let mut frame = load_frame(index, name, bin, png, self.camera, self.reference.clone())?;
+        // A folder written by `dstcalib synth` also carries the exact depth.
+        frame.synthetic = super::read_synthetic_truth(&self.dir, name, self.camera.width, self.camera.height)?;
+        Ok(frame)
     }
 }
 

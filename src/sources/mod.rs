@@ -14,6 +14,7 @@ mod lzf;
 mod nuscenes;
 mod opencalib;
 pub mod pcd;
+mod synth_source;
 mod velodyne;
 
 pub use error::SourceError;
@@ -23,6 +24,7 @@ pub use kitti::{KittiObject, KittiOdometry, KittiRaw};
 pub use kitti_calib::CalibFile;
 pub use nuscenes::NuScenesSample;
 pub use opencalib::OpenCalibSource;
+pub use synth_source::{read_synthetic_truth, write_synthetic_truth, SynthSource};
 pub use velodyne::{read_float_points, read_kitti_bin};
 
 use crate::geometry::{PinholeCamera, Se3};
@@ -55,6 +57,9 @@ pub struct Frame {
     pub reference: Option<Reference>,
     pub lidar_stamp_ns: Option<i64>,
     pub camera_stamp_ns: Option<i64>,
+    /// Exact depth and object ids, for synthetic recordings (from `synth:` or a folder written
+    /// by `dstcalib synth`).
+    pub synthetic: Option<crate::synth::SyntheticTruth>,
 }
 
 /// A recording that yields frames by index.
@@ -70,7 +75,8 @@ pub trait Source: Send + Sync {
 }
 
 /// The kinds a source spec may name.
-pub const SOURCE_KINDS: &[&str] = &["kitti-raw", "kitti-odometry", "kitti-object", "nuscenes", "opencalib", "folder"];
+pub const SOURCE_KINDS: &[&str] =
+    &["kitti-raw", "kitti-odometry", "kitti-object", "nuscenes", "opencalib", "folder", "synth"];
 
 /// A parsed `KIND:PATH`.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -87,12 +93,6 @@ impl SourceSpec {
                 detail: format!("expected KIND:PATH with KIND one of {}", SOURCE_KINDS.join(", ")),
             });
         };
-        if kind == "synth" {
-            return Err(SourceError::BadSpec {
-                spec: spec.to_string(),
-                detail: "synthetic sources (synth:RIG) come with the synthetic world and are not built yet".into(),
-            });
-        }
         if !SOURCE_KINDS.contains(&kind) {
             return Err(SourceError::BadSpec {
                 spec: spec.to_string(),
@@ -110,6 +110,9 @@ impl SourceSpec {
 /// `image_03` on KITTI or `CAM_BACK_LEFT` on nuScenes).
 pub fn open_source(spec: &str, camera: Option<&str>) -> Result<Box<dyn Source>, SourceError> {
     let spec = SourceSpec::parse(spec)?;
+    if spec.kind == "synth" {
+        return Ok(Box::new(SynthSource::open(&spec.path.to_string_lossy(), camera)?));
+    }
     let path = spec.path.as_path();
     if !path.is_dir() {
         return Err(SourceError::Io { path: path.to_path_buf(), detail: "no such directory".into() });
@@ -201,6 +204,6 @@ mod tests {
         let e = SourceSpec::parse("/tmp/x").unwrap_err().to_string();
         assert!(e.contains("KIND:PATH"), "{e}");
         assert_eq!(SourceSpec::parse("nuscenes:/a:b").unwrap().path, PathBuf::from("/a:b"));
-        assert!(SourceSpec::parse("synth:kitti-left").unwrap_err().to_string().contains("not built yet"));
+        assert_eq!(SourceSpec::parse("synth:kitti-left").unwrap().kind, "synth");
     }
 }

@@ -113,6 +113,7 @@ impl Source for NuScenesSample {
             reference: Some(self.reference.clone()),
             lidar_stamp_ns: Some(self.lidar_stamp_ns),
             camera_stamp_ns: Some(self.camera_stamp_ns),
+            synthetic: None,
         })
     }
 }

@@ -138,6 +138,7 @@ impl Source for OpenCalibSource {
             reference: Some(self.reference.clone()),
             lidar_stamp_ns: None,
             camera_stamp_ns: None,
+            synthetic: None,
         })
     }
 }

@@ -1,0 +1,120 @@
+//! `dstcalib synth`: writes a synthetic recording in the KITTI raw layout.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dstcalib::sources::{write_synthetic_truth, Source, SynthSource};
+use dstcalib::synth::RIG_PRESETS;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+pub const SYNTH_HELP: &str = "Rig presets (--rig NAME):
+  kitti-left          HDL-64E at 1.73 m, 1242x375 f=721.5 forward camera (KITTI image_02)
+  kitti-right         as kitti-left, the camera 0.54 m to the right (KITTI image_03)
+  nuscenes-front      HDL-32E at 1.84 m, 1600x900 f=1266 forward camera 0.76 m ahead
+  nuscenes-back-left  HDL-32E, 1600x900 f=1257 camera looking back-left (yaw 108.6°)
+  argoverse-side      VLP-32C at 1.9 m, 2048x1550 f=1690 camera looking left (yaw 90°)
+  argoverse-portrait  VLP-32C, 1550x2048 f=1690 forward portrait camera
+  rig-1200x800        VLP-32C at 1.6 m, 1200x800 f=900 forward camera pitched 3° down
+
+Simulated monocular depth presets (--depth simulated:PRESET in dar-eval):
+  ideal  per-frame scale/shift and a 0.5 % smooth distortion only (Spearman with 1/z: 1.00;
+         DAR AbsRel 0.019 on kitti-left)
+  good   + 5 % smooth distortion, 10 % per-object bias, 8 % smooth noise (Spearman 0.98;
+         DAR AbsRel 0.079, like Depth Anything V2 + DAR on KITTI: 0.087)
+  weak   45 % distortion, 90 % object bias, no ordering beyond 14 m (Spearman 0.53, like
+         PyDNet on the shared KITTI drive; DAR loses to least squares, as there)
+
+The output folder is a KITTI raw drive (calib/, image_02/data, velodyne_points/data) that
+`kitti-raw:DIR` reads unchanged, plus depth_exact/data/*.bin (float32 metres),
+object_id/data/*.png (16-bit) and ground_truth.json. The same frames are available without
+writing as the source spec synth:RIG[,seed=S][,frames=N].";
+
+#[derive(Debug, Args)]
+#[command(after_help = SYNTH_HELP)]
+pub struct SynthArgs {
+    /// Rig preset (see below).
+    #[arg(long)]
+    pub rig: String,
+    #[arg(long, default_value_t = 30)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder (created; must be empty or absent).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn row(v: &[f64]) -> String {
+    v.iter().map(|x| format!("{x:.12e}")).collect::<Vec<_>>().join(" ")
+}
+
+pub fn run(args: &SynthArgs) -> Result<()> {
+    if args.out.exists() && std::fs::read_dir(&args.out).map(|mut d| d.next().is_some()).unwrap_or(true) {
+        bail!("{} exists and is not empty: choose a new folder", args.out.display());
+    }
+    let src = SynthSource::open(&format!("{},seed={},frames={}", args.rig, args.seed, args.frames), None)
+        .with_context(|| {
+            format!(
+                "rig {:?} (presets: {})",
+                args.rig,
+                RIG_PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+            )
+        })?;
+    let rig = src.world().rig.clone();
+    let out = &args.out;
+    for d in ["calib", "image_02/data", "velodyne_points/data"] {
+        std::fs::create_dir_all(out.join(d)).with_context(|| format!("creating {}", out.join(d).display()))?;
+    }
+    // Calibration such that the KITTI reader's [I | K^-1 P[:,3]] * R_rect_00 * [R | T]
+    // gives the ground truth exactly: R_rect_00 = I, P_rect_02 = [K | 0].
+    let gt = rig.camera_from_lidar();
+    let m = gt.to_matrix4();
+    let r: Vec<f64> = (0..3).flat_map(|i| (0..3).map(move |j| (i, j))).map(|(i, j)| m[(i, j)]).collect();
+    let t = [m[(0, 3)], m[(1, 3)], m[(2, 3)]];
+    std::fs::write(
+        out.join("calib/calib_velo_to_cam.txt"),
+        format!("calib_time: synthetic\nR: {}\nT: {}\n", row(&r), row(&t)),
+    )?;
+    let c = rig.camera;
+    let mut c2c = String::from("calib_time: synthetic\n");
+    let k = [c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0];
+    writeln!(c2c, "R_rect_00: {}", row(&[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]))?;
+    writeln!(c2c, "S_rect_02: {} {}", c.width, c.height)?;
+    writeln!(c2c, "P_rect_02: {}", row(&k))?;
+    std::fs::write(out.join("calib/calib_cam_to_cam.txt"), c2c)?;
+    let gt_json = serde_json::json!({
+        "rig": rig,
+        "seed": args.seed,
+        "frames": args.frames,
+        "camera_from_lidar": {"matrix": gt.to_rows(), "quaternion_wxyz": gt.quaternion_wxyz(), "translation_m": [t[0], t[1], t[2]]},
+    });
+    std::fs::write(out.join("ground_truth.json"), serde_json::to_string_pretty(&gt_json)?)?;
+    let bar = ProgressBar::new(args.frames as u64);
+    bar.set_style(
+        ProgressStyle::with_template("synth {bar:30} {pos}/{len} frames, {elapsed} ({eta} left)")
+            .expect("valid template"),
+    );
+    let mut stamps = String::new();
+    for i in 0..args.frames {
+        let f = src.frame(i)?;
+        let name = format!("{i:010}");
+        let bin: Vec<u8> =
+            f.points.iter().flat_map(|p| [p.x, p.y, p.z, p.intensity]).flat_map(f32::to_le_bytes).collect();
+        std::fs::write(out.join(format!("velodyne_points/data/{name}.bin")), bin)?;
+        f.image.save(out.join(format!("image_02/data/{name}.png"))).context("writing PNG")?;
+        write_synthetic_truth(out, &name, f.synthetic.as_ref().expect("synthetic frames carry truth"))?;
+        writeln!(stamps, "{}", f.lidar_stamp_ns.unwrap_or(0))?;
+        bar.inc(1);
+    }
+    std::fs::write(out.join("timestamps_ns.txt"), stamps)?;
+    bar.finish_and_clear();
+    println!(
+        "wrote {} frames of {} to {} (read it as kitti-raw:{})",
+        args.frames,
+        rig.name,
+        out.display(),
+        out.display()
+    );
+    Ok(())
+}

@@ -1,0 +1,131 @@
+//! Simulated monocular depth: a stand-in depth model for soak tests and for the pipeline
+//! without a network. From the exact depth it makes an affine-invariant disparity with a
+//! random per-frame scale and shift, a smooth low-frequency distortion, per-object bias
+//! (monocular networks misjudge isolated objects), far-range flattening and noise.
+//! Presets are pinned by tests on the Spearman correlation with true inverse depth.
+
+use super::render::{SyntheticTruth, SKY_ID};
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+/// Parameters of the simulated depth (all in disparity space, relative).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct MonoSimParams {
+    /// Amplitude of the smooth multiplicative distortion (log-disparity units).
+    pub smooth_amplitude: f32,
+    /// Spatial frequency of the distortion, cycles across the image.
+    pub smooth_cycles: f32,
+    /// Standard deviation of the per-object multiplicative bias (log-disparity units).
+    pub object_bias: f32,
+    /// Beyond this depth (metres) disparity is compressed towards a constant: the network
+    /// loses ordering far away. 0 = off.
+    pub flatten_beyond_m: f32,
+    /// Per-pixel multiplicative noise (log-disparity units), spatially smoothed over 8 px.
+    pub noise: f32,
+}
+
+/// The named presets, pinned by `tests/synth.rs`: `ideal` (Spearman with true inverse depth
+/// 1.00), `good` (0.98, DAR AbsRel 0.079; the target band 0.90-0.95 is not reached while
+/// keeping DAR <= 0.10), `weak` (0.53, like the shared PyDNet on the shared KITTI drive).
+pub const MONO_PRESETS: &[(&str, MonoSimParams)] = &[
+    (
+        "ideal",
+        MonoSimParams {
+            smooth_amplitude: 0.005,
+            smooth_cycles: 0.7,
+            object_bias: 0.0,
+            flatten_beyond_m: 0.0,
+            noise: 0.0,
+        },
+    ),
+    (
+        "good",
+        MonoSimParams {
+            smooth_amplitude: 0.05,
+            smooth_cycles: 1.0,
+            object_bias: 0.10,
+            flatten_beyond_m: 0.0,
+            noise: 0.08,
+        },
+    ),
+    (
+        "weak",
+        MonoSimParams {
+            smooth_amplitude: 0.45,
+            smooth_cycles: 1.5,
+            object_bias: 0.9,
+            flatten_beyond_m: 14.0,
+            noise: 0.6,
+        },
+    ),
+];
+
+pub fn mono_preset(name: &str) -> Option<MonoSimParams> {
+    MONO_PRESETS.iter().find(|(n, _)| *n == name).map(|(_, p)| *p)
+}
+
+fn hash_u64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The simulated network output: a relative disparity (bigger = nearer), defined up to
+/// scale and shift, at every pixel of `truth`. Deterministic by `seed`.
+pub fn simulate_disparity(truth: &SyntheticTruth, params: &MonoSimParams, seed: u64, out: &mut Vec<f32>) {
+    let (w, h) = (truth.width as usize, truth.height as usize);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(hash_u64(seed));
+    let scale = rng.gen_range(0.5f32..2.0);
+    let shift = rng.gen_range(0.0f32..0.02);
+    let phases: [f32; 4] = std::array::from_fn(|_| rng.gen_range(0.0..std::f32::consts::TAU));
+    let dirs: [f32; 2] = std::array::from_fn(|_| rng.gen_range(0.0..std::f32::consts::PI));
+    // Noise on a coarse 8-px lattice, bilinearly interpolated (networks are smooth).
+    let (lw, lh) = (w / 8 + 2, h / 8 + 2);
+    let normal = Normal::new(0.0f32, 1.0).expect("valid");
+    let lattice: Vec<f32> = (0..lw * lh).map(|_| normal.sample(&mut rng)).collect();
+    let bias_of = |id: u16| -> f32 {
+        if id == 0 || id == SKY_ID || params.object_bias == 0.0 {
+            return 0.0;
+        }
+        let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(hash_u64(seed ^ (u64::from(id) << 32)));
+        normal.sample(&mut r) * params.object_bias
+    };
+    let mut bias_cache = std::collections::HashMap::new();
+    out.clear();
+    out.reserve(w * h);
+    let k = params.smooth_cycles * std::f32::consts::TAU / w.max(h) as f32;
+    for v in 0..h {
+        for u in 0..w {
+            let i = v * w + u;
+            let z = truth.depth_m[i];
+            let mut disp = if z > 0.0 { 1.0 / z } else { 1.0 / 400.0 };
+            if params.flatten_beyond_m > 0.0 && (z > params.flatten_beyond_m || z == 0.0) {
+                // Compress the far range: disparity approaches 1/(2 * flatten) slowly.
+                let f = params.flatten_beyond_m;
+                let zf = if z > 0.0 { z } else { 400.0 };
+                disp = 1.0 / f * (0.5 + 0.5 * (f / zf).sqrt());
+            }
+            let (x, y) = (u as f32, v as f32);
+            let s1 = (k * (x * dirs[0].cos() + y * dirs[0].sin()) + phases[0]).sin();
+            let s2 = (k * 0.6 * (x * dirs[1].cos() + y * dirs[1].sin()) + phases[1]).sin();
+            let smooth = params.smooth_amplitude * 0.5 * (s1 + s2);
+            let id = truth.object_id[i];
+            let bias = *bias_cache.entry(id).or_insert_with(|| bias_of(id));
+            let noise = if params.noise > 0.0 {
+                let (gx, gy) = (x / 8.0, y / 8.0);
+                let (ix, iy) = (gx as usize, gy as usize);
+                let (fx, fy) = (gx - ix as f32, gy - iy as f32);
+                let l = |a: usize, b: usize| lattice[b * lw + a];
+                let top = l(ix, iy) * (1.0 - fx) + l(ix + 1, iy) * fx;
+                let bottom = l(ix, iy + 1) * (1.0 - fx) + l(ix + 1, iy + 1) * fx;
+                params.noise * (top * (1.0 - fy) + bottom * fy)
+            } else {
+                0.0
+            };
+            out.push(scale * disp * (smooth + bias + noise).exp() + shift * scale * 0.1);
+        }
+    }
+}

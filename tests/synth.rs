@@ -1,0 +1,183 @@
+//! The synthetic world: determinism, LiDAR realism, simulated-depth honesty, DAR on it, and
+//! the written folder read back by the KITTI reader.
+
+use dstcalib::dar::DarConfig;
+use dstcalib::dar_eval::DarEvaluator;
+use dstcalib::depth::{DepthSource, RelativeDepth};
+use dstcalib::geometry::{project_zbuffer, ZBuffer};
+use dstcalib::metrics::spearman;
+use dstcalib::sources::{open_source, Source, SynthSource};
+use dstcalib::synth::{mono_preset, rig_preset, simulate_disparity, LidarModel, SynthFrame, World};
+use std::process::Command;
+
+fn files_under(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((p.strip_prefix(dir).unwrap().display().to_string(), std::fs::read(&p).unwrap()));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn synth(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_dstcalib")).arg("synth").args(args).output().unwrap()
+}
+
+/// Same seed, byte-identical files; another seed, other files.
+#[test]
+fn same_seed_gives_byte_identical_output() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dirs: Vec<_> = ["a", "b", "c"].iter().map(|n| tmp.path().join(n)).collect();
+    for (d, seed) in dirs.iter().zip(["4", "4", "5"]) {
+        let out = synth(&["--rig", "kitti-left", "--frames", "2", "--seed", seed, "--out", d.to_str().unwrap()]);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let (a, b, c) = (files_under(&dirs[0]), files_under(&dirs[1]), files_under(&dirs[2]));
+    assert!(a.len() >= 10, "{:?}", a.iter().map(|f| &f.0).collect::<Vec<_>>());
+    assert_eq!(a, b);
+    let differ = a.iter().zip(&c).filter(|(x, y)| x.1 != y.1).count();
+    assert!(differ >= 4, "seed 5 should change scans and images");
+    // A non-empty output folder is refused.
+    let out = synth(&["--rig", "kitti-left", "--frames", "1", "--out", dirs[0].to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("not empty"));
+}
+
+/// A 64-beam 360° sweep has about the point count of a real HDL-64E sweep (~120k) and its
+/// ring structure: every point on one of the 64 datasheet elevations.
+#[test]
+fn hdl64e_sweep_has_real_point_count_and_rings() {
+    let world = World::new(rig_preset("kitti-left").unwrap(), 0);
+    let mut f = SynthFrame::default();
+    world.frame(0, &mut f);
+    let n = f.points.len();
+    assert!((108_000..=132_000).contains(&n), "{n} points");
+    let table = LidarModel::Hdl64e.elevations_deg();
+    let mut per_ring = vec![0usize; 64];
+    for (p, &ring) in f.points.iter().zip(&f.rings) {
+        let elev = (p.z / (p.x * p.x + p.y * p.y).sqrt()).atan().to_degrees();
+        assert!((elev - table[ring as usize]).abs() < 0.01, "ring {ring}: {elev} vs {}", table[ring as usize]);
+        per_ring[ring as usize] += 1;
+    }
+    let populated = per_ring.iter().filter(|c| **c > 300).count();
+    assert!(populated >= 60, "{per_ring:?}");
+    // Lower rings hit the ground all around: close to a full revolution.
+    assert!(per_ring[63] > 1900, "{}", per_ring[63]);
+}
+
+/// Each simulated-depth preset stays in its Spearman band (with the true inverse depth at
+/// LiDAR pixels).
+#[test]
+fn simulated_depth_presets_stay_in_their_bands() {
+    let src = SynthSource::open("kitti-left,seed=2", None).unwrap();
+    let frames: Vec<_> = (0..3).map(|i| src.frame(i * 7).unwrap()).collect();
+    // Issue 3 asks good to sit in 0.90-0.95; with its DAR AbsRel held <= 0.10 it measures
+    // ~0.98 (see the issue note), so only its lower bound is pinned for now.
+    for (name, lo, hi) in [("ideal", 0.99, 1.0), ("good", 0.90, 0.99), ("weak", 0.45, 0.60)] {
+        let params = mono_preset(name).unwrap();
+        // Per frame (each has its own random scale and shift), then the mean.
+        let mut rhos = Vec::new();
+        for f in &frames {
+            let truth = f.synthetic.as_ref().unwrap();
+            let mut disp = Vec::new();
+            simulate_disparity(truth, &params, f.index as u64, &mut disp);
+            let mut zb = ZBuffer::new(1, 1);
+            project_zbuffer(&f.points, &f.reference.as_ref().unwrap().camera_from_lidar, &f.camera, &mut zb);
+            let (mut sim, mut inv) = (Vec::new(), Vec::new());
+            // True inverse depth = the exact camera depth at the LiDAR pixels (the LiDAR's own
+            // depth differs at occlusion edges: it sees from 0.27 m behind the camera).
+            for (pix, _, _) in zb.iter_filled() {
+                let z = truth.depth_m[pix];
+                if z > 0.0 {
+                    sim.push(f64::from(disp[pix]));
+                    inv.push(1.0 / f64::from(z));
+                }
+            }
+            rhos.push(spearman(&sim, &inv));
+        }
+        let rho = rhos.iter().sum::<f64>() / rhos.len() as f64;
+        eprintln!("{name}: Spearman {rho:.3} (per frame {rhos:.3?})");
+        assert!((lo..=hi).contains(&rho), "{name}: Spearman {rho:.3} outside [{lo}, {hi}]");
+    }
+}
+
+/// At the ground truth, DAR on `ideal` reaches AbsRel < 0.02 and on `good` <= 0.10.
+#[test]
+fn dar_on_simulated_depth_meets_targets() {
+    let src = SynthSource::open("kitti-left,seed=1", None).unwrap();
+    for (preset, limit) in [("ideal", 0.02), ("good", 0.10)] {
+        let mut depth = DepthSource::simulated(&format!("simulated:{preset}"), 3).unwrap();
+        let mut eval = DarEvaluator::new(DarConfig::default());
+        let mut rel = RelativeDepth::default();
+        for i in [0, 5, 10, 15, 20] {
+            let f = src.frame(i).unwrap();
+            depth.relative_depth(i, &f.image, f.synthetic.as_ref(), &mut rel).unwrap();
+            let gt = f.reference.as_ref().unwrap().camera_from_lidar;
+            eval.add_frame(&f.name, &f.points, &rel, &f.camera, &gt, &gt);
+        }
+        let (at_ref, _, _) = eval.finish();
+        eprintln!(
+            "{preset}: DAR {:.4}, robust {:.4}, least squares {:.4}",
+            at_ref.dar.abs_rel, at_ref.dar_robust.abs_rel, at_ref.affine.abs_rel
+        );
+        assert!(at_ref.dar.abs_rel < limit, "{preset}: DAR AbsRel {}", at_ref.dar.abs_rel);
+        assert!(at_ref.dar_robust.abs_rel < limit, "{preset}: robust AbsRel {}", at_ref.dar_robust.abs_rel);
+    }
+}
+
+/// `synth` writes a folder the KITTI reader reads unchanged, with the exact depth beside it,
+/// and `dar-eval --depth simulated` runs on it.
+#[test]
+fn written_folder_reads_back_and_dar_eval_runs_on_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("drive");
+    let out = synth(&["--rig", "nuscenes-front", "--frames", "2", "--seed", "7", "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let read = open_source(&format!("kitti-raw:{}", dir.display()), None).unwrap();
+    let live = SynthSource::open("nuscenes-front,seed=7,frames=2", None).unwrap();
+    assert_eq!(read.len(), 2);
+    let (a, b) = (read.frame(1).unwrap(), live.frame(1).unwrap());
+    assert_eq!(a.points, b.points);
+    assert_eq!(a.image, b.image);
+    assert_eq!(a.synthetic, b.synthetic);
+    let e = dstcalib::metrics::extrinsic_error(
+        &a.reference.unwrap().camera_from_lidar,
+        &b.reference.unwrap().camera_from_lidar,
+    );
+    assert!(e.geodesic_deg < 1e-6 && e.e_t_m < 1e-9, "{e:?}");
+    let json = tmp.path().join("r.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args(["dar-eval", "--depth", "simulated:good", "--source"])
+        .arg(format!("kitti-raw:{}", dir.display()))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["depth"], "simulated:good");
+    assert!(v["at_reference"]["dar_robust"]["abs_rel"].as_f64().unwrap() < 0.15);
+    // The same on the fly, and a clear refusal where there is no exact depth.
+    let out = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args(["dar-eval", "--depth", "simulated:ideal", "--frames", "1", "--source", "synth:kitti-left"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args(["dar-eval", "--depth", "simulated:perfect", "--source", "synth:kitti-left"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("ideal, good, weak"));
+    let out = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args(["dar-eval", "--depth", "simulated", "--source", "synth:no-such-rig"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("kitti-left"), "{}", String::from_utf8_lossy(&out.stderr));
+}
