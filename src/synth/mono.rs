@@ -24,6 +24,11 @@ pub struct MonoSimParams {
     pub flatten_beyond_m: f32,
     /// Per-pixel multiplicative noise (log-disparity units), spatially smoothed over 8 px.
     pub noise: f32,
+    /// Radius in pixels of a box blur of log-disparity: networks smear depth across
+    /// occlusion edges, so pixels near an edge get a value between foreground and
+    /// background. 0 = off.
+    #[serde(default)]
+    pub edge_blur_px: u32,
 }
 
 /// The named presets, pinned by `tests/synth.rs`: `ideal` (Spearman with true inverse depth
@@ -38,6 +43,7 @@ pub const MONO_PRESETS: &[(&str, MonoSimParams)] = &[
             object_bias: 0.0,
             flatten_beyond_m: 0.0,
             noise: 0.0,
+            edge_blur_px: 0,
         },
     ),
     (
@@ -48,6 +54,7 @@ pub const MONO_PRESETS: &[(&str, MonoSimParams)] = &[
             object_bias: 0.10,
             flatten_beyond_m: 0.0,
             noise: 0.08,
+            edge_blur_px: 0,
         },
     ),
     (
@@ -58,6 +65,7 @@ pub const MONO_PRESETS: &[(&str, MonoSimParams)] = &[
             object_bias: 0.9,
             flatten_beyond_m: 14.0,
             noise: 0.6,
+            edge_blur_px: 0,
         },
     ),
 ];
@@ -125,7 +133,40 @@ pub fn simulate_disparity(truth: &SyntheticTruth, params: &MonoSimParams, seed: 
             } else {
                 0.0
             };
-            out.push(scale * disp * (smooth + bias + noise).exp() + shift * scale * 0.1);
+            out.push(disp.ln() + smooth + bias + noise);
+        }
+    }
+    if params.edge_blur_px > 0 {
+        box_blur(out, w, h, params.edge_blur_px as usize);
+    }
+    for v in out.iter_mut() {
+        *v = scale * v.exp() + shift * scale * 0.1;
+    }
+}
+
+/// Separable box blur with clamped borders, in place (two passes of running sums).
+fn box_blur(values: &mut [f32], w: usize, h: usize, r: usize) {
+    let mut tmp = vec![0.0f32; values.len()];
+    let mut line = vec![0.0f64; w.max(h) + 1];
+    for y in 0..h {
+        let row = &values[y * w..(y + 1) * w];
+        line[0] = 0.0;
+        for x in 0..w {
+            line[x + 1] = line[x] + f64::from(row[x]);
+        }
+        for x in 0..w {
+            let (a, b) = (x.saturating_sub(r), (x + r + 1).min(w));
+            tmp[y * w + x] = ((line[b] - line[a]) / (b - a) as f64) as f32;
+        }
+    }
+    for x in 0..w {
+        line[0] = 0.0;
+        for y in 0..h {
+            line[y + 1] = line[y] + f64::from(tmp[y * w + x]);
+        }
+        for y in 0..h {
+            let (a, b) = (y.saturating_sub(r), (y + r + 1).min(h));
+            values[y * w + x] = ((line[b] - line[a]) / (b - a) as f64) as f32;
         }
     }
 }

@@ -20,7 +20,89 @@ pub struct Hit {
 
 const CELL_M: f32 = 4.0;
 
+/// A shape with what its intersection needs precomputed (the box heading's sin/cos; an
+/// axis-aligned fast path for unrotated boxes, most of a street).
+#[derive(Debug, Clone, Copy)]
+enum Prepared {
+    Aabb {
+        min: [f32; 3],
+        max: [f32; 3],
+    },
+    /// Shape, sin and cos of its heading, and its axis-aligned bounds for a cheap pre-test.
+    Other(Shape, f32, f32, [f32; 3], [f32; 3]),
+}
+
+/// Entry distance of the ray into an axis-aligned box, if it enters before `t_max`.
+#[inline]
+fn slab_entry(min: &[f32; 3], max: &[f32; 3], o: [f32; 3], inv: [f32; 3], t_max: f32) -> Option<(f32, usize)> {
+    let mut t_near = f32::NEG_INFINITY;
+    let mut t_far = t_max;
+    let mut axis = 0;
+    for k in 0..3 {
+        let mut t1 = (min[k] - o[k]) * inv[k];
+        let mut t2 = (max[k] - o[k]) * inv[k];
+        if t1.is_nan() || t2.is_nan() {
+            // d[k] == 0 with the origin on a slab plane: treat as a miss.
+            return None;
+        }
+        if t1 > t2 {
+            std::mem::swap(&mut t1, &mut t2);
+        }
+        if t1 > t_near {
+            t_near = t1;
+            axis = k;
+        }
+        t_far = t_far.min(t2);
+    }
+    (t_near <= t_far && t_far > 1e-4).then_some((t_near, axis))
+}
+
+impl Prepared {
+    fn new(shape: &Shape) -> Self {
+        match *shape {
+            Shape::Box { centre, half, yaw } if yaw == 0.0 => Prepared::Aabb {
+                min: [centre[0] - half[0], centre[1] - half[1], centre[2] - half[2]],
+                max: [centre[0] + half[0], centre[1] + half[1], centre[2] + half[2]],
+            },
+            _ => {
+                let (s, c) = match shape {
+                    Shape::Box { yaw, .. } => yaw.sin_cos(),
+                    _ => (0.0, 1.0),
+                };
+                let b = shape.bounds_xy();
+                let (z0, z1) = match *shape {
+                    Shape::Box { centre, half, .. } => (centre[2] - half[2], centre[2] + half[2]),
+                    Shape::Cylinder { base, height, .. } => (base[2], base[2] + height),
+                    Shape::Sphere { centre, radius } => (centre[2] - radius, centre[2] + radius),
+                };
+                Prepared::Other(*shape, s, c, [b[0], b[1], z0], [b[2], b[3], z1])
+            }
+        }
+    }
+
+    /// Nearest hit before `t_max`.
+    #[inline]
+    fn intersect(&self, o: [f32; 3], d: [f32; 3], inv: [f32; 3], t_max: f32) -> Option<(f32, [f32; 3])> {
+        match self {
+            Prepared::Aabb { min, max } => {
+                let (t, axis) = slab_entry(min, max, o, inv, t_max)?;
+                if t <= 1e-4 {
+                    return None;
+                }
+                let mut n = [0.0f32; 3];
+                n[axis] = -d[axis].signum();
+                Some((t, n))
+            }
+            Prepared::Other(shape, s, c, min, max) => {
+                slab_entry(min, max, o, inv, t_max)?;
+                intersect_with(shape, o, d, *s, *c)
+            }
+        }
+    }
+}
+
 pub struct Tracer {
+    prepared: Vec<Prepared>,
     prims: Vec<Primitive>,
     origin: [f32; 2],
     nx: usize,
@@ -30,6 +112,8 @@ pub struct Tracer {
     stamp: Vec<u32>,
     ray: u32,
     road_half_width: f32,
+    /// Top of the highest primitive: a rising ray above it can hit nothing more.
+    max_z: f32,
 }
 
 impl Tracer {
@@ -78,7 +162,17 @@ impl Tracer {
             }
         }
         let n = prims.len();
+        let max_z = prims
+            .iter()
+            .map(|p| match p.shape {
+                Shape::Box { centre, half, .. } => centre[2] + half[2],
+                Shape::Cylinder { base, height, .. } => base[2] + height,
+                Shape::Sphere { centre, radius } => centre[2] + radius,
+            })
+            .fold(0.0f32, f32::max);
         Self {
+            max_z,
+            prepared: prims.iter().map(|p| Prepared::new(&p.shape)).collect(),
             prims,
             origin,
             nx,
@@ -112,8 +206,8 @@ impl Tracer {
         // Grid traversal in x, y.
         let gx = (o[0] - self.origin[0]) / CELL_M;
         let gy = (o[1] - self.origin[1]) / CELL_M;
-        let mut cx = gx.floor() as i64;
-        let mut cy = gy.floor() as i64;
+        let mut cx = super::render::fast_floor(gx) as i64;
+        let mut cy = super::render::fast_floor(gy) as i64;
         let step_x: i64 = if d[0] >= 0.0 { 1 } else { -1 };
         let step_y: i64 = if d[1] >= 0.0 { 1 } else { -1 };
         let inv_dx = if d[0].abs() > 1e-9 { 1.0 / d[0] } else { f32::INFINITY };
@@ -122,6 +216,7 @@ impl Tracer {
         let next_y = if step_y > 0 { (cy + 1) as f32 } else { cy as f32 };
         let mut t_max_x = if inv_dx.is_finite() { (next_x - gx) * CELL_M * inv_dx } else { f32::INFINITY };
         let mut t_max_y = if inv_dy.is_finite() { (next_y - gy) * CELL_M * inv_dy } else { f32::INFINITY };
+        let inv = [1.0 / d[0], 1.0 / d[1], 1.0 / d[2]];
         let t_delta_x = (CELL_M * inv_dx).abs();
         let t_delta_y = (CELL_M * inv_dy).abs();
         loop {
@@ -135,7 +230,7 @@ impl Tracer {
                         continue;
                     }
                     self.stamp[i] = self.ray;
-                    if let Some((t, n)) = intersect(&self.prims[i].shape, o, d) {
+                    if let Some((t, n)) = self.prepared[i].intersect(o, d, inv, best_t) {
                         if t < best_t {
                             best_t = t;
                             best = Some((i, n));
@@ -155,6 +250,9 @@ impl Tracer {
             }
             let t_exit = t_max_x.min(t_max_y);
             if t_exit >= best_t || !t_exit.is_finite() {
+                break;
+            }
+            if d[2] > 0.0 && o[2] + t_exit * d[2] > self.max_z {
                 break;
             }
             if t_max_x < t_max_y {
@@ -199,10 +297,18 @@ pub fn lane_paint(x: f32, y: f32, road_half_width: f32) -> bool {
 
 /// Ray-shape intersection: (t, outward normal) for the nearest t > 1e-4.
 pub fn intersect(shape: &Shape, o: [f32; 3], d: [f32; 3]) -> Option<(f32, [f32; 3])> {
+    let (s, c) = match shape {
+        Shape::Box { yaw, .. } => yaw.sin_cos(),
+        _ => (0.0, 1.0),
+    };
+    intersect_with(shape, o, d, s, c)
+}
+
+/// [`intersect`] with the box heading's sin and cos given.
+fn intersect_with(shape: &Shape, o: [f32; 3], d: [f32; 3], s: f32, c: f32) -> Option<(f32, [f32; 3])> {
     const EPS: f32 = 1e-4;
     match *shape {
-        Shape::Box { centre, half, yaw } => {
-            let (s, c) = yaw.sin_cos();
+        Shape::Box { centre, half, .. } => {
             let p = [o[0] - centre[0], o[1] - centre[1], o[2] - centre[2]];
             let lo = [c * p[0] + s * p[1], -s * p[0] + c * p[1], p[2]];
             let ld = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];

@@ -30,9 +30,20 @@ fn hash3(x: i32, y: i32, z: i32) -> f32 {
     (h & 0xFFFF) as f32 / 65535.0
 }
 
+/// floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`); |x| < 2^31.
+#[inline]
+pub(crate) fn fast_floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
+}
+
 /// Smooth value noise in [0, 1] at a 3D point (lattice spacing 1).
 fn value_noise(p: [f32; 3]) -> f32 {
-    let (fx, fy, fz) = (p[0].floor(), p[1].floor(), p[2].floor());
+    let (fx, fy, fz) = (fast_floor(p[0]), fast_floor(p[1]), fast_floor(p[2]));
     let (tx, ty, tz) = (p[0] - fx, p[1] - fy, p[2] - fz);
     let s = |t: f32| t * t * (3.0 - 2.0 * t);
     let (sx, sy, sz) = (s(tx), s(ty), s(tz));
@@ -135,6 +146,8 @@ pub fn render(
     let m = world_from_camera.to_f32_3x4();
     let o = [m[3], m[7], m[11]];
     let (fx, fy, cx, cy) = (camera.fx as f32, camera.fy as f32, camera.cx as f32, camera.cy as f32);
+    // sRGB-ish gamma through a table: powf per channel per pixel cost more than the ray.
+    let gamma: Vec<u8> = (0..=1024).map(|i| ((i as f32 / 1024.0).powf(1.0 / 2.2) * 255.0).round() as u8).collect();
     let buf: &mut [u8] = image;
     for v in 0..h as usize {
         for u in 0..w as usize {
@@ -166,7 +179,7 @@ pub fn render(
                 }
             };
             for k in 0..3 {
-                buf[i * 3 + k] = (rgb[k].clamp(0.0, 1.0).powf(1.0 / 2.2) * 255.0).round() as u8;
+                buf[i * 3 + k] = gamma[(rgb[k].clamp(0.0, 1.0) * 1024.0) as usize];
             }
         }
     }
