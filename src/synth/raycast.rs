@@ -60,7 +60,7 @@ fn slab_entry(min: &[f32; 3], max: &[f32; 3], o: [f32; 3], inv: [f32; 3], t_max:
 impl Prepared {
     fn new(shape: &Shape) -> Self {
         match *shape {
-            Shape::Box { centre, half, yaw } if yaw == 0.0 => Prepared::Aabb {
+            Shape::Box { centre, half, yaw: 0.0 } => Prepared::Aabb {
                 min: [centre[0] - half[0], centre[1] - half[1], centre[2] - half[2]],
                 max: [centre[0] + half[0], centre[1] + half[1], centre[2] + half[2]],
             },
