@@ -20,8 +20,8 @@ pub const SYNTH_HELP: &str = "Rig presets (--rig NAME):
 Simulated monocular depth presets (--depth simulated:PRESET in dar-eval):
   ideal  per-frame scale/shift and a 0.5 % smooth distortion only (Spearman with 1/z: 1.00;
          DAR AbsRel 0.019 on kitti-left)
-  good   + 5 % smooth distortion, 10 % per-object bias, 8 % smooth noise (Spearman 0.98;
-         DAR AbsRel 0.079, like Depth Anything V2 + DAR on KITTI: 0.087)
+  good   + 5 % smooth distortion, 10 % per-object bias, 8 % smooth noise, 4 px edge smear (Spearman 0.98;
+         DAR AbsRel 0.076, like Depth Anything V2 + DAR on KITTI: 0.087)
   weak   45 % distortion, 90 % object bias, no ordering beyond 14 m (Spearman 0.53, like
          PyDNet on the shared KITTI drive; DAR loses to least squares, as there)
 

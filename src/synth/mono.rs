@@ -32,7 +32,7 @@ pub struct MonoSimParams {
 }
 
 /// The named presets, pinned by `tests/synth.rs`: `ideal` (Spearman with true inverse depth
-/// 1.00), `good` (0.98, DAR AbsRel 0.079; the target band 0.90-0.95 is not reached while
+/// 1.00), `good` (0.98, DAR AbsRel 0.076; the target band 0.90-0.95 is not reached while
 /// keeping DAR <= 0.10), `weak` (0.53, like the shared PyDNet on the shared KITTI drive).
 pub const MONO_PRESETS: &[(&str, MonoSimParams)] = &[
     (
@@ -54,7 +54,7 @@ pub const MONO_PRESETS: &[(&str, MonoSimParams)] = &[
             object_bias: 0.10,
             flatten_beyond_m: 0.0,
             noise: 0.08,
-            edge_blur_px: 0,
+            edge_blur_px: 4,
         },
     ),
     (
