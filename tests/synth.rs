@@ -181,3 +181,62 @@ fn written_folder_reads_back_and_dar_eval_runs_on_it() {
         .unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("kitti-left"), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// The Livox-like rosette stays inside its 70.4° circular field of view and does not repeat
+/// from one 100 ms frame to the next.
+#[test]
+fn livox_rosette_covers_its_field_of_view_without_repeating() {
+    let world = World::new(rig_preset("livox-mid70-indoor").unwrap(), 0);
+    let (mut a, mut b) = (SynthFrame::default(), SynthFrame::default());
+    world.frame(0, &mut a);
+    world.frame(1, &mut b);
+    assert!(a.points.len() > 8_000 && a.points.len() <= 10_000, "{}", a.points.len());
+    let off_axis = |p: &dstcalib::PointXYZI| (p.y.hypot(p.z) / p.x).atan().to_degrees();
+    let max = a.points.iter().map(off_axis).fold(0.0f32, f32::max);
+    assert!(max <= 35.3 && max > 33.0, "max off-axis angle {max}");
+    let dir = |p: &dstcalib::PointXYZI| {
+        let n = (p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
+        [(p.y / n * 1000.0).round() as i32, (p.z / n * 1000.0).round() as i32]
+    };
+    let da: std::collections::HashSet<_> = a.points.iter().map(dir).collect();
+    let shared = b.points.iter().filter(|p| da.contains(&dir(p))).count();
+    assert!(shared * 4 < b.points.len(), "{shared} of {} directions repeat", b.points.len());
+    // Indoors: everything within the building (no return beyond ~90 m, most within 20 m).
+    let near = a.points.iter().filter(|p| p.x < 20.0).count();
+    assert!(near * 2 > a.points.len());
+}
+
+/// On a bend the ego follows its lane: the LiDAR stays 1.75 m right of the centre line and
+/// the ground-truth overlay still sees road ahead.
+#[test]
+fn curved_road_keeps_the_ego_in_its_lane() {
+    let world = World::new(rig_preset("kitti-curve").unwrap(), 3);
+    let road = world.scene().road();
+    for i in [0, 50, 100] {
+        let p = world.lidar_pose(i);
+        let (s, l) = road.to_road(p.position[0], p.position[1]);
+        assert!((l - dstcalib::synth::EGO_LANE_Y).abs() < 1e-3, "frame {i}: l = {l}");
+        assert!((s - 10.0 * i as f32 / 10.0).abs() < 1e-2);
+        assert!((p.heading_rad - s / 150.0).abs() < 1e-4);
+    }
+    let mut f = SynthFrame::default();
+    world.frame(100, &mut f);
+    // Ground seen in the bottom rows of the image.
+    let w = f.truth.width as usize;
+    let bottom = &f.truth.object_id[(f.truth.height as usize - 5) * w..];
+    assert!(bottom.iter().filter(|id| **id == 0).count() * 2 > bottom.len());
+}
+
+/// A LiDAR-camera time offset moves what the camera sees (cars and ego move) but not the scan.
+#[test]
+fn time_offset_changes_the_image_not_the_scan() {
+    let mut rig = rig_preset("kitti-left").unwrap();
+    let base = World::new(rig.clone(), 8);
+    rig.time_offset_s = 0.05;
+    let late = World::new(rig, 8);
+    let (mut a, mut b) = (SynthFrame::default(), SynthFrame::default());
+    base.frame(4, &mut a);
+    late.frame(4, &mut b);
+    assert_eq!(a.points, b.points);
+    assert_ne!(a.image, b.image);
+}

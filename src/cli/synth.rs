@@ -3,7 +3,6 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::sources::{write_synthetic_truth, Source, SynthSource};
-use dstcalib::synth::RIG_PRESETS;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -33,7 +32,7 @@ writing as the source spec synth:RIG[,seed=S][,frames=N].";
 #[derive(Debug, Args)]
 #[command(after_help = SYNTH_HELP)]
 pub struct SynthArgs {
-    /// Rig preset (see below).
+    /// Rig preset (see below) or a TOML rig file (format in the README).
     #[arg(long)]
     pub rig: String,
     #[arg(long, default_value_t = 30)]
@@ -54,13 +53,7 @@ pub fn run(args: &SynthArgs) -> Result<()> {
         bail!("{} exists and is not empty: choose a new folder", args.out.display());
     }
     let src = SynthSource::open(&format!("{},seed={},frames={}", args.rig, args.seed, args.frames), None)
-        .with_context(|| {
-            format!(
-                "rig {:?} (presets: {})",
-                args.rig,
-                RIG_PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
-            )
-        })?;
+        .with_context(|| format!("rig {:?}", args.rig))?;
     let rig = src.world().rig.clone();
     let out = &args.out;
     for d in ["calib", "image_02/data", "velodyne_points/data"] {

@@ -2,7 +2,7 @@
 //! deterministic by seed; and the exact-depth files a written synthetic folder carries.
 
 use super::{Frame, Reference, Source, SourceError};
-use crate::synth::{rig_preset, SynthFrame, SyntheticTruth, World, RIG_PRESETS};
+use crate::synth::{Rig, SynthFrame, SyntheticTruth, World};
 use image::{ImageBuffer, Luma};
 use std::path::Path;
 use std::sync::Mutex;
@@ -16,7 +16,7 @@ pub struct SynthSource {
 }
 
 impl SynthSource {
-    /// `text` is what follows `synth:`: a rig preset name, then optional `,seed=S` and
+    /// `text` is what follows `synth:`: a rig preset name or a TOML rig file, then optional `,seed=S` and
     /// `,frames=N` (default seed 0, 100 frames).
     pub fn open(text: &str, camera: Option<&str>) -> Result<Self, SourceError> {
         let bad = |detail: String| SourceError::BadSpec { spec: format!("synth:{text}"), detail };
@@ -28,12 +28,7 @@ impl SynthSource {
         }
         let mut parts = text.split(',');
         let name = parts.next().unwrap_or_default();
-        let rig = rig_preset(name).ok_or_else(|| {
-            bad(format!(
-                "unknown rig {name:?}; presets: {}",
-                RIG_PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
-            ))
-        })?;
+        let rig = Rig::from_name_or_file(name).map_err(|e| bad(e.to_string()))?;
         let (mut seed, mut frames) = (0u64, 100usize);
         for p in parts {
             match p.split_once('=') {

@@ -12,21 +12,29 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "kebab-case")]
 pub enum LidarModel {
     /// Velodyne HDL-64E S2 (KITTI): 64 beams, +2.0° to -24.33°.
+    #[serde(rename = "hdl-64e")]
     Hdl64e,
     /// Velodyne VLP-32C (Ultra Puck): 32 beams, +15° to -25°, dense near the horizon.
+    #[serde(rename = "vlp-32c")]
     Vlp32c,
     /// Velodyne HDL-32E (nuScenes): 32 beams, +10.67° to -30.67° in 1.33° steps.
+    #[serde(rename = "hdl-32e")]
     Hdl32e,
+    /// Livox Mid-70-like solid-state LiDAR: a non-repetitive rosette from two counter-rotating
+    /// prisms, 70.4° circular field of view, 100k points/s, frames of 100 ms integration.
+    LivoxMid70,
 }
 
 impl LidarModel {
-    pub const ALL: [LidarModel; 3] = [LidarModel::Hdl64e, LidarModel::Vlp32c, LidarModel::Hdl32e];
+    pub const ALL: [LidarModel; 4] =
+        [LidarModel::Hdl64e, LidarModel::Vlp32c, LidarModel::Hdl32e, LidarModel::LivoxMid70];
 
     pub fn name(&self) -> &'static str {
         match self {
             LidarModel::Hdl64e => "hdl-64e",
             LidarModel::Vlp32c => "vlp-32c",
             LidarModel::Hdl32e => "hdl-32e",
+            LidarModel::LivoxMid70 => "livox-mid70",
         }
     }
 
@@ -44,6 +52,7 @@ impl LidarModel {
                 -8.843, -11.31, -15.639, -25.0,
             ],
             LidarModel::Hdl32e => (0..32).map(|i| 10.67 - 1.3333 * i as f32).collect(),
+            LidarModel::LivoxMid70 => Vec::new(),
         }
     }
 
@@ -54,6 +63,7 @@ impl LidarModel {
             LidarModel::Hdl64e => 2083,
             LidarModel::Vlp32c => 1800,
             LidarModel::Hdl32e => 2170,
+            LidarModel::LivoxMid70 => 0,
         }
     }
 
@@ -62,6 +72,7 @@ impl LidarModel {
             LidarModel::Hdl64e => 120.0,
             LidarModel::Vlp32c => 200.0,
             LidarModel::Hdl32e => 100.0,
+            LidarModel::LivoxMid70 => 90.0,
         }
     }
 
@@ -71,6 +82,7 @@ impl LidarModel {
             LidarModel::Hdl64e => 0.02,
             LidarModel::Vlp32c => 0.03,
             LidarModel::Hdl32e => 0.02,
+            LidarModel::LivoxMid70 => 0.02,
         }
     }
 }
@@ -82,13 +94,50 @@ pub struct SensorPose {
     pub heading_rad: f32,
 }
 
-/// Simulates one revolution from `pose`; points in the LiDAR frame (x forward, y left, z
-/// up), intensity in 0..1 (KITTI-like). `rings` (if given) receives the beam index per
-/// point. Motion during the sweep is not simulated (all rays from one pose).
+/// Points per 100 ms frame of the Livox-like rosette (100k points/s).
+pub const LIVOX_POINTS_PER_FRAME: usize = 10_000;
+
+/// Beam directions of one frame in the LiDAR frame, with their ring index: one revolution
+/// for spinning models; for the Livox-like model the rosette traced during the 100 ms from
+/// `t_s` (two prisms deflecting 17.6° each, at 7294 and -4664 rpm, so the pattern never
+/// repeats and coverage grows with integration time).
+fn beam_directions(model: LidarModel, t_s: f32, out: &mut Vec<([f32; 3], u16)>) {
+    out.clear();
+    if model == LidarModel::LivoxMid70 {
+        let (w1, w2) = (std::f64::consts::TAU * 7294.0 / 60.0, -std::f64::consts::TAU * 4664.0 / 60.0);
+        let a = 17.6f64.to_radians();
+        for i in 0..LIVOX_POINTS_PER_FRAME {
+            let t = f64::from(t_s) + 0.1 * i as f64 / LIVOX_POINTS_PER_FRAME as f64;
+            let (th1, th2) = (w1 * t, w2 * t);
+            let dy = a * (th1.cos() + th2.cos());
+            let dz = a * (th1.sin() + th2.sin());
+            let v = [1.0, dy.tan(), dz.tan()];
+            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            out.push(([(v[0] / n) as f32, (v[1] / n) as f32, (v[2] / n) as f32], 0));
+        }
+        return;
+    }
+    let elev: Vec<(f32, f32)> = model.elevations_deg().iter().map(|e| e.to_radians().sin_cos()).collect();
+    let steps = model.azimuth_steps();
+    for a in 0..steps {
+        let az = std::f32::consts::TAU * a as f32 / steps as f32;
+        let (sa, ca) = az.sin_cos();
+        for (ring, &(se, ce)) in elev.iter().enumerate() {
+            out.push(([ce * ca, ce * sa, se], ring as u16));
+        }
+    }
+}
+
+/// Simulates one frame from `pose` at time `t_s`; points in the LiDAR frame (x forward,
+/// y left, z up), intensity in 0..1 (KITTI-like). `rings` (if given) receives the beam
+/// index per point (0 for the Livox-like model). Motion during the sweep is not simulated:
+/// all rays leave from one pose (documented; rolling-shutter-like sweep motion is a later
+/// option).
 pub fn simulate_sweep<R: Rng + ?Sized>(
     model: LidarModel,
     tracer: &mut Tracer,
     pose: SensorPose,
+    t_s: f32,
     rng: &mut R,
     out: &mut Vec<PointXYZI>,
     mut rings: Option<&mut Vec<u16>>,
@@ -97,37 +146,32 @@ pub fn simulate_sweep<R: Rng + ?Sized>(
     if let Some(r) = rings.as_deref_mut() {
         r.clear();
     }
-    let elev: Vec<(f32, f32)> = model.elevations_deg().iter().map(|e| e.to_radians().sin_cos()).collect();
-    let steps = model.azimuth_steps();
+    let mut beams = Vec::new();
+    beam_directions(model, t_s, &mut beams);
     let max_range = model.max_range_m();
     let noise = Normal::new(0.0f32, model.range_noise_m()).expect("valid sigma");
     let inten_noise = Normal::new(0.0f32, 0.02).expect("valid sigma");
     let (sh, ch) = pose.heading_rad.sin_cos();
-    for a in 0..steps {
-        let az = std::f32::consts::TAU * a as f32 / steps as f32;
-        let (sa, ca) = az.sin_cos();
-        for (ring, &(se, ce)) in elev.iter().enumerate() {
-            let dl = [ce * ca, ce * sa, se];
-            let dw = [ch * dl[0] - sh * dl[1], sh * dl[0] + ch * dl[1], dl[2]];
-            // Dropout: 2 % of returns lost, more at grazing incidence (below).
-            if rng.gen::<f32>() < 0.02 {
-                continue;
-            }
-            let Some(hit) = tracer.cast(pose.position, dw, max_range) else { continue };
-            let cos_inc = -(hit.normal[0] * dw[0] + hit.normal[1] * dw[1] + hit.normal[2] * dw[2]);
-            if cos_inc < 0.05 && rng.gen::<f32>() < 0.5 {
-                continue;
-            }
-            let r = (hit.t + noise.sample(rng)).max(0.5);
-            if r < 0.9 {
-                continue;
-            }
-            let refl = if hit.paint { 0.75 } else { hit.material.reflectivity() };
-            let intensity = (refl * cos_inc.abs().sqrt() + inten_noise.sample(rng)).clamp(0.0, 1.0);
-            out.push(PointXYZI::new(r * dl[0], r * dl[1], r * dl[2], intensity));
-            if let Some(rv) = rings.as_deref_mut() {
-                rv.push(ring as u16);
-            }
+    for &(dl, ring) in &beams {
+        let dw = [ch * dl[0] - sh * dl[1], sh * dl[0] + ch * dl[1], dl[2]];
+        // Dropout: 2 % of returns lost, more at grazing incidence (below).
+        if rng.gen::<f32>() < 0.02 {
+            continue;
+        }
+        let Some(hit) = tracer.cast(pose.position, dw, max_range) else { continue };
+        let cos_inc = -(hit.normal[0] * dw[0] + hit.normal[1] * dw[1] + hit.normal[2] * dw[2]);
+        if cos_inc < 0.05 && rng.gen::<f32>() < 0.5 {
+            continue;
+        }
+        let r = (hit.t + noise.sample(rng)).max(0.05);
+        if r < 0.3 {
+            continue;
+        }
+        let refl = if hit.paint { 0.75 } else { hit.material.reflectivity() };
+        let intensity = (refl * cos_inc.abs().sqrt() + inten_noise.sample(rng)).clamp(0.0, 1.0);
+        out.push(PointXYZI::new(r * dl[0], r * dl[1], r * dl[2], intensity));
+        if let Some(rv) = rings.as_deref_mut() {
+            rv.push(ring);
         }
     }
 }

@@ -1,6 +1,7 @@
 //! The synthetic world: procedural scenes, LiDAR and camera simulation, simulated monocular
 //! depth and rigs. Our dataset, since nothing can be downloaded.
 
+mod indoor;
 mod lidar;
 mod mono;
 mod raycast;
@@ -9,10 +10,13 @@ mod rig;
 mod scene;
 mod world;
 
+pub use indoor::{generate_indoor, CEILING_M};
 pub use lidar::{simulate_sweep, LidarModel, SensorPose};
 pub use mono::{mono_preset, simulate_disparity, MonoSimParams, MONO_PRESETS};
-pub use raycast::{intersect, Hit, Tracer};
+pub use raycast::{intersect, Ground, Hit, Tracer};
 pub use render::{render, SyntheticTruth, SKY_ID};
-pub use rig::{rig_preset, CameraMount, Rig, RIG_PRESETS};
-pub use scene::{generate_street, Material, Primitive, Scene, SceneKind, Shape, StreetParams, EGO_LANE_Y};
+pub use rig::{rig_preset, CameraMount, Rig, RigError, RIG_PRESETS};
+pub use scene::{
+    generate_street, Material, Primitive, RoadGeometry, Scene, SceneKind, Shape, StreetParams, EGO_LANE_Y,
+};
 pub use world::{SynthFrame, World};

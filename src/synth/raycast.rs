@@ -2,7 +2,16 @@
 //! with Amanatides-Woo DDA) and analytic intersections. One tracer per thread; it keeps a
 //! mailbox so a primitive spanning several cells is tested once per ray.
 
-use super::scene::{Material, Primitive, Shape};
+use super::scene::{Material, Primitive, RoadGeometry, Shape};
+
+/// What the plane z = 0 is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Ground {
+    /// A road with lane paint, carriageway out to `half_width` around `road`'s centre line.
+    Road { half_width: f32, road: RoadGeometry },
+    /// An indoor floor.
+    Floor,
+}
 
 /// Where a ray hit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -111,13 +120,13 @@ pub struct Tracer {
     cell_items: Vec<u32>,
     stamp: Vec<u32>,
     ray: u32,
-    road_half_width: f32,
+    ground: Ground,
     /// Top of the highest primitive: a rising ray above it can hit nothing more.
     max_z: f32,
 }
 
 impl Tracer {
-    pub fn new(prims: Vec<Primitive>, road_half_width: f32) -> Self {
+    pub fn new(prims: Vec<Primitive>, ground: Ground) -> Self {
         let mut b = [f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY];
         for p in &prims {
             let q = p.shape.bounds_xy();
@@ -181,7 +190,7 @@ impl Tracer {
             cell_items: items,
             stamp: vec![0; n],
             ray: 0,
-            road_half_width,
+            ground,
         }
     }
 
@@ -269,24 +278,23 @@ impl Tracer {
             return Some(Hit { t: best_t, point, normal, material: p.material, object_id: p.object_id, paint: false });
         }
         if ground {
-            let paint = lane_paint(point[0], point[1], self.road_half_width);
-            return Some(Hit {
-                t: best_t,
-                point,
-                normal: [0.0, 0.0, 1.0],
-                material: Material::Asphalt,
-                object_id: 0,
-                paint,
-            });
+            let (material, paint) = match self.ground {
+                Ground::Road { half_width, road } => {
+                    let (s, l) = road.to_road(point[0], point[1]);
+                    (Material::Asphalt, lane_paint(s, l, half_width))
+                }
+                Ground::Floor => (Material::Floor, false),
+            };
+            return Some(Hit { t: best_t, point, normal: [0.0, 0.0, 1.0], material, object_id: 0, paint });
         }
         None
     }
 }
 
-/// Lane markings: dashed lines between lanes (3 m of every 9 m), solid edge lines at the
-/// outer lanes' edge, a solid centre line; 12-15 cm wide.
-pub fn lane_paint(x: f32, y: f32, road_half_width: f32) -> bool {
-    let ay = y.abs();
+/// Lane markings at road coordinates (s, l): dashed lines between lanes (3 m of every
+/// 9 m), solid edge lines at the outer lanes' edge, a solid centre line; 12-15 cm wide.
+pub fn lane_paint(s: f32, l: f32, road_half_width: f32) -> bool {
+    let (x, ay) = (s, l.abs());
     let near = |c: f32, w: f32| (ay - c).abs() < w;
     let edge = super::scene::LANES_HALF_WIDTH.min(road_half_width);
     if near(0.0, 0.075) || near(edge, 0.075) {
@@ -406,7 +414,8 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let scene = super::super::scene::generate_street(3, Default::default());
         let prims = scene.primitives.clone();
-        let mut tracer = Tracer::new(prims.clone(), scene.params.road_half_width);
+        let mut tracer =
+            Tracer::new(prims.clone(), Ground::Road { half_width: scene.params.road_half_width, road: scene.road() });
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         for _ in 0..3000 {
             let o = [rng.gen_range(-20.0..100.0), rng.gen_range(-6.0..6.0), rng.gen_range(0.5..2.5)];
@@ -442,7 +451,7 @@ mod tests {
         let s = Shape::Sphere { centre: [0.0, 6.0, 0.0], radius: 1.0 };
         let (t, _) = intersect(&s, [0.0, 0.0, 0.0], [0.0, 1.0, 0.0]).unwrap();
         assert!((t - 5.0).abs() < 1e-4);
-        let mut tr = Tracer::new(vec![prim(b)], 7.0);
+        let mut tr = Tracer::new(vec![prim(b)], Ground::Floor);
         assert_eq!(tr.cast([0.0, 0.0, 1.0], [1.0, 0.0, 0.0], 100.0).unwrap().object_id, 7);
         let g = tr.cast([0.0, 0.0, 1.0], [0.0, 0.6, -0.8], 100.0).unwrap();
         assert_eq!(g.object_id, 0);

@@ -121,6 +121,19 @@ fn albedo(hit: &Hit) -> [f32; 3] {
         Material::Foliage => [0.12 + 0.1 * n, 0.35 + 0.2 * n, 0.1],
         Material::Person { hue } => hue_rgb(hue, 0.6, 0.5),
         Material::Concrete => grey(0.6 + 0.1 * n),
+        Material::Floor => {
+            let tile = (fast_floor(p[0] / 0.5) as i32 + fast_floor(p[1] / 0.5) as i32) & 1 == 0;
+            if tile {
+                [0.55, 0.5, 0.45]
+            } else {
+                [0.4 + 0.05 * n, 0.36, 0.32]
+            }
+        }
+        Material::Wood { hue } => {
+            let grain = value_noise([p[0] * 8.0, p[1] * 8.0, p[2] * 0.5]);
+            let b = hue_rgb(hue / 8 + 10, 0.55, 0.45 + 0.15 * grain);
+            [b[0], b[1], b[2]]
+        }
     }
 }
 

@@ -46,15 +46,96 @@ pub struct Rig {
     pub camera: PinholeCamera,
     pub mount: CameraMount,
     pub scene: SceneKind,
-    /// Ego speed, m/s (5-15).
+    /// Ego speed, m/s (5-15 outdoors).
     pub ego_speed_mps: f32,
     /// LiDAR and camera rate, Hz.
     pub rate_hz: f32,
+    /// The camera exposes this long after the LiDAR sweep's stamp, seconds (0 = in sync).
+    #[serde(default)]
+    pub time_offset_s: f32,
+    /// Road curvature, 1/m (0 = straight; 0.01 = a 100 m radius bend to the left).
+    #[serde(default)]
+    pub road_curvature_per_m: f32,
+}
+
+/// Why a rig file is refused.
+#[derive(Debug, thiserror::Error)]
+pub enum RigError {
+    #[error("{path}: {detail}")]
+    Read { path: String, detail: String },
+    #[error("{path}: {detail}")]
+    Parse { path: String, detail: String },
+    #[error("{path}: {key} = {value}: {expected}")]
+    Invalid { path: String, key: &'static str, value: String, expected: &'static str },
+    #[error("{path}: camera: {source}")]
+    Camera { path: String, source: crate::geometry::IntrinsicsError },
 }
 
 impl Rig {
     pub fn camera_from_lidar(&self) -> Se3 {
         self.mount.camera_from_lidar()
+    }
+
+    /// Reads a TOML rig file (format in the README and `dstcalib synth --help`).
+    pub fn read(path: &std::path::Path) -> Result<Self, RigError> {
+        let p = path.display().to_string();
+        let text =
+            std::fs::read_to_string(path).map_err(|e| RigError::Read { path: p.clone(), detail: e.to_string() })?;
+        let rig: Rig = toml::from_str(&text).map_err(|e| RigError::Parse { path: p.clone(), detail: e.to_string() })?;
+        rig.validate(&p)?;
+        Ok(rig)
+    }
+
+    pub fn validate(&self, path: &str) -> Result<(), RigError> {
+        let bad = |key, value: f64, expected| {
+            Err(RigError::Invalid { path: path.to_string(), key, value: value.to_string(), expected })
+        };
+        self.camera.validate().map_err(|source| RigError::Camera { path: path.to_string(), source })?;
+        if !(0.2..=5.0).contains(&self.lidar_height_m) {
+            return bad("lidar-height-m", f64::from(self.lidar_height_m), "expected 0.2-5 m above the ground");
+        }
+        if !(0.0..=40.0).contains(&self.ego_speed_mps) {
+            return bad("ego-speed-mps", f64::from(self.ego_speed_mps), "expected 0-40 m/s");
+        }
+        if !(1.0..=100.0).contains(&self.rate_hz) {
+            return bad("rate-hz", f64::from(self.rate_hz), "expected 1-100 Hz");
+        }
+        if !(-1.0..=1.0).contains(&self.time_offset_s) {
+            return bad("time-offset-s", f64::from(self.time_offset_s), "expected -1 to 1 s");
+        }
+        if self.road_curvature_per_m.abs() > 0.05 {
+            return bad(
+                "road-curvature-per-m",
+                f64::from(self.road_curvature_per_m),
+                "expected |k| <= 0.05 (radius >= 20 m)",
+            );
+        }
+        if self.mount.position_m.iter().any(|v| !v.is_finite() || v.abs() > 10.0) {
+            return bad(
+                "mount.position-m",
+                self.mount.position_m[0],
+                "expected finite offsets within 10 m of the LiDAR",
+            );
+        }
+        Ok(())
+    }
+
+    /// A preset name or a path to a TOML rig file.
+    pub fn from_name_or_file(name: &str) -> Result<Self, RigError> {
+        if let Some(r) = rig_preset(name) {
+            return Ok(r);
+        }
+        let path = std::path::Path::new(name);
+        if path.extension().is_some_and(|e| e == "toml") || path.is_file() {
+            return Self::read(path);
+        }
+        Err(RigError::Read {
+            path: name.to_string(),
+            detail: format!(
+                "neither a rig preset ({}) nor a rig file",
+                RIG_PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ")
+            ),
+        })
     }
 }
 
@@ -67,6 +148,8 @@ pub const RIG_PRESETS: &[(&str, &str)] = &[
     ("argoverse-side", "VLP-32C at 1.9 m, 2048x1550 f=1690 camera looking left (yaw 90°)"),
     ("argoverse-portrait", "VLP-32C, 1550x2048 f=1690 forward portrait camera"),
     ("rig-1200x800", "VLP-32C at 1.6 m, 1200x800 f=900 forward camera pitched 3° down"),
+    ("kitti-curve", "kitti-left on a 150 m radius left bend"),
+    ("livox-mid70-indoor", "Livox Mid-70-like rosette at 1.0 m, 1200x800 f=700 camera, indoor corridor at 1 m/s"),
 ];
 
 /// A preset rig by name.
@@ -82,6 +165,8 @@ pub fn rig_preset(name: &str) -> Option<Rig> {
         scene: SceneKind::Street,
         ego_speed_mps: 10.0,
         rate_hz: 10.0,
+        time_offset_s: 0.0,
+        road_curvature_per_m: 0.0,
     };
     let kitti = PinholeCamera::new(1242, 375, 721.5377, 721.5377, 609.5593, 172.854);
     Some(match name {
@@ -93,6 +178,17 @@ pub fn rig_preset(name: &str) -> Option<Rig> {
         }
         "argoverse-side" => rig(LidarModel::Vlp32c, 1.9, cam(2048, 1550, 1690.0), mount([0.5, 0.8, -0.3], 90.0)),
         "argoverse-portrait" => rig(LidarModel::Vlp32c, 1.9, cam(1550, 2048, 1690.0), mount([1.0, 0.0, -0.4], 0.0)),
+        "kitti-curve" => {
+            let mut r = rig(LidarModel::Hdl64e, 1.73, kitti, mount([0.27, 0.06, -0.08], 0.0));
+            r.road_curvature_per_m = 1.0 / 150.0;
+            r
+        }
+        "livox-mid70-indoor" => {
+            let mut r = rig(LidarModel::LivoxMid70, 1.0, cam(1200, 800, 700.0), mount([0.05, 0.0, 0.08], 0.0));
+            r.scene = SceneKind::Indoor;
+            r.ego_speed_mps = 1.0;
+            r
+        }
         "rig-1200x800" => {
             let mut r = rig(LidarModel::Vlp32c, 1.6, cam(1200, 800, 900.0), mount([0.4, -0.1, -0.2], 0.0));
             r.mount.pitch_down_deg = 3.0;
@@ -118,6 +214,47 @@ mod tests {
         // Yaw 90: looks left.
         let l = CameraMount { yaw_deg: 90.0, ..m }.camera_from_lidar().transform_point(&Vector3::new(0.0, 10.0, 0.0));
         assert!((l - Vector3::new(0.0, 0.0, 10.0)).norm() < 1e-9);
+    }
+
+    const RIG_TOML: &str = r#"
+name = "custom"
+lidar = "vlp-32c"
+lidar-height-m = 1.8
+scene = "street"
+ego-speed-mps = 8.0
+rate-hz = 10.0
+time-offset-s = 0.02
+[camera]
+width = 1280
+height = 720
+fx = 1000.0
+fy = 1000.0
+cx = 640.0
+cy = 360.0
+[mount]
+position-m = [0.5, 0.0, -0.3]
+yaw-deg = 0.0
+pitch-down-deg = 2.0
+roll-deg = 0.0
+"#;
+
+    #[test]
+    fn rig_files_parse_and_bad_values_name_the_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.toml");
+        std::fs::write(&p, RIG_TOML).unwrap();
+        let r = Rig::from_name_or_file(p.to_str().unwrap()).unwrap();
+        assert_eq!(r.lidar, LidarModel::Vlp32c);
+        assert_eq!(r.time_offset_s, 0.02);
+        std::fs::write(&p, RIG_TOML.replace("rate-hz = 10.0", "rate-hz = 1000.0")).unwrap();
+        let e = Rig::read(&p).unwrap_err().to_string();
+        assert!(e.contains("rate-hz") && e.contains("r.toml"), "{e}");
+        std::fs::write(&p, RIG_TOML.replace("fx = 1000.0", "fx = 1000.0\nskew = 0.0")).unwrap();
+        assert!(Rig::read(&p).unwrap_err().to_string().contains("skew"));
+        std::fs::write(&p, RIG_TOML.replace("lidar = \"vlp-32c\"", "lidar = \"os1-128\"")).unwrap();
+        assert!(Rig::read(&p).unwrap_err().to_string().contains("os1-128"));
+        let e = Rig::from_name_or_file("kitti-lft").unwrap_err().to_string();
+        assert!(e.contains("kitti-left"), "{e}");
     }
 
     /// kitti-left's ground truth is close to the real KITTI reference (within a degree and

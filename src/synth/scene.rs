@@ -11,14 +11,26 @@ pub enum Material {
     Asphalt,
     Sidewalk,
     Curb,
-    Facade { hue: u8 },
-    CarBody { hue: u8 },
+    Facade {
+        hue: u8,
+    },
+    CarBody {
+        hue: u8,
+    },
     Pole,
     SignFace,
     Trunk,
     Foliage,
-    Person { hue: u8 },
+    Person {
+        hue: u8,
+    },
     Concrete,
+    /// Indoor floor (the ground plane indoors).
+    Floor,
+    /// Indoor furniture.
+    Wood {
+        hue: u8,
+    },
 }
 
 impl Material {
@@ -36,6 +48,8 @@ impl Material {
             Material::Foliage => 0.35,
             Material::Person { .. } => 0.25,
             Material::Concrete => 0.30,
+            Material::Floor => 0.30,
+            Material::Wood { .. } => 0.40,
         }
     }
 }
@@ -103,6 +117,7 @@ pub const EGO_LANE_Y: f32 = -1.75;
 #[serde(rename_all = "kebab-case")]
 pub enum SceneKind {
     Street,
+    Indoor,
 }
 
 /// Parameters of a generated street.
@@ -115,11 +130,71 @@ pub struct StreetParams {
     /// [`LANES_HALF_WIDTH`], then a parking strip.
     pub road_half_width: f32,
     pub sidewalk_width: f32,
+    /// Curvature of the road, 1/m (0 = straight, > 0 bends left).
+    pub curvature_per_m: f32,
 }
 
 impl Default for StreetParams {
     fn default() -> Self {
-        Self { x_behind: 60.0, x_ahead: 260.0, road_half_width: 8.8, sidewalk_width: 3.5 }
+        Self { x_behind: 60.0, x_ahead: 260.0, road_half_width: 8.8, sidewalk_width: 3.5, curvature_per_m: 0.0 }
+    }
+}
+
+/// The road's centre line: straight along x, or an arc of constant curvature starting at
+/// the origin heading along x. Scenes are generated in road coordinates (s along the centre
+/// line, l to its left) and mapped to the world here.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RoadGeometry {
+    pub curvature_per_m: f32,
+}
+
+impl RoadGeometry {
+    /// World (x, y) and heading of the road point (s, l).
+    pub fn to_world(&self, s: f32, l: f32) -> (f32, f32, f32) {
+        let k = self.curvature_per_m;
+        if k.abs() < 1e-7 {
+            return (s, l, 0.0);
+        }
+        let r = 1.0 / k;
+        let th = k * s;
+        let (sn, cs) = th.sin_cos();
+        ((r - l) * sn, r - (r - l) * cs, th)
+    }
+
+    /// Road coordinates (s, l) of the world point (x, y).
+    pub fn to_road(&self, x: f32, y: f32) -> (f32, f32) {
+        let k = self.curvature_per_m;
+        if k.abs() < 1e-7 {
+            return (x, y);
+        }
+        let r = 1.0 / k;
+        let (dx, dy) = (x, y - r);
+        let dist = (dx * dx + dy * dy).sqrt();
+        let l = r - r.signum() * dist;
+        let rl = r - l;
+        let th = (dx / rl).atan2(-dy / rl);
+        (th * r, l)
+    }
+
+    /// Maps a primitive from road to world coordinates.
+    pub fn place(&self, p: &Primitive) -> Primitive {
+        let mut p = *p;
+        match &mut p.shape {
+            Shape::Box { centre, yaw, .. } => {
+                let (x, y, th) = self.to_world(centre[0], centre[1]);
+                *centre = [x, y, centre[2]];
+                *yaw += th;
+            }
+            Shape::Cylinder { base, .. } => {
+                let (x, y, _) = self.to_world(base[0], base[1]);
+                *base = [x, y, base[2]];
+            }
+            Shape::Sphere { centre, .. } => {
+                let (x, y, _) = self.to_world(centre[0], centre[1]);
+                *centre = [x, y, centre[2]];
+            }
+        }
+        p
     }
 }
 
@@ -129,11 +204,36 @@ pub struct Scene {
     pub primitives: Vec<Primitive>,
     pub params: StreetParams,
     pub seed: u64,
+    pub kind: SceneKind,
 }
 
 impl Scene {
-    /// The world at time `t_s`: moving primitives advanced along x.
+    pub fn road(&self) -> RoadGeometry {
+        RoadGeometry { curvature_per_m: self.params.curvature_per_m }
+    }
+
+    /// What the ground plane is for the tracer.
+    pub fn ground(&self) -> super::raycast::Ground {
+        match self.kind {
+            SceneKind::Street => {
+                super::raycast::Ground::Road { half_width: self.params.road_half_width, road: self.road() }
+            }
+            SceneKind::Indoor => super::raycast::Ground::Floor,
+        }
+    }
+
+    /// Lateral position (road coordinate l) of the ego's path.
+    pub fn ego_lateral_m(&self) -> f32 {
+        match self.kind {
+            SceneKind::Street => EGO_LANE_Y,
+            SceneKind::Indoor => 0.0,
+        }
+    }
+
+    /// The world at time `t_s`: moving primitives advanced along the road, everything
+    /// mapped from road to world coordinates.
     pub fn at_time(&self, t_s: f32) -> Vec<Primitive> {
+        let road = self.road();
         self.primitives
             .iter()
             .map(|p| {
@@ -146,7 +246,7 @@ impl Scene {
                         Shape::Sphere { centre, .. } => centre[0] += dx,
                     }
                 }
-                p
+                road.place(&p)
             })
             .collect()
     }
@@ -167,25 +267,34 @@ pub fn generate_street(seed: u64, params: StreetParams) -> Scene {
     let sw = params.sidewalk_width;
     let len = x1 - x0;
     let xc = (x0 + x1) / 2.0;
-    // Curbs and sidewalks on both sides (one long box each).
+    // Curbs and sidewalks on both sides: one long box each on a straight road, 4 m
+    // segments that follow a bend.
+    let pieces: Vec<(f32, f32)> = if params.curvature_per_m.abs() < 1e-7 {
+        vec![(xc, len / 2.0)]
+    } else {
+        let n = (len / 4.0).ceil() as usize;
+        (0..n).map(|i| (x0 + (i as f32 + 0.5) * len / n as f32, len / n as f32 / 2.0 + 0.05)).collect()
+    };
     for side in [-1.0f32, 1.0] {
-        let curb_id = id();
-        prims.push(Primitive {
-            shape: Shape::Box { centre: [xc, side * (w + 0.1), 0.075], half: [len / 2.0, 0.1, 0.075], yaw: 0.0 },
-            material: Material::Curb,
-            object_id: curb_id,
-            speed_mps: 0.0,
-        });
-        prims.push(Primitive {
-            shape: Shape::Box {
-                centre: [xc, side * (w + 0.2 + sw / 2.0), 0.06],
-                half: [len / 2.0, sw / 2.0, 0.06],
-                yaw: 0.0,
-            },
-            material: Material::Sidewalk,
-            object_id: id(),
-            speed_mps: 0.0,
-        });
+        let (curb_id, walk_id) = (id(), id());
+        for &(c, half) in &pieces {
+            prims.push(Primitive {
+                shape: Shape::Box { centre: [c, side * (w + 0.1), 0.075], half: [half, 0.1, 0.075], yaw: 0.0 },
+                material: Material::Curb,
+                object_id: curb_id,
+                speed_mps: 0.0,
+            });
+            prims.push(Primitive {
+                shape: Shape::Box {
+                    centre: [c, side * (w + 0.2 + sw / 2.0), 0.06],
+                    half: [half, sw / 2.0, 0.06],
+                    yaw: 0.0,
+                },
+                material: Material::Sidewalk,
+                object_id: walk_id,
+                speed_mps: 0.0,
+            });
+        }
     }
     // Buildings and walls behind the sidewalks, with gaps.
     let back = w + 0.2 + sw;
@@ -336,5 +445,32 @@ pub fn generate_street(seed: u64, params: StreetParams) -> Scene {
             x += rng.gen_range(15.0..45.0);
         }
     }
-    Scene { primitives: prims, params, seed }
+    Scene { primitives: prims, params, seed, kind: SceneKind::Street }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Road coordinates round-trip through the world on both bends and straight.
+    #[test]
+    fn road_geometry_round_trips() {
+        for k in [0.0f32, 1.0 / 150.0, -1.0 / 60.0] {
+            let road = RoadGeometry { curvature_per_m: k };
+            for (s, l) in [(0.0f32, 0.0f32), (40.0, -1.75), (120.0, 9.0), (-30.0, 3.0)] {
+                let (x, y, _) = road.to_world(s, l);
+                let (s2, l2) = road.to_road(x, y);
+                assert!((s - s2).abs() < 2e-3 && (l - l2).abs() < 2e-3, "k {k}: ({s}, {l}) -> ({s2}, {l2})");
+            }
+        }
+    }
+
+    #[test]
+    fn same_seed_same_scene() {
+        let a = generate_street(9, StreetParams::default());
+        let b = generate_street(9, StreetParams::default());
+        assert_eq!(a.primitives, b.primitives);
+        assert!(a.primitives.len() > 100);
+        assert_ne!(generate_street(10, StreetParams::default()).primitives, a.primitives);
+    }
 }
