@@ -3,6 +3,7 @@
 
 mod indoor;
 mod lidar;
+mod live;
 mod mono;
 mod raycast;
 mod render;
@@ -12,6 +13,7 @@ mod world;
 
 pub use indoor::{generate_indoor, CEILING_M};
 pub use lidar::{simulate_sweep, LidarModel, SensorPose};
+pub use live::{LiveStream, Pacing, SensorEvent};
 pub use mono::{mono_preset, simulate_disparity, MonoSimParams, MONO_PRESETS};
 pub use raycast::{intersect, Ground, Hit, Tracer};
 pub use render::{render, SyntheticTruth, SKY_ID};

@@ -88,6 +88,12 @@ impl World {
         self.render(t, &mut tracer, out);
     }
 
+    /// The camera image and exact depth at time `t_s` (a camera running at its own rate).
+    pub fn render_at_time(&self, t_s: f32, out: &mut SynthFrame) {
+        let mut tracer = self.tracer_at(t_s);
+        self.render(t_s, &mut tracer, out);
+    }
+
     fn tracer_at(&self, t_s: f32) -> Tracer {
         Tracer::new(self.scene.at_time(t_s), self.scene.ground())
     }
