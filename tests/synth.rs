@@ -240,3 +240,17 @@ fn time_offset_changes_the_image_not_the_scan() {
     assert_eq!(a.points, b.points);
     assert_ne!(a.image, b.image);
 }
+
+/// `dstcalib synth --help` documents every rig preset and every simulated-depth preset.
+#[test]
+fn synth_help_documents_every_preset() {
+    let out = Command::new(env!("CARGO_BIN_EXE_dstcalib")).args(["synth", "--help"]).output().unwrap();
+    let help = String::from_utf8_lossy(&out.stdout);
+    for (name, _) in dstcalib::synth::RIG_PRESETS {
+        assert!(help.contains(name), "{name} missing from synth --help");
+    }
+    for (name, _) in dstcalib::synth::MONO_PRESETS {
+        assert!(help.contains(&format!("  {name} ")), "{name} missing from synth --help");
+    }
+    assert!(help.contains("time-offset-s") && help.contains("[mount]"));
+}

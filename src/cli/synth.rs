@@ -15,6 +15,33 @@ pub const SYNTH_HELP: &str = "Rig presets (--rig NAME):
   argoverse-side      VLP-32C at 1.9 m, 2048x1550 f=1690 camera looking left (yaw 90°)
   argoverse-portrait  VLP-32C, 1550x2048 f=1690 forward portrait camera
   rig-1200x800        VLP-32C at 1.6 m, 1200x800 f=900 forward camera pitched 3° down
+  kitti-curve         kitti-left on a 150 m radius left bend
+  livox-mid70-indoor  Livox Mid-70-like rosette (70.4° FOV, 10k points per 100 ms) at 1.0 m,
+                      1200x800 f=700 camera, indoor corridor with rooms and furniture, 1 m/s
+
+Rig file (--rig FILE.toml; unknown keys are refused):
+  name = \"my-rig\"
+  lidar = \"hdl-64e\"            # hdl-64e | vlp-32c | hdl-32e | livox-mid70
+  lidar-height-m = 1.73
+  scene = \"street\"             # street | indoor
+  ego-speed-mps = 10.0
+  rate-hz = 10.0
+  time-offset-s = 0.0          # optional: camera exposes this long after the sweep
+  road-curvature-per-m = 0.0   # optional: 1/radius, > 0 bends left
+  [camera]                     # width height fx fy cx cy [distortion = [k1, k2, p1, p2, k3]]
+  width = 1242
+  height = 375
+  fx = 721.5
+  fy = 721.5
+  cx = 609.6
+  cy = 172.9
+  [mount]                      # camera pose in the LiDAR frame (x forward, y left, z up)
+  position-m = [0.27, 0.06, -0.08]
+  yaw-deg = 0.0                # 0 forward, 90 left, 180 rear
+  pitch-down-deg = 0.0
+  roll-deg = 0.0
+The ground truth is camera_from_lidar of the mount. The LiDAR sweeps from one pose (motion
+during a sweep is not simulated).
 
 Simulated monocular depth presets (--depth simulated:PRESET in dar-eval):
   ideal  per-frame scale/shift and a 0.5 % smooth distortion only (Spearman with 1/z: 1.00;
@@ -32,7 +59,7 @@ writing as the source spec synth:RIG[,seed=S][,frames=N].";
 #[derive(Debug, Args)]
 #[command(after_help = SYNTH_HELP)]
 pub struct SynthArgs {
-    /// Rig preset (see below) or a TOML rig file (format in the README).
+    /// Rig preset or a TOML rig file (both below).
     #[arg(long)]
     pub rig: String,
     #[arg(long, default_value_t = 30)]
