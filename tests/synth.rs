@@ -254,3 +254,20 @@ fn synth_help_documents_every_preset() {
     }
     assert!(help.contains("time-offset-s") && help.contains("[mount]"));
 }
+
+/// With sweep motion on, the first firing matches the static sweep and later ones do not
+/// (the ego moves 1 m during a 10 Hz revolution at 10 m/s).
+#[test]
+fn sweep_motion_moves_later_firings() {
+    let mut rig = rig_preset("kitti-left").unwrap();
+    let still = World::new(rig.clone(), 2);
+    rig.sweep_motion = true;
+    let moving = World::new(rig, 2);
+    let (mut a, mut b) = (SynthFrame::default(), SynthFrame::default());
+    still.sweep_only(3, &mut a);
+    moving.sweep_only(3, &mut b);
+    assert_eq!(a.points[..40], b.points[..40]);
+    let n = a.points.len().min(b.points.len());
+    let same = (0..n).filter(|&i| a.points[i] == b.points[i]).count();
+    assert!(same * 2 < n, "{same} of {n} points unchanged");
+}

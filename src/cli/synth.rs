@@ -16,6 +16,8 @@ pub const SYNTH_HELP: &str = "Rig presets (--rig NAME):
   argoverse-portrait  VLP-32C, 1550x2048 f=1690 forward portrait camera
   rig-1200x800        VLP-32C at 1.6 m, 1200x800 f=900 forward camera pitched 3° down
   kitti-curve         kitti-left on a 150 m radius left bend
+  nuscenes-back       HDL-32E, 1600x900 f=800 rear camera (yaw 180°), 1.0 m behind the LiDAR
+  right-side          VLP-32C at 2.0 m, 1280x720 f=640 camera looking right (yaw -90°), 0.6 m lower
   livox-mid70-indoor  Livox Mid-70-like rosette (70.4° FOV, 10k points per 100 ms) at 1.0 m,
                       1200x800 f=700 camera, indoor corridor with rooms and furniture, 1 m/s
 
@@ -28,6 +30,7 @@ Rig file (--rig FILE.toml; unknown keys are refused):
   rate-hz = 10.0
   time-offset-s = 0.0          # optional: camera exposes this long after the sweep
   road-curvature-per-m = 0.0   # optional: 1/radius, > 0 bends left
+  sweep-motion = false         # optional: ego motion during a sweep (points uncompensated)
   [camera]                     # width height fx fy cx cy [distortion = [k1, k2, p1, p2, k3]]
   width = 1242
   height = 375
@@ -40,8 +43,8 @@ Rig file (--rig FILE.toml; unknown keys are refused):
   yaw-deg = 0.0                # 0 forward, 90 left, 180 rear
   pitch-down-deg = 0.0
   roll-deg = 0.0
-The ground truth is camera_from_lidar of the mount. The LiDAR sweeps from one pose (motion
-during a sweep is not simulated).
+The ground truth is camera_from_lidar of the mount. By default the LiDAR sweeps from one
+pose; sweep-motion = true fires each beam from the pose at its own time.
 
 Simulated monocular depth presets (--depth simulated:PRESET in dar-eval):
   ideal  per-frame scale/shift and a 0.5 % smooth distortion only (Spearman with 1/z: 1.00;

@@ -101,7 +101,8 @@ pub const LIVOX_POINTS_PER_FRAME: usize = 10_000;
 /// for spinning models; for the Livox-like model the rosette traced during the 100 ms from
 /// `t_s` (two prisms deflecting 17.6° each, at 7294 and -4664 rpm, so the pattern never
 /// repeats and coverage grows with integration time).
-fn beam_directions(model: LidarModel, t_s: f32, out: &mut Vec<([f32; 3], u16)>) {
+/// Each beam: direction, ring, and when it fires as a fraction of the frame period.
+fn beam_directions(model: LidarModel, t_s: f32, out: &mut Vec<([f32; 3], u16, f32)>) {
     out.clear();
     if model == LidarModel::LivoxMid70 {
         let (w1, w2) = (std::f64::consts::TAU * 7294.0 / 60.0, -std::f64::consts::TAU * 4664.0 / 60.0);
@@ -113,7 +114,8 @@ fn beam_directions(model: LidarModel, t_s: f32, out: &mut Vec<([f32; 3], u16)>) 
             let dz = a * (th1.sin() + th2.sin());
             let v = [1.0, dy.tan(), dz.tan()];
             let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-            out.push(([(v[0] / n) as f32, (v[1] / n) as f32, (v[2] / n) as f32], 0));
+            let frac = i as f32 / LIVOX_POINTS_PER_FRAME as f32;
+            out.push(([(v[0] / n) as f32, (v[1] / n) as f32, (v[2] / n) as f32], 0, frac));
         }
         return;
     }
@@ -122,21 +124,33 @@ fn beam_directions(model: LidarModel, t_s: f32, out: &mut Vec<([f32; 3], u16)>) 
     for a in 0..steps {
         let az = std::f32::consts::TAU * a as f32 / steps as f32;
         let (sa, ca) = az.sin_cos();
+        let frac = a as f32 / steps as f32;
         for (ring, &(se, ce)) in elev.iter().enumerate() {
-            out.push(([ce * ca, ce * sa, se], ring as u16));
+            out.push(([ce * ca, ce * sa, se], ring as u16, frac));
         }
     }
 }
 
-/// Simulates one frame from `pose` at time `t_s`; points in the LiDAR frame (x forward,
-/// y left, z up), intensity in 0..1 (KITTI-like). `rings` (if given) receives the beam
-/// index per point (0 for the Livox-like model). Motion during the sweep is not simulated:
-/// all rays leave from one pose (documented; rolling-shutter-like sweep motion is a later
-/// option).
+/// How the sensor moves during one frame.
+pub struct SweepMotion<'a> {
+    /// The sensor's pose at a time (seconds).
+    pub pose_at: &'a dyn Fn(f32) -> SensorPose,
+    /// Frame period, seconds (a revolution, or the Livox-like integration time).
+    pub period_s: f32,
+    /// Off (default): every beam fires from the pose at the frame's stamp. On: each beam
+    /// fires from the pose at its own firing time and its point is expressed in the sensor
+    /// frame of that instant, uncompensated, as raw LiDAR drivers deliver it. The scene's
+    /// moving objects stay where they are at the frame's stamp.
+    pub enabled: bool,
+}
+
+/// Simulates one frame at time `t_s`; points in the LiDAR frame (x forward, y left, z up),
+/// intensity in 0..1 (KITTI-like). `rings` (if given) receives the beam index per point (0
+/// for the Livox-like model).
 pub fn simulate_sweep<R: Rng + ?Sized>(
     model: LidarModel,
     tracer: &mut Tracer,
-    pose: SensorPose,
+    motion: &SweepMotion<'_>,
     t_s: f32,
     rng: &mut R,
     out: &mut Vec<PointXYZI>,
@@ -151,8 +165,15 @@ pub fn simulate_sweep<R: Rng + ?Sized>(
     let max_range = model.max_range_m();
     let noise = Normal::new(0.0f32, model.range_noise_m()).expect("valid sigma");
     let inten_noise = Normal::new(0.0f32, 0.02).expect("valid sigma");
-    let (sh, ch) = pose.heading_rad.sin_cos();
-    for &(dl, ring) in &beams {
+    let mut pose = (motion.pose_at)(t_s);
+    let (mut sh, mut ch) = pose.heading_rad.sin_cos();
+    let mut last_frac = 0.0f32;
+    for &(dl, ring, frac) in &beams {
+        if motion.enabled && frac != last_frac {
+            last_frac = frac;
+            pose = (motion.pose_at)(t_s + frac * motion.period_s);
+            (sh, ch) = pose.heading_rad.sin_cos();
+        }
         let dw = [ch * dl[0] - sh * dl[1], sh * dl[0] + ch * dl[1], dl[2]];
         // Dropout: 2 % of returns lost, more at grazing incidence (below).
         if rng.gen::<f32>() < 0.02 {

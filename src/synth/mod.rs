@@ -12,7 +12,7 @@ mod scene;
 mod world;
 
 pub use indoor::{generate_indoor, CEILING_M};
-pub use lidar::{simulate_sweep, LidarModel, SensorPose};
+pub use lidar::{simulate_sweep, LidarModel, SensorPose, SweepMotion, LIVOX_POINTS_PER_FRAME};
 pub use live::{LiveStream, Pacing, SensorEvent};
 pub use mono::{mono_preset, simulate_disparity, MonoSimParams, MONO_PRESETS};
 pub use raycast::{intersect, Ground, Hit, Tracer};

@@ -56,6 +56,10 @@ pub struct Rig {
     /// Road curvature, 1/m (0 = straight; 0.01 = a 100 m radius bend to the left).
     #[serde(default)]
     pub road_curvature_per_m: f32,
+    /// Simulate the ego's motion during a sweep (off by default): each beam fires from the
+    /// pose at its own time, points uncompensated in the sensor frame of that instant.
+    #[serde(default)]
+    pub sweep_motion: bool,
 }
 
 /// Why a rig file is refused.
@@ -149,6 +153,8 @@ pub const RIG_PRESETS: &[(&str, &str)] = &[
     ("argoverse-portrait", "VLP-32C, 1550x2048 f=1690 forward portrait camera"),
     ("rig-1200x800", "VLP-32C at 1.6 m, 1200x800 f=900 forward camera pitched 3° down"),
     ("kitti-curve", "kitti-left on a 150 m radius left bend"),
+    ("nuscenes-back", "HDL-32E, 1600x900 f=800 rear camera (yaw 180°), 1.0 m behind the LiDAR, 0.4 m lower"),
+    ("right-side", "VLP-32C at 2.0 m, 1280x720 f=640 camera looking right (yaw -90°), mounted 0.6 m lower"),
     ("livox-mid70-indoor", "Livox Mid-70-like rosette at 1.0 m, 1200x800 f=700 camera, indoor corridor at 1 m/s"),
 ];
 
@@ -167,6 +173,7 @@ pub fn rig_preset(name: &str) -> Option<Rig> {
         rate_hz: 10.0,
         time_offset_s: 0.0,
         road_curvature_per_m: 0.0,
+        sweep_motion: false,
     };
     let kitti = PinholeCamera::new(1242, 375, 721.5377, 721.5377, 609.5593, 172.854);
     Some(match name {
@@ -178,6 +185,8 @@ pub fn rig_preset(name: &str) -> Option<Rig> {
         }
         "argoverse-side" => rig(LidarModel::Vlp32c, 1.9, cam(2048, 1550, 1690.0), mount([0.5, 0.8, -0.3], 90.0)),
         "argoverse-portrait" => rig(LidarModel::Vlp32c, 1.9, cam(1550, 2048, 1690.0), mount([1.0, 0.0, -0.4], 0.0)),
+        "nuscenes-back" => rig(LidarModel::Hdl32e, 1.84, cam(1600, 900, 800.0), mount([-1.0, 0.0, -0.4], 180.0)),
+        "right-side" => rig(LidarModel::Vlp32c, 2.0, cam(1280, 720, 640.0), mount([0.2, -0.9, -0.6], -90.0)),
         "kitti-curve" => {
             let mut r = rig(LidarModel::Hdl64e, 1.73, kitti, mount([0.27, 0.06, -0.08], 0.0));
             r.road_curvature_per_m = 1.0 / 150.0;

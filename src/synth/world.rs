@@ -2,7 +2,7 @@
 //! generation (LiDAR sweep, camera image, exact depth). Deterministic by seed.
 
 use super::indoor::generate_indoor;
-use super::lidar::{simulate_sweep, SensorPose};
+use super::lidar::{simulate_sweep, SensorPose, SweepMotion};
 use super::raycast::Tracer;
 use super::render::{render, SyntheticTruth};
 use super::rig::Rig;
@@ -99,10 +99,12 @@ impl World {
     }
 
     fn sweep(&self, index: usize, t_s: f32, tracer: &mut Tracer, out: &mut SynthFrame) {
-        let pose = self.lidar_pose_at(t_s);
+        let pose_at = |t: f32| self.lidar_pose_at(t);
+        let motion =
+            SweepMotion { pose_at: &pose_at, period_s: 1.0 / self.rig.rate_hz, enabled: self.rig.sweep_motion };
         let mut rng =
             rand_chacha::ChaCha8Rng::seed_from_u64(self.seed.wrapping_mul(0x9E37_79B9).wrapping_add(index as u64));
-        simulate_sweep(self.rig.lidar, tracer, pose, t_s, &mut rng, &mut out.points, Some(&mut out.rings));
+        simulate_sweep(self.rig.lidar, tracer, &motion, t_s, &mut rng, &mut out.points, Some(&mut out.rings));
     }
 
     fn render(&self, t_s: f32, tracer: &mut Tracer, out: &mut SynthFrame) {
