@@ -271,3 +271,32 @@ fn sweep_motion_moves_later_firings() {
     let same = (0..n).filter(|&i| a.points[i] == b.points[i]).count();
     assert!(same * 2 < n, "{same} of {n} points unchanged");
 }
+
+/// A distorted rig renders a raw image; undistorted, its LiDAR projection and simulated depth
+/// agree as well as for the same rig without distortion (a wrong distortion path shows up as
+/// a much larger AbsRel even on `ideal`).
+#[test]
+fn distorted_rig_is_consistent_after_undistortion() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut rig = rig_preset("rig-1920x1200-distorted").unwrap();
+    rig.camera.distortion = [0.0; 5];
+    let plain = tmp.path().join("plain.toml");
+    std::fs::write(&plain, toml::to_string(&rig).unwrap()).unwrap();
+    let abs_rel = |spec: String| {
+        let json = tmp.path().join("d.json");
+        let out = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+            .args(["dar-eval", "--depth", "simulated:ideal", "--source", &spec, "--json"])
+            .arg(&json)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        v["at_reference"]["dar_robust"]["abs_rel"].as_f64().unwrap()
+    };
+    let distorted = abs_rel("synth:rig-1920x1200-distorted,frames=1".into());
+    let undistorted = abs_rel(format!("synth:{},frames=1", plain.display()));
+    eprintln!("ideal robust DAR AbsRel: distorted {distorted:.4}, same rig undistorted {undistorted:.4}");
+    assert!((distorted - undistorted).abs() < 0.01, "distorted {distorted} vs undistorted {undistorted}");
+    let f = SynthSource::open("rig-1920x1200-distorted,frames=1", None).unwrap().frame(0).unwrap();
+    assert!(f.camera.has_distortion());
+}

@@ -5,7 +5,7 @@ use clap::Args;
 use dstcalib::dar::DarConfig;
 use dstcalib::dar_eval::{format_table, perturbed_extrinsic, DarEvalReport, DarEvaluator};
 use dstcalib::depth::{DepthModel, DepthSource, ModelCard, RelativeDepth};
-use dstcalib::geometry::{undistort_image, PerturbRange};
+use dstcalib::geometry::{undistort_image, PerturbRange, UndistortMap};
 use dstcalib::sources::open_source;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -79,9 +79,14 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
         };
         let camera = frame.camera.undistorted();
         let image = undistort_image(&frame.camera, &frame.image).map_err(anyhow::Error::msg)?;
+        // Synthetic truth of a distorted camera lives on the distorted grid: move it too.
+        let truth = match &frame.synthetic {
+            Some(t) if frame.camera.has_distortion() => Some(t.undistorted(&UndistortMap::new(&frame.camera))),
+            other => other.clone(),
+        };
         let start = Instant::now();
         depth
-            .relative_depth(i, &image, frame.synthetic.as_ref(), &mut relative)
+            .relative_depth(i, &image, truth.as_ref(), &mut relative)
             .with_context(|| format!("depth on frame {}", frame.name))?;
         depth_ms += start.elapsed().as_secs_f64() * 1e3;
         let perturbed = perturbed_extrinsic(&reference, range, args.seed, i);

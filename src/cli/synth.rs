@@ -2,6 +2,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use dstcalib::geometry::UndistortMap;
 use dstcalib::sources::{write_synthetic_truth, Source, SynthSource};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::fmt::Write as _;
@@ -16,6 +17,8 @@ pub const SYNTH_HELP: &str = "Rig presets (--rig NAME):
   argoverse-portrait  VLP-32C, 1550x2048 f=1690 forward portrait camera
   rig-1200x800        VLP-32C at 1.6 m, 1200x800 f=900 forward camera pitched 3° down
   kitti-curve         kitti-left on a 150 m radius left bend
+  rig-1920x1200-distorted  VLP-32C, 1920x1200 raw camera with OpenCalib-like distortion
+                      (k1 -0.119, k2 0.162); synth writes it undistorted
   nuscenes-back       HDL-32E, 1600x900 f=800 rear camera (yaw 180°), 1.0 m behind the LiDAR
   right-side          VLP-32C at 2.0 m, 1280x720 f=640 camera looking right (yaw -90°), 0.6 m lower
   livox-mid70-indoor  Livox Mid-70-like rosette (70.4° FOV, 10k points per 100 ms) at 1.0 m,
@@ -119,8 +122,17 @@ pub fn run(args: &SynthArgs) -> Result<()> {
             .expect("valid template"),
     );
     let mut stamps = String::new();
+    // The KITTI layout is rectified: a distorted rig's images and truth are written
+    // undistorted (same K), and the calibration carries no distortion.
+    let undistort = c.has_distortion().then(|| UndistortMap::new(&c));
     for i in 0..args.frames {
-        let f = src.frame(i)?;
+        let mut f = src.frame(i)?;
+        if let Some(map) = &undistort {
+            let mut img = image::RgbImage::new(c.width, c.height);
+            map.apply(&f.image, &mut img).map_err(anyhow::Error::msg)?;
+            f.image = img;
+            f.synthetic = f.synthetic.as_ref().map(|t| t.undistorted(map));
+        }
         let name = format!("{i:010}");
         let bin: Vec<u8> =
             f.points.iter().flat_map(|p| [p.x, p.y, p.z, p.intensity]).flat_map(f32::to_le_bytes).collect();

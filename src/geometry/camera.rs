@@ -128,6 +128,26 @@ impl PinholeCamera {
         Some((self.fx * xd + self.cx, self.fy * yd + self.cy))
     }
 
+    /// Normalised undistorted coordinates of a *distorted* pixel (OpenCV's fixed-point
+    /// iteration, 20 steps: converges for the distortions of real lenses).
+    pub fn undistort_pixel(&self, u: f64, v: f64) -> (f64, f64) {
+        let (xd, yd) = ((u - self.cx) / self.fx, (v - self.cy) / self.fy);
+        if !self.has_distortion() {
+            return (xd, yd);
+        }
+        let [k1, k2, p1, p2, k3] = self.distortion;
+        let (mut x, mut y) = (xd, yd);
+        for _ in 0..20 {
+            let r2 = x * x + y * y;
+            let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+            let dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+            let dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+            x = (xd - dx) / radial;
+            y = (yd - dy) / radial;
+        }
+        (x, y)
+    }
+
     /// The ray (normalised coordinates, z = 1) through an undistorted pixel.
     pub fn unproject_undistorted(&self, u: f64, v: f64) -> (f64, f64) {
         ((u - self.cx) / self.fx, (v - self.cy) / self.fy)
@@ -180,6 +200,20 @@ impl UndistortMap {
             }
         }
         Self { width: w, height: h, map }
+    }
+
+    /// Nearest-neighbour resampling of any per-pixel values (depth, ids) from the distorted
+    /// grid to the undistorted one; `outside` where the source falls outside the image.
+    pub fn remap_nearest<T: Copy>(&self, src: &[T], outside: T, dst: &mut Vec<T>) {
+        dst.clear();
+        let w = self.width as usize;
+        dst.extend(self.map.iter().map(|&(su, sv)| {
+            if su.is_nan() {
+                outside
+            } else {
+                src[sv.round() as usize * w + su.round() as usize]
+            }
+        }));
     }
 
     /// Bilinear resampling of `src` (which must have the camera's size) into `dst`.
@@ -271,6 +305,17 @@ mod tests {
         let yd = y * radial + 0.001 * (r2 + 2.0 * y * y) + 2.0 * (-0.002) * x * y;
         let (gx, gy) = cam.distort_normalized(x, y);
         assert!((gx - xd).abs() < 1e-15 && (gy - yd).abs() < 1e-15);
+    }
+
+    /// undistort_pixel inverts the distortion model (catches a sign error in the iteration).
+    #[test]
+    fn undistort_pixel_inverts_distortion() {
+        let cam = kitti().with_distortion([-0.3, 0.12, 0.001, -0.0008, -0.02]);
+        for p in [[0.3, -0.1, 1.0], [-0.5, 0.2, 1.0], [0.0, 0.0, 1.0]] {
+            let (u, v) = cam.project(p).unwrap();
+            let (x, y) = cam.undistort_pixel(u, v);
+            assert!((x - p[0]).abs() < 1e-6 && (y - p[1]).abs() < 1e-6, "{x} {y} vs {p:?}");
+        }
     }
 
     /// Undistorting an image whose pixel was placed at the distorted position of a point

@@ -20,6 +20,18 @@ pub struct SyntheticTruth {
     pub object_id: Vec<u16>,
 }
 
+impl SyntheticTruth {
+    /// The truth on the undistorted grid of `camera` (nearest neighbour), to go with an
+    /// image undistorted by the same camera's map.
+    pub fn undistorted(&self, map: &crate::geometry::UndistortMap) -> SyntheticTruth {
+        let mut depth_m = Vec::new();
+        let mut object_id = Vec::new();
+        map.remap_nearest(&self.depth_m, 0.0, &mut depth_m);
+        map.remap_nearest(&self.object_id, SKY_ID, &mut object_id);
+        SyntheticTruth { width: self.width, height: self.height, depth_m, object_id }
+    }
+}
+
 fn hash3(x: i32, y: i32, z: i32) -> f32 {
     let mut h = (x as u32).wrapping_mul(0x8DA6_B343)
         ^ (y as u32).wrapping_mul(0xD816_3841)
@@ -139,7 +151,8 @@ fn albedo(hit: &Hit) -> [f32; 3] {
 
 const SUN: [f32; 3] = [0.40, 0.30, 0.866];
 
-/// Renders `camera` (undistorted pinhole) at `world_from_camera`.
+/// Renders `camera` at `world_from_camera`; with distortion the image (and the depth and ids)
+/// are on the distorted pixel grid, as a raw camera delivers them.
 pub fn render(
     tracer: &mut Tracer,
     camera: &PinholeCamera,
@@ -156,6 +169,7 @@ pub fn render(
     let n = (w * h) as usize;
     truth.depth_m.resize(n, 0.0);
     truth.object_id.resize(n, SKY_ID);
+    let distorted = camera.has_distortion();
     let m = world_from_camera.to_f32_3x4();
     let o = [m[3], m[7], m[11]];
     let (fx, fy, cx, cy) = (camera.fx as f32, camera.fy as f32, camera.cx as f32, camera.cy as f32);
@@ -164,7 +178,12 @@ pub fn render(
     let buf: &mut [u8] = image;
     for v in 0..h as usize {
         for u in 0..w as usize {
-            let (x, y) = ((u as f32 - cx) / fx, (v as f32 - cy) / fy);
+            let (x, y) = if distorted {
+                let (x, y) = camera.undistort_pixel(u as f64, v as f64);
+                (x as f32, y as f32)
+            } else {
+                ((u as f32 - cx) / fx, (v as f32 - cy) / fy)
+            };
             let norm = (x * x + y * y + 1.0).sqrt();
             let dc = [x / norm, y / norm, 1.0 / norm];
             let d = [

@@ -153,6 +153,7 @@ pub const RIG_PRESETS: &[(&str, &str)] = &[
     ("argoverse-portrait", "VLP-32C, 1550x2048 f=1690 forward portrait camera"),
     ("rig-1200x800", "VLP-32C at 1.6 m, 1200x800 f=900 forward camera pitched 3° down"),
     ("kitti-curve", "kitti-left on a 150 m radius left bend"),
+    ("rig-1920x1200-distorted", "VLP-32C, 1920x1200 f=2153 raw camera with OpenCalib-like distortion"),
     ("nuscenes-back", "HDL-32E, 1600x900 f=800 rear camera (yaw 180°), 1.0 m behind the LiDAR, 0.4 m lower"),
     ("right-side", "VLP-32C at 2.0 m, 1280x720 f=640 camera looking right (yaw -90°), mounted 0.6 m lower"),
     ("livox-mid70-indoor", "Livox Mid-70-like rosette at 1.0 m, 1200x800 f=700 camera, indoor corridor at 1 m/s"),
@@ -187,6 +188,11 @@ pub fn rig_preset(name: &str) -> Option<Rig> {
         "argoverse-portrait" => rig(LidarModel::Vlp32c, 1.9, cam(1550, 2048, 1690.0), mount([1.0, 0.0, -0.4], 0.0)),
         "nuscenes-back" => rig(LidarModel::Hdl32e, 1.84, cam(1600, 900, 800.0), mount([-1.0, 0.0, -0.4], 180.0)),
         "right-side" => rig(LidarModel::Vlp32c, 2.0, cam(1280, 720, 640.0), mount([0.2, -0.9, -0.6], -90.0)),
+        "rig-1920x1200-distorted" => {
+            let c = PinholeCamera::new(1920, 1200, 2152.8, 2155.5, 971.3, 605.9)
+                .with_distortion([-0.1192, 0.162, 0.00074, 0.0014, 0.0]);
+            rig(LidarModel::Vlp32c, 1.9, c, mount([0.3, 0.0, -0.2], 0.0))
+        }
         "kitti-curve" => {
             let mut r = rig(LidarModel::Hdl64e, 1.73, kitti, mount([0.27, 0.06, -0.08], 0.0));
             r.road_curvature_per_m = 1.0 / 150.0;
