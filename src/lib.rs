@@ -12,6 +12,7 @@ pub mod extrinsic_file;
 pub mod geometry;
 pub mod metrics;
 pub mod overlay;
+pub mod pose;
 pub mod sources;
 pub mod synth;
 

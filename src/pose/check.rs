@@ -1,0 +1,184 @@
+//! Independent checks that need no depth network (beyond the paper, issue 4): an
+//! edge-alignment score (LiDAR range discontinuities against image gradients) and mutual
+//! information between LiDAR reflectance and image intensity (Pandey et al.).
+
+use crate::geometry::{PinholeCamera, Se3};
+use image::RgbImage;
+use ipc_schemas::PointXYZI;
+
+/// Per-frame data of the checks: the image's smoothed edge map and grey levels, and the
+/// LiDAR points with their discontinuity weights.
+pub struct CheckFrame {
+    pub camera: PinholeCamera,
+    edges: Vec<f32>,
+    grey: Vec<u8>,
+    /// LiDAR points with a range discontinuity, and its weight.
+    edge_points: Vec<(PointXYZI, f32)>,
+    points: Vec<PointXYZI>,
+}
+
+/// Minimum range jump to a neighbour in scan order that makes a point an edge, metres.
+pub const EDGE_JUMP_M: f32 = 0.3;
+
+impl CheckFrame {
+    /// `image` must be undistorted and seen through `camera`; `points` in scan order (as
+    /// every supported reader delivers them: neighbours along a ring are neighbours here).
+    pub fn new(points: &[PointXYZI], image: &RgbImage, camera: &PinholeCamera) -> Self {
+        let (w, h) = (image.width() as usize, image.height() as usize);
+        let grey: Vec<u8> = image
+            .pixels()
+            .map(|p| ((u32::from(p[0]) * 77 + u32::from(p[1]) * 150 + u32::from(p[2]) * 29) >> 8) as u8)
+            .collect();
+        // Sobel magnitude, then two box blurs (radius 2) so the score is smooth in the pose.
+        let mut edges = vec![0.0f32; w * h];
+        for y in 1..h.saturating_sub(1) {
+            for x in 1..w.saturating_sub(1) {
+                let g =
+                    |dx: isize, dy: isize| f32::from(grey[(y as isize + dy) as usize * w + (x as isize + dx) as usize]);
+                let gx = g(1, -1) + 2.0 * g(1, 0) + g(1, 1) - g(-1, -1) - 2.0 * g(-1, 0) - g(-1, 1);
+                let gy = g(-1, 1) + 2.0 * g(0, 1) + g(1, 1) - g(-1, -1) - 2.0 * g(0, -1) - g(1, -1);
+                edges[y * w + x] = (gx * gx + gy * gy).sqrt();
+            }
+        }
+        for _ in 0..2 {
+            box_blur(&mut edges, w, h, 2);
+        }
+        let max = edges.iter().copied().fold(0.0f32, f32::max).max(1e-6);
+        edges.iter_mut().for_each(|e| *e /= max);
+        let range = |p: &PointXYZI| (p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
+        let mut edge_points = Vec::new();
+        for i in 1..points.len().saturating_sub(1) {
+            let r = range(&points[i]);
+            let jump = (range(&points[i - 1]) - r).max(range(&points[i + 1]) - r);
+            // The nearer side of a discontinuity is the object's edge.
+            if jump > EDGE_JUMP_M {
+                edge_points.push((points[i], jump.min(10.0).sqrt()));
+            }
+        }
+        Self { camera: *camera, edges, grey, edge_points, points: points.to_vec() }
+    }
+
+    /// Edge points of this frame.
+    pub fn edge_point_count(&self) -> usize {
+        self.edge_points.len()
+    }
+}
+
+fn box_blur(v: &mut [f32], w: usize, h: usize, r: usize) {
+    let mut tmp = vec![0.0f32; v.len()];
+    for y in 0..h {
+        let mut acc = 0.0f32;
+        let row = &v[y * w..(y + 1) * w];
+        for x in 0..(r + 1).min(w) {
+            acc += row[x];
+        }
+        for x in 0..w {
+            let (a, b) = (x.saturating_sub(r), (x + r).min(w - 1));
+            tmp[y * w + x] = acc / (b - a + 1) as f32;
+            if x + r + 1 < w {
+                acc += row[x + r + 1];
+            }
+            if x >= r {
+                acc -= row[x - r];
+            }
+        }
+    }
+    for x in 0..w {
+        let mut acc = 0.0f32;
+        for y in 0..(r + 1).min(h) {
+            acc += tmp[y * w + x];
+        }
+        for y in 0..h {
+            let (a, b) = (y.saturating_sub(r), (y + r).min(h - 1));
+            v[y * w + x] = acc / (b - a + 1) as f32;
+            if y + r + 1 < h {
+                acc += tmp[(y + r + 1) * w + x];
+            }
+            if y >= r {
+                acc -= tmp[(y - r) * w + x];
+            }
+        }
+    }
+}
+
+fn project(cam: &PinholeCamera, m: &[f32; 12], p: &PointXYZI) -> Option<usize> {
+    let z = m[8] * p.x + m[9] * p.y + m[10] * p.z + m[11];
+    if z < 0.5 {
+        return None;
+    }
+    let x = m[0] * p.x + m[1] * p.y + m[2] * p.z + m[3];
+    let y = m[4] * p.x + m[5] * p.y + m[6] * p.z + m[7];
+    let u = (cam.fx as f32 * x / z + cam.cx as f32).round();
+    let v = (cam.fy as f32 * y / z + cam.cy as f32).round();
+    (u >= 0.0 && v >= 0.0 && u < cam.width as f32 && v < cam.height as f32)
+        .then(|| v as usize * cam.width as usize + u as usize)
+}
+
+/// The edge-alignment score over a window: mean over frames of the weighted mean edge
+/// strength under the projected LiDAR edge points (0..1, higher = better aligned). Frames
+/// where fewer than 50 edge points land in the image are skipped; None if all are.
+pub fn edge_score(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64> {
+    let m = camera_from_lidar.to_f32_3x4();
+    let mut total = 0.0;
+    let mut used = 0;
+    for f in frames {
+        let (mut s, mut wsum, mut n) = (0.0f64, 0.0f64, 0usize);
+        for (p, w) in &f.edge_points {
+            if let Some(pix) = project(&f.camera, &m, p) {
+                s += f64::from(w * f.edges[pix]);
+                wsum += f64::from(*w);
+                n += 1;
+            }
+        }
+        if n >= 50 && wsum > 0.0 {
+            total += s / wsum;
+            used += 1;
+        }
+    }
+    (used > 0).then(|| total / used as f64)
+}
+
+/// Mutual information (nats) between LiDAR reflectance and image grey level at the projected
+/// points, one 32x32 joint histogram over the window. None below 1000 points (MI on a
+/// handful of points latches onto noise, METHOD §7).
+pub fn mutual_information(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64> {
+    const BINS: usize = 32;
+    let m = camera_from_lidar.to_f32_3x4();
+    // Reflectance scale: KITTI 0..1, others 0..255.
+    let max_i = frames.iter().flat_map(|f| f.points.iter().map(|p| p.intensity)).fold(0.0f32, f32::max).max(1e-6);
+    let mut joint = vec![0u32; BINS * BINS];
+    let mut n = 0u32;
+    for f in frames {
+        for p in &f.points {
+            if let Some(pix) = project(&f.camera, &m, p) {
+                let a = ((p.intensity / max_i).clamp(0.0, 1.0) * (BINS as f32 - 1.0)).round() as usize;
+                let b = usize::from(f.grey[pix]) * BINS / 256;
+                joint[a * BINS + b] += 1;
+                n += 1;
+            }
+        }
+    }
+    if n < 1000 {
+        return None;
+    }
+    let nf = f64::from(n);
+    let mut pa = [0.0f64; BINS];
+    let mut pb = [0.0f64; BINS];
+    for a in 0..BINS {
+        for b in 0..BINS {
+            let c = f64::from(joint[a * BINS + b]) / nf;
+            pa[a] += c;
+            pb[b] += c;
+        }
+    }
+    let mut mi = 0.0;
+    for a in 0..BINS {
+        for b in 0..BINS {
+            let c = f64::from(joint[a * BINS + b]) / nf;
+            if c > 0.0 {
+                mi += c * (c / (pa[a] * pb[b])).ln();
+            }
+        }
+    }
+    Some(mi)
+}

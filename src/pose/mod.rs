@@ -1,0 +1,13 @@
+//! Scoring, multi-frame averaging, the Chamfer loss and the depth-free independent checks
+//! (METHOD §7-§8). Pure functions over buffers.
+
+mod average;
+mod chamfer;
+mod check;
+
+pub use average::{
+    average, decide, quaternion_average, self_supervised_score, supervised_score, Averaged, FrameEstimate, Spread,
+    Verdict, VerdictInputs, VerdictLimits, Weighting,
+};
+pub use chamfer::{chamfer, chamfer_brute, points_in_view, CameraCloud};
+pub use check::{edge_score, mutual_information, CheckFrame, EDGE_JUMP_M};
