@@ -180,7 +180,7 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
             format!("{} usable frames, need {}: drive on and keep collecting", inputs.frames_used, limits.min_frames),
         );
     }
-    if !(inputs.depth_abs_rel <= limits.max_depth_abs_rel) {
+    if inputs.depth_abs_rel.is_nan() || inputs.depth_abs_rel > limits.max_depth_abs_rel {
         return (
             Verdict::DepthTooPoor,
             format!(

@@ -67,11 +67,8 @@ impl CheckFrame {
 fn box_blur(v: &mut [f32], w: usize, h: usize, r: usize) {
     let mut tmp = vec![0.0f32; v.len()];
     for y in 0..h {
-        let mut acc = 0.0f32;
         let row = &v[y * w..(y + 1) * w];
-        for x in 0..(r + 1).min(w) {
-            acc += row[x];
-        }
+        let mut acc: f32 = row[..(r + 1).min(w)].iter().sum();
         for x in 0..w {
             let (a, b) = (x.saturating_sub(r), (x + r).min(w - 1));
             tmp[y * w + x] = acc / (b - a + 1) as f32;
