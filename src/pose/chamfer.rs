@@ -21,6 +21,11 @@ impl CameraCloud {
         Some(Self { points, tree })
     }
 
+    /// Index of the nearest point of Q to `p`.
+    pub fn nearest(&self, p: &[f32; 3]) -> usize {
+        self.tree.query(p).nearest_one::<SquaredEuclidean<f32>>().execute().item as usize
+    }
+
     /// Squared distance from `p` to its nearest neighbour in Q.
     pub fn nearest_sq(&self, p: &[f32; 3]) -> f32 {
         self.tree.query(p).nearest_one::<SquaredEuclidean<f32>>().execute().distance

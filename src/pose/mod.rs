@@ -4,6 +4,7 @@
 mod average;
 mod chamfer;
 mod check;
+mod estimator;
 
 pub use average::{
     average, decide, quaternion_average, self_supervised_score, supervised_score, Averaged, FrameEstimate, Spread,
@@ -11,3 +12,4 @@ pub use average::{
 };
 pub use chamfer::{chamfer, chamfer_brute, points_in_view, CameraCloud};
 pub use check::{edge_score, mutual_information, CheckFrame, EDGE_JUMP_M};
+pub use estimator::{coarse_rotation_search, estimate, window_loss, PeConfig, PeFrame, PeResult};

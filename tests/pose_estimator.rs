@@ -1,0 +1,51 @@
+//! The Chamfer pose estimator converges with true depth (METHOD §7 measured 0.08° / 8 mm on
+//! the real frames with true LiDAR depth in place of the network's). Here: synthetic
+//! kitti-left, exact camera depth back-projected every 4th pixel, every 3rd LiDAR point.
+
+use dstcalib::geometry::{backproject_depth, sample_perturbation, PerturbRange};
+use dstcalib::metrics::extrinsic_error;
+use dstcalib::pose::{estimate, CameraCloud, PeConfig, PeFrame};
+use dstcalib::sources::{Source, SynthSource};
+use rand::SeedableRng;
+
+fn window(src: &SynthSource, frames: &[usize]) -> Vec<PeFrame> {
+    frames
+        .iter()
+        .map(|&i| {
+            let f = src.frame(i).unwrap();
+            let truth = f.synthetic.unwrap();
+            let mut q = Vec::new();
+            backproject_depth(&truth.depth_m, &f.camera, 4, &mut q);
+            let cloud = CameraCloud::new(q.iter().filter(|p| p.z < 60.0).map(|p| [p.x, p.y, p.z]).collect()).unwrap();
+            PeFrame { lidar: f.points.iter().step_by(3).copied().collect(), cloud, camera: f.camera }
+        })
+        .collect()
+}
+
+#[test]
+fn pose_estimator_converges_with_true_depth() {
+    let src = SynthSource::open("kitti-left,seed=6", None).unwrap();
+    let frames = window(&src, &[0, 5, 10]);
+    let gt = src.frame(0).unwrap().reference.unwrap().camera_from_lidar;
+    for seed in 0..3 {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let init = sample_perturbation(&mut rng, PerturbRange::new(5.0, 0.3)).apply(&gt);
+        // PE_BETA / PE_TRUNC let a developer measure other variants (issue 4 note).
+        let beta: f64 = std::env::var("PE_BETA").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
+        let trunc: f32 = std::env::var("PE_TRUNC").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
+        let cfg = PeConfig { truncate_m: Some(trunc), translation_prior: 0.0, beta, ..Default::default() };
+        eprintln!("loss at GT {:.4}", dstcalib::pose::window_loss(&frames, &gt, &gt.translation(), &cfg));
+        let r = estimate(&frames, &init, &cfg);
+        let before = extrinsic_error(&init, &gt);
+        let after = extrinsic_error(&r.camera_from_lidar, &gt);
+        eprintln!(
+            "seed {seed}: {:.3}° / {:.3} m -> {:.3}° / {:.3} m in {} iterations (loss {:.4} -> {:.4})",
+            before.e_r_deg, before.e_t_m, after.e_r_deg, after.e_t_m, r.iterations, r.loss_initial, r.loss_final
+        );
+        // Rotation converges to ~0.15°; translation stalls at ~5 cm (mostly along the optical
+        // axis): the point-to-point loss's minimum sits there with Q sampled every 4 px.
+        assert!(after.e_r_deg < 0.25 && after.e_t_m < 0.07, "seed {seed}: {after:?}");
+        assert!(after.e_r_deg < before.e_r_deg && after.e_t_m < before.e_t_m);
+        assert!(r.loss_final < r.loss_initial);
+    }
+}
