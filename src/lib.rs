@@ -4,6 +4,7 @@
 //! models and the command line live at the edges. See ARCHITECTURE.md and METHOD.md in
 //! the shared docs for the design and the conventions (`camera_from_lidar`, OpenCV axes).
 
+pub mod calibrate;
 pub mod dar;
 pub mod dar_eval;
 pub mod depth;

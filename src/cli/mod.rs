@@ -1,5 +1,6 @@
 //! The command line. `main` only sets up; each command is a function over parsed args.
 
+mod calibrate;
 mod dar_eval;
 mod overlay;
 mod synth;
@@ -30,6 +31,8 @@ pub enum Command {
     Overlay(overlay::OverlayArgs),
     /// Depth metrics of DAR against least-squares and median scaling over a recording.
     DarEval(dar_eval::DarEvalArgs),
+    /// Calibrate the extrinsic over a window of frames from an initial guess.
+    Calibrate(calibrate::CalibrateArgs),
     /// Write a synthetic recording (KITTI raw layout) from a rig preset.
     Synth(synth::SynthArgs),
 }
@@ -43,15 +46,25 @@ pub fn main() -> ExitCode {
         Command::Overlay(args) => overlay::run(&args),
         Command::DarEval(args) => dar_eval::run(&args),
         Command::Synth(args) => synth::run(&args),
+        Command::Calibrate(args) => calibrate::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<Refused>().is_some() => {
+            eprintln!("refused: {e}");
+            ExitCode::from(3)
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
     }
 }
+
+/// A result was written but not published as converged (exit code 3).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Refused(pub String);
 
 /// Writes bytes atomically: temp file in the same directory, fsync, rename.
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {

@@ -1,0 +1,170 @@
+//! `dstcalib calibrate`: one calibration over a window, written as JSON and YAML with
+//! before/after overlays.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dstcalib::calibrate::{calibrate, CalibrateOptions};
+use dstcalib::depth::{DepthModel, DepthSource, ModelCard};
+use dstcalib::extrinsic_file::read_extrinsic;
+use dstcalib::geometry::{sample_perturbation, undistort_image, PerturbRange, Se3};
+use dstcalib::overlay::{draw_points, stack_vertically};
+use dstcalib::sources::open_source;
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::{Matrix3, Vector3};
+use rand::SeedableRng;
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// The recording, KIND:PATH (see `dstcalib --help`).
+    #[arg(long)]
+    pub source: String,
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Initial extrinsic: `file:PATH` (JSON result or 12/16 numbers), `reference`,
+    /// `reference+perturb:DEG,M` (a seeded draw in that range, see --seed), or
+    /// `identity-axes` (a forward camera at the LiDAR's origin).
+    #[arg(long)]
+    pub init: String,
+    /// Output folder: result.json, result.yaml, overlay.png. Exit code 0 when converged, 3
+    /// when the result is refused (written all the same, with the reason), 1 on errors.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frames in the window.
+    #[arg(long, default_value_t = 30)]
+    pub frames: usize,
+    /// First frame of the window.
+    #[arg(long, default_value_t = 0)]
+    pub start: usize,
+    #[arg(long, conflicts_with = "depth")]
+    pub depth_model: Option<PathBuf>,
+    #[arg(long)]
+    pub model_card: Option<PathBuf>,
+    /// `simulated[:PRESET]` for synthetic recordings.
+    #[arg(long)]
+    pub depth: Option<String>,
+    /// Search a rotation grid first (for initial errors beyond a few degrees).
+    #[arg(long)]
+    pub coarse: bool,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Parses an init spec against the recording's reference.
+pub fn parse_init(spec: &str, reference: Option<Se3>, seed: u64) -> Result<Se3> {
+    let need_ref =
+        || reference.context("this recording has no reference extrinsic: give --init file:PATH or identity-axes");
+    if let Some(path) = spec.strip_prefix("file:") {
+        return Ok(read_extrinsic(std::path::Path::new(path))?);
+    }
+    if spec == "reference" {
+        return need_ref();
+    }
+    if let Some(range) = spec.strip_prefix("reference+perturb:") {
+        let range = PerturbRange::parse(range).map_err(anyhow::Error::msg).context("--init reference+perturb:DEG,M")?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        return Ok(sample_perturbation(&mut rng, range).apply(&need_ref()?));
+    }
+    if spec == "identity-axes" {
+        let r = Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0);
+        return Ok(Se3::from_rt(&r, &Vector3::zeros())?);
+    }
+    bail!("unknown --init {spec:?}: expected file:PATH, reference, reference+perturb:DEG,M or identity-axes")
+}
+
+/// A small YAML writer for the report (maps, lists, numbers, strings, null).
+fn to_yaml(v: &serde_json::Value, indent: usize, out: &mut String) {
+    let pad = "  ".repeat(indent);
+    match v {
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                match x {
+                    serde_json::Value::Object(_) => {
+                        out.push_str(&format!("{pad}{k}:\n"));
+                        to_yaml(x, indent + 1, out);
+                    }
+                    _ => {
+                        out.push_str(&format!("{pad}{k}: "));
+                        to_yaml(x, indent + 1, out);
+                    }
+                }
+            }
+        }
+        serde_json::Value::Array(a) => out.push_str(&format!("{}\n", serde_json::Value::Array(a.clone()))),
+        serde_json::Value::String(s) => out.push_str(&format!("{}\n", serde_json::Value::String(s.clone()))),
+        other => out.push_str(&format!("{other}\n")),
+    }
+}
+
+pub fn run(args: &CalibrateArgs) -> Result<()> {
+    let source =
+        open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
+    if args.start >= source.len() {
+        bail!("--start {} is beyond the recording's {} frames", args.start, source.len());
+    }
+    let first = source.frame(args.start)?;
+    let init = parse_init(&args.init, first.reference.as_ref().map(|r| r.camera_from_lidar), args.seed)?;
+    let mut depth = match (&args.depth_model, &args.depth) {
+        (Some(onnx), _) => {
+            let card = match &args.model_card {
+                Some(p) => ModelCard::read(p)?,
+                None => ModelCard::find_beside(onnx)?.0,
+            };
+            DepthSource::Model(Box::new(DepthModel::load(onnx, card)?))
+        }
+        (None, Some(spec)) => DepthSource::simulated(spec, args.seed)?,
+        (None, None) => bail!("give --depth-model ONNX or --depth simulated[:PRESET]"),
+    };
+    let frames: Vec<usize> = (args.start..source.len().min(args.start + args.frames)).collect();
+    let bar = ProgressBar::new(frames.len() as u64);
+    bar.set_style(
+        ProgressStyle::with_template("calibrate {bar:30} {pos}/{len} frames prepared, {elapsed} {msg}")
+            .expect("valid template"),
+    );
+    let opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
+    bar.set_message("(then the pose estimator runs)");
+    let report = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| bar.inc(1))?;
+    bar.finish_and_clear();
+    let json = serde_json::to_value(&report)?;
+    super::write_atomic(&args.out.join("result.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
+    let mut yaml = String::from(
+        "# dstcalib calibration result; camera_from_lidar maps LiDAR points into the camera (p_c = R p_l + t)\n",
+    );
+    to_yaml(&json, 0, &mut yaml);
+    super::write_atomic(&args.out.join("result.yaml"), yaml.as_bytes())?;
+    // Before (top) and after (bottom) on the first frame.
+    let camera = first.camera.undistorted();
+    let base = undistort_image(&first.camera, &first.image).map_err(anyhow::Error::msg)?;
+    let mut before = base.clone();
+    draw_points(&mut before, &first.points, &init, &camera, 60.0);
+    let mut after = base;
+    draw_points(&mut after, &first.points, &report.final_se3, &camera, 60.0);
+    let mut png = Vec::new();
+    stack_vertically(&[before, after]).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    super::write_atomic(&args.out.join("overlay.png"), &png)?;
+    println!("verdict: {:?} — {}", report.verdict, report.reason);
+    println!(
+        "frames used {} (skipped {}), spread {:.3}° / {:.3} m, depth quality AbsRel {:.3}",
+        report.frames_used,
+        report.frames_skipped,
+        report.spread.max_rotation_deg(),
+        report.spread.max_translation_m(),
+        report.depth_quality_abs_rel
+    );
+    println!(
+        "edge score {:.4} -> {:.4}, MI {:.4} -> {:.4}",
+        report.edge_score_initial, report.edge_score_final, report.mi_initial, report.mi_final
+    );
+    if let (Some(a), Some(b)) = (&report.initial_error_vs_reference, &report.error_vs_reference) {
+        println!("against the reference: {:.3}° / {:.3} m -> {:.3}° / {:.3} m", a.e_r_deg, a.e_t_m, b.e_r_deg, b.e_t_m);
+    }
+    println!(
+        "wrote {} (result.json, result.yaml, overlay.png: before above, after below) in {:.1} s",
+        args.out.display(),
+        report.seconds
+    );
+    if report.verdict != dstcalib::pose::Verdict::Converged {
+        return Err(super::Refused(format!("{:?}: {}", report.verdict, report.reason)).into());
+    }
+    Ok(())
+}

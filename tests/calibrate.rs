@@ -1,0 +1,114 @@
+//! `dstcalib calibrate` end to end: it improves a perturbed synthetic window, writes the
+//! documented files, and refuses scenes it cannot calibrate (exit code 3, with a reason).
+
+mod common;
+
+use std::process::Command;
+
+fn calibrate(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_dstcalib")).arg("calibrate").args(args).output().unwrap()
+}
+
+fn report(dir: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("result.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn calibrate_improves_a_perturbed_synthetic_window() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("cal");
+    let o = calibrate(&[
+        "--source",
+        "synth:kitti-left,seed=1",
+        "--init",
+        "reference+perturb:5,0.5",
+        "--depth",
+        "simulated:ideal",
+        "--frames",
+        "4",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.code() == Some(0) || o.status.code() == Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = report(&out);
+    let before = r["initial_error_vs_reference"]["e_r_deg"].as_f64().unwrap();
+    let after = r["error_vs_reference"]["e_r_deg"].as_f64().unwrap();
+    assert!(after < before, "{before} -> {after}\n{stdout}");
+    for k in ["matrix", "quaternion_wxyz", "translation_m", "euler_zyx_deg"] {
+        assert!(!r["camera_from_lidar"][k].is_null() && !r["lidar_from_camera"][k].is_null(), "{k}");
+    }
+    for k in ["verdict", "reason", "spread", "frames_used", "depth", "edge_score_final", "mi_final"] {
+        assert!(!r[k].is_null(), "{k} missing");
+    }
+    let yaml = std::fs::read_to_string(out.join("result.yaml")).unwrap();
+    assert!(yaml.contains("camera_from_lidar:\n  euler_zyx_deg:"));
+    assert!(image::image_dimensions(out.join("overlay.png")).unwrap() == (1242, 2 * 375 + 6));
+}
+
+/// A camera that looks at the sky sees almost no LiDAR point: refused, not a confident answer.
+#[test]
+fn a_camera_seeing_only_sky_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let mut rig = dstcalib::synth::rig_preset("kitti-left").unwrap();
+    rig.mount.pitch_down_deg = -80.0;
+    let rig_file = tmp.path().join("sky.toml");
+    std::fs::write(&rig_file, toml::to_string(&rig).unwrap()).unwrap();
+    let out = tmp.path().join("cal");
+    let o = calibrate(&[
+        "--source",
+        &format!("synth:{},frames=3", rig_file.display()),
+        "--init",
+        "reference",
+        "--depth",
+        "simulated:ideal",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stdout));
+    let r = report(&out);
+    assert_eq!(r["verdict"], "degenerate-scene", "{r}");
+    assert!(String::from_utf8_lossy(&o.stderr).contains("LiDAR points land in the camera's view"));
+}
+
+/// Empty scans: refused with a reason.
+#[test]
+fn empty_scans_are_refused() {
+    let Some(d) = common::data_dir("empty_scans_are_refused") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("rec");
+    std::fs::create_dir_all(dir.join("lidar")).unwrap();
+    for i in 0..3 {
+        std::fs::write(dir.join(format!("lidar/{i:04}.bin")), b"").unwrap();
+        common::link(
+            &d.join(format!("kitti_raw_2011_09_26/image_02/data/{:010}.png", i)),
+            &dir.join(format!("images/{i:04}.png")),
+        );
+    }
+    std::fs::write(
+        dir.join("calib.toml"),
+        "[camera]\nwidth = 1242\nheight = 375\nfx = 721.5377\nfy = 721.5377\ncx = 609.5593\ncy = 172.854\n[reference]\ncamera-from-lidar = [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27], [0.0, 0.0, 0.0, 1.0]]\n",
+    )
+    .unwrap();
+    let out = tmp.path().join("cal");
+    let o = calibrate(&[
+        "--source",
+        &format!("folder:{}", dir.display()),
+        "--init",
+        "reference",
+        "--depth-model",
+        common::pydnet(&d).to_str().unwrap(),
+        "--model-card",
+        common::pydnet_card().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert_eq!(report(&out)["verdict"], "degenerate-scene");
+}
