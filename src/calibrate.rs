@@ -4,7 +4,7 @@
 
 use crate::dar::{collect_anchors, fit_robust, DarConfig};
 use crate::depth::{DepthSource, RelativeDepth};
-use crate::geometry::{backproject_depth, project_zbuffer, undistort_image, Se3, UndistortMap, ZBuffer};
+use crate::geometry::{backproject_depth, project_zbuffer, Se3, ZBuffer};
 use crate::pose::{
     average, chamfer, coarse_rotation_search, decide, edge_score, estimate, mutual_information, points_in_view,
     self_supervised_score, CameraCloud, CheckFrame, FrameEstimate, PeConfig, PeFrame, Spread, Verdict, VerdictInputs,
@@ -121,12 +121,7 @@ pub fn calibrate(
     for &i in frames {
         let frame = source.frame(i)?;
         reference = reference.or(frame.reference.as_ref().map(|r| r.camera_from_lidar));
-        let camera = frame.camera.undistorted();
-        let image = undistort_image(&frame.camera, &frame.image).map_err(anyhow::Error::msg)?;
-        let truth = match &frame.synthetic {
-            Some(t) if frame.camera.has_distortion() => Some(t.undistorted(&UndistortMap::new(&frame.camera))),
-            other => other.clone(),
-        };
+        let (camera, image, truth) = frame.undistorted().map_err(anyhow::Error::msg)?;
         depth.relative_depth(i, &image, truth.as_ref(), &mut rel)?;
         let landed = project_zbuffer(&frame.points, init, &camera, &mut zb);
         in_view.push(landed as f64);

@@ -4,7 +4,6 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::calibrate::{calibrate, CalibrateOptions};
-use dstcalib::depth::{DepthModel, DepthSource, ModelCard};
 use dstcalib::extrinsic_file::read_extrinsic;
 use dstcalib::geometry::{sample_perturbation, undistort_image, PerturbRange, Se3};
 use dstcalib::overlay::{draw_points, stack_vertically};
@@ -104,17 +103,8 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     }
     let first = source.frame(args.start)?;
     let init = parse_init(&args.init, first.reference.as_ref().map(|r| r.camera_from_lidar), args.seed)?;
-    let mut depth = match (&args.depth_model, &args.depth) {
-        (Some(onnx), _) => {
-            let card = match &args.model_card {
-                Some(p) => ModelCard::read(p)?,
-                None => ModelCard::find_beside(onnx)?.0,
-            };
-            DepthSource::Model(Box::new(DepthModel::load(onnx, card)?))
-        }
-        (None, Some(spec)) => DepthSource::simulated(spec, args.seed)?,
-        (None, None) => bail!("give --depth-model ONNX or --depth simulated[:PRESET]"),
-    };
+    let mut depth =
+        super::open_depth(args.depth_model.as_deref(), args.model_card.as_deref(), args.depth.as_deref(), args.seed)?;
     let frames: Vec<usize> = (args.start..source.len().min(args.start + args.frames)).collect();
     let bar = ProgressBar::new(frames.len() as u64);
     bar.set_style(

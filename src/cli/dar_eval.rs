@@ -4,8 +4,8 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::dar::DarConfig;
 use dstcalib::dar_eval::{format_table, perturbed_extrinsic, DarEvalReport, DarEvaluator};
-use dstcalib::depth::{DepthModel, DepthSource, ModelCard, RelativeDepth};
-use dstcalib::geometry::{undistort_image, PerturbRange, UndistortMap};
+use dstcalib::depth::RelativeDepth;
+use dstcalib::geometry::PerturbRange;
 use dstcalib::sources::open_source;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -48,18 +48,8 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
     let range = PerturbRange::parse(&args.perturb_range).map_err(anyhow::Error::msg).context("--perturb-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
-    let mut depth = match (&args.depth_model, &args.depth) {
-        (Some(onnx), _) => {
-            let card = match &args.model_card {
-                Some(p) => ModelCard::read(p)?,
-                None => ModelCard::find_beside(onnx)?.0,
-            };
-            eprintln!("loading and optimising {} ...", onnx.display());
-            DepthSource::Model(Box::new(DepthModel::load(onnx, card)?))
-        }
-        (None, Some(spec)) => DepthSource::simulated(spec, args.seed)?,
-        (None, None) => bail!("give --depth-model ONNX or --depth simulated[:PRESET]"),
-    };
+    let mut depth =
+        super::open_depth(args.depth_model.as_deref(), args.model_card.as_deref(), args.depth.as_deref(), args.seed)?;
     let n = args.frames.unwrap_or(source.len()).min(source.len());
     if n == 0 {
         bail!("{} has no frames", source.describe());
@@ -77,13 +67,7 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
         let Some(reference) = frame.reference.as_ref().map(|r| r.camera_from_lidar) else {
             bail!("{} frame {i} has no reference extrinsic: dar-eval needs one", source.describe());
         };
-        let camera = frame.camera.undistorted();
-        let image = undistort_image(&frame.camera, &frame.image).map_err(anyhow::Error::msg)?;
-        // Synthetic truth of a distorted camera lives on the distorted grid: move it too.
-        let truth = match &frame.synthetic {
-            Some(t) if frame.camera.has_distortion() => Some(t.undistorted(&UndistortMap::new(&frame.camera))),
-            other => other.clone(),
-        };
+        let (camera, image, truth) = frame.undistorted().map_err(anyhow::Error::msg)?;
         let start = Instant::now();
         depth
             .relative_depth(i, &image, truth.as_ref(), &mut relative)

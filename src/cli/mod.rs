@@ -61,6 +61,29 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// The depth source a command was given: `--depth-model ONNX [--model-card CARD]` or
+/// `--depth simulated[:PRESET]`.
+pub fn open_depth(
+    depth_model: Option<&std::path::Path>,
+    model_card: Option<&std::path::Path>,
+    depth: Option<&str>,
+    seed: u64,
+) -> anyhow::Result<dstcalib::depth::DepthSource> {
+    use dstcalib::depth::{DepthModel, DepthSource, ModelCard};
+    match (depth_model, depth) {
+        (Some(onnx), _) => {
+            let card = match model_card {
+                Some(p) => ModelCard::read(p)?,
+                None => ModelCard::find_beside(onnx)?.0,
+            };
+            eprintln!("loading and optimising {} ...", onnx.display());
+            Ok(DepthSource::Model(Box::new(DepthModel::load(onnx, card)?)))
+        }
+        (None, Some(spec)) => Ok(DepthSource::simulated(spec, seed)?),
+        (None, None) => anyhow::bail!("give --depth-model ONNX or --depth simulated[:PRESET]"),
+    }
+}
+
 /// A result was written but not published as converged (exit code 3).
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]

@@ -62,6 +62,22 @@ pub struct Frame {
     pub synthetic: Option<crate::synth::SyntheticTruth>,
 }
 
+impl Frame {
+    /// The frame as an undistorted pinhole camera sees it: the camera without distortion, the
+    /// image resampled, and the synthetic truth (if any) moved to the same grid. Frames
+    /// without distortion come back unchanged (one copy of the image).
+    pub fn undistorted(&self) -> Result<(PinholeCamera, RgbImage, Option<crate::synth::SyntheticTruth>), String> {
+        let image = crate::geometry::undistort_image(&self.camera, &self.image)?;
+        let truth = match &self.synthetic {
+            Some(t) if self.camera.has_distortion() => {
+                Some(t.undistorted(&crate::geometry::UndistortMap::new(&self.camera)))
+            }
+            other => other.clone(),
+        };
+        Ok((self.camera.undistorted(), image, truth))
+    }
+}
+
 /// A recording that yields frames by index.
 pub trait Source: Send + Sync {
     /// `KIND:PATH (camera)`, for messages.
