@@ -179,3 +179,44 @@ pub fn mutual_information(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Opt
     }
     Some(mi)
 }
+
+/// Rotation-only refinement that maximises mutual information over the window: coordinate
+/// search over yaw, pitch and roll (camera axes, rotating about the camera centre) with
+/// steps from `start_step_deg` halving down to `min_step_deg`. Translation is kept: MI does
+/// not constrain it (METHOD §7: 1.92° -> 0.82° in rotation, translation not improved).
+pub fn refine_rotation_mi(frames: &[CheckFrame], init: &Se3, start_step_deg: f64, min_step_deg: f64) -> Se3 {
+    let Some(mut best) = mutual_information(frames, init) else { return *init };
+    let mut t = *init;
+    let mut step = start_step_deg;
+    while step >= min_step_deg {
+        let mut improved = true;
+        while improved {
+            improved = false;
+            for axis in 0..3 {
+                for sign in [-1.0, 1.0] {
+                    let mut d = [0.0f64; 3];
+                    d[axis] = sign * step;
+                    let delta = crate::geometry::Perturbation {
+                        yaw_deg: d[0],
+                        pitch_deg: d[1],
+                        roll_deg: d[2],
+                        translation_m: [0.0; 3],
+                    }
+                    .to_se3();
+                    let centre = -(t.rotation().inverse() * t.translation());
+                    let r = delta.rotation() * t.rotation();
+                    let candidate = Se3::from_parts(r, -(r * centre));
+                    if let Some(mi) = mutual_information(frames, &candidate) {
+                        if mi > best {
+                            best = mi;
+                            t = candidate;
+                            improved = true;
+                        }
+                    }
+                }
+            }
+        }
+        step /= 2.0;
+    }
+    t
+}
