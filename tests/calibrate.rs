@@ -112,3 +112,51 @@ fn empty_scans_are_refused() {
     );
     assert_eq!(report(&out)["verdict"], "degenerate-scene");
 }
+
+/// `eval` writes the documented JSON keys, reads an LCCNet CSV, and refuses pathways that
+/// need the learned model with a reason.
+#[test]
+fn eval_writes_the_documented_json() {
+    let tmp = tempfile::tempdir().unwrap();
+    let csv = tmp.path().join("p.csv");
+    std::fs::write(&csv, "id,tx,ty,tz,rx,ry,rz\n0,0.05,0.02,0.0,0.005,0.02,-0.01\n1,-0.1,0.0,0.03,-0.01,0.0,0.01\n")
+        .unwrap();
+    let json = tmp.path().join("e.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args([
+            "eval",
+            "--source",
+            "synth:kitti-left,seed=2",
+            "--depth",
+            "simulated:ideal",
+            "--trials",
+            "2",
+            "--window",
+            "3",
+            "--perturbations",
+        ])
+        .arg(&csv)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["trials"], 2);
+    for k in ["e_r_deg", "e_t_m", "geodesic_deg", "init_e_r_deg", "init_e_t_m"] {
+        assert!(v[k]["mean"].is_number() && v[k]["median"].is_number(), "{k}");
+    }
+    for k in ["yaw_deg", "pitch_deg", "roll_deg", "x_m", "y_m", "z_m"] {
+        assert!(v["per_axis"][k]["mean"].is_number(), "{k}");
+    }
+    for k in ["improved_fraction", "refused_fraction", "worse_but_converged", "seconds_per_frame"] {
+        assert!(v[k].is_number(), "{k}");
+    }
+    // Row 0: 0.02 rad yaw etc. -> the initial error is that of the CSV row.
+    assert!(v["init_e_r_deg"]["mean"].as_f64().unwrap() > 0.5);
+    let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("issue 5"));
+}

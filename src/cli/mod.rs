@@ -2,6 +2,7 @@
 
 mod calibrate;
 mod dar_eval;
+mod eval;
 mod overlay;
 mod synth;
 
@@ -33,6 +34,8 @@ pub enum Command {
     DarEval(dar_eval::DarEvalArgs),
     /// Calibrate the extrinsic over a window of frames from an initial guess.
     Calibrate(calibrate::CalibrateArgs),
+    /// The paper's evaluation protocol: seeded (or CSV) initial errors, one calibration each.
+    Eval(eval::EvalArgs),
     /// Write a synthetic recording (KITTI raw layout) from a rig preset.
     Synth(synth::SynthArgs),
 }
@@ -47,6 +50,7 @@ pub fn main() -> ExitCode {
         Command::DarEval(args) => dar_eval::run(&args),
         Command::Synth(args) => synth::run(&args),
         Command::Calibrate(args) => calibrate::run(&args),
+        Command::Eval(args) => eval::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

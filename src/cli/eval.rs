@@ -1,0 +1,209 @@
+//! `dstcalib eval`: the paper's protocol — trials from seeded perturbations (or an
+//! LCCNet-style CSV), each a calibration over a window, summarised in the paper's table.
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dstcalib::calibrate::{calibrate, CalibrateOptions};
+use dstcalib::geometry::{sample_perturbation, PerturbRange, Perturbation};
+use dstcalib::metrics::ExtrinsicError;
+use dstcalib::pose::Verdict;
+use dstcalib::sources::open_source;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use serde_json::json;
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    #[arg(long)]
+    pub source: String,
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// pe (self-supervised pose estimator); sb, sb-star, pe-sb-star need the learned model (issue 5).
+    #[arg(long, default_value = "pe")]
+    pub pathway: String,
+    /// Initial error range DEG,M (per axis, METHOD §0 weights).
+    #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
+    pub init_range: String,
+    /// Compose two draws (the paper's 2*[...] setting).
+    #[arg(long)]
+    pub double: bool,
+    #[arg(long, default_value_t = 10)]
+    pub trials: usize,
+    /// Frames per calibration window.
+    #[arg(long, default_value_t = 30)]
+    pub window: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[arg(long, conflicts_with = "depth")]
+    pub depth_model: Option<PathBuf>,
+    #[arg(long)]
+    pub model_card: Option<PathBuf>,
+    #[arg(long)]
+    pub depth: Option<String>,
+    /// LCCNet-style CSV (id,tx,ty,tz,rx,ry,rz in metres/radians): trial k uses row k.
+    #[arg(long)]
+    pub perturbations: Option<PathBuf>,
+    #[arg(long)]
+    pub coarse: bool,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+fn read_csv(path: &std::path::Path) -> Result<Vec<Perturbation>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let v: Vec<f64> = line
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .with_context(|| format!("{} line {}: expected numbers id,tx,ty,tz,rx,ry,rz", path.display(), n + 1))?;
+        if v.len() != 7 {
+            bail!("{} line {}: {} columns, expected 7 (id,tx,ty,tz,rx,ry,rz)", path.display(), n + 1, v.len());
+        }
+        out.push(Perturbation::from_lccnet([v[1], v[2], v[3]], [v[4], v[5], v[6]]));
+    }
+    Ok(out)
+}
+
+fn stats(v: &[f64]) -> serde_json::Value {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let mean = if s.is_empty() { f64::NAN } else { s.iter().sum::<f64>() / s.len() as f64 };
+    let median = if s.is_empty() { f64::NAN } else { s[s.len() / 2] };
+    json!({"mean": mean, "median": median})
+}
+
+pub fn run(args: &EvalArgs) -> Result<()> {
+    if args.pathway != "pe" {
+        bail!(
+            "pathway {:?} needs the learned evaluation module, which ships with issue 5; available now: pe",
+            args.pathway
+        );
+    }
+    let range = PerturbRange::parse(&args.init_range).map_err(anyhow::Error::msg).context("--init-range")?;
+    let source =
+        open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
+    let reference = source
+        .frame(0)?
+        .reference
+        .map(|r| r.camera_from_lidar)
+        .context("eval needs a recording with a reference extrinsic")?;
+    let csv = args.perturbations.as_deref().map(read_csv).transpose()?;
+    if let Some(rows) = &csv {
+        if rows.len() < args.trials {
+            bail!(
+                "{} has {} rows, --trials asks for {}",
+                args.perturbations.as_ref().unwrap().display(),
+                rows.len(),
+                args.trials
+            );
+        }
+    }
+    let mut depth =
+        super::open_depth(args.depth_model.as_deref(), args.model_card.as_deref(), args.depth.as_deref(), args.seed)?;
+    let frames: Vec<usize> = (0..source.len().min(args.window)).collect();
+    let opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
+    let bar = ProgressBar::new(args.trials as u64);
+    bar.set_style(
+        ProgressStyle::with_template("eval {bar:30} {pos}/{len} trials, {elapsed} ({eta} left) {msg}")
+            .expect("valid template"),
+    );
+    let mut finals: Vec<ExtrinsicError> = Vec::new();
+    let mut inits: Vec<ExtrinsicError> = Vec::new();
+    let mut verdicts = Vec::new();
+    let mut seconds = 0.0;
+    for k in 0..args.trials {
+        let delta = match &csv {
+            Some(rows) => rows[k].to_se3(),
+            None => {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed.wrapping_add(k as u64));
+                let a = sample_perturbation(&mut rng, range).to_se3();
+                if args.double {
+                    sample_perturbation(&mut rng, range).to_se3() * a
+                } else {
+                    a
+                }
+            }
+        };
+        let init = delta * reference;
+        let r = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {})?;
+        seconds += r.seconds;
+        inits.push(r.initial_error_vs_reference.expect("reference known"));
+        finals.push(r.error_vs_reference.expect("reference known"));
+        verdicts.push(r.verdict);
+        bar.set_message(format!("last: {:.2}° -> {:.2}° ({:?})", inits[k].e_r_deg, finals[k].e_r_deg, r.verdict));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let n = args.trials.max(1) as f64;
+    let col = |f: fn(&ExtrinsicError) -> f64| finals.iter().map(f).collect::<Vec<f64>>();
+    let improved = finals.iter().zip(&inits).filter(|(f, i)| f.e_r_deg < i.e_r_deg).count();
+    let refused = verdicts.iter().filter(|v| **v != Verdict::Converged).count();
+    let worse_but_converged = finals
+        .iter()
+        .zip(&inits)
+        .zip(&verdicts)
+        .filter(|((f, i), v)| **v == Verdict::Converged && (f.e_r_deg > i.e_r_deg || f.e_t_m > i.e_t_m))
+        .count();
+    let report = json!({
+        "trials": args.trials,
+        "pathway": args.pathway,
+        "source": source.describe(),
+        "init_range": format!("{}[±{}°, ±{} m]", if args.double { "2*" } else { "" }, range.rotation_deg, range.translation_m),
+        "e_r_deg": stats(&col(|e| e.e_r_deg)),
+        "e_t_m": stats(&col(|e| e.e_t_m)),
+        "per_axis": {
+            "yaw_deg": stats(&col(|e| e.yaw_deg.abs())), "pitch_deg": stats(&col(|e| e.pitch_deg.abs())), "roll_deg": stats(&col(|e| e.roll_deg.abs())),
+            "x_m": stats(&col(|e| e.x_m.abs())), "y_m": stats(&col(|e| e.y_m.abs())), "z_m": stats(&col(|e| e.z_m.abs())),
+        },
+        "geodesic_deg": stats(&col(|e| e.geodesic_deg)),
+        "init_e_r_deg": stats(&inits.iter().map(|e| e.e_r_deg).collect::<Vec<_>>()),
+        "init_e_t_m": stats(&inits.iter().map(|e| e.e_t_m).collect::<Vec<_>>()),
+        "improved_fraction": improved as f64 / n,
+        "refused_fraction": refused as f64 / n,
+        "worse_but_converged": worse_but_converged,
+        "seconds_per_frame": seconds / (n * frames.len().max(1) as f64),
+        "verdicts": verdicts,
+    });
+    let g = |k: &str, s: &str| report[k][s].as_f64().unwrap_or(f64::NAN);
+    let a = |k: &str, s: &str| report["per_axis"][k][s].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "eval: {} trials, pathway {}, {}, init {}",
+        args.trials,
+        args.pathway,
+        source.describe(),
+        report["init_range"]
+    );
+    println!(
+        "{:<7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}",
+        "", "e_r(°)", "e_t(m)", "yaw", "pitch", "roll", "x", "y", "z"
+    );
+    for s in ["mean", "median"] {
+        println!(
+            "{:<7} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3}",
+            s,
+            g("e_r_deg", s),
+            g("e_t_m", s),
+            a("yaw_deg", s),
+            a("pitch_deg", s),
+            a("roll_deg", s),
+            a("x_m", s),
+            a("y_m", s),
+            a("z_m", s)
+        );
+    }
+    println!(
+        "initial e_r {:.3}° / e_t {:.3} m (mean); improved {}/{}, refused {}/{}, worse but converged {}; {:.2} s per frame",
+        g("init_e_r_deg", "mean"), g("init_e_t_m", "mean"), improved, args.trials, refused, args.trials, worse_but_converged, report["seconds_per_frame"].as_f64().unwrap_or(0.0)
+    );
+    if let Some(p) = &args.json {
+        super::write_atomic(p, serde_json::to_string_pretty(&report)?.as_bytes())?;
+        eprintln!("wrote {}", p.display());
+    }
+    Ok(())
+}
