@@ -45,6 +45,11 @@ pub struct CalibrateArgs {
     /// Search a rotation grid first (for initial errors beyond a few degrees).
     #[arg(long)]
     pub coarse: bool,
+    /// Weight of the squared translation prior |t - t_init|² (the paper's L_tini); 0 lets
+    /// translation move freely (default: measured in the issue-4 note, a prior of 1 holds a
+    /// wrong initial translation and bends the rotation to fit it).
+    #[arg(long, default_value_t = 0.0)]
+    pub translation_prior: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -111,7 +116,8 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
         ProgressStyle::with_template("calibrate {bar:30} {pos}/{len} frames prepared, {elapsed} {msg}")
             .expect("valid template"),
     );
-    let opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
+    let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
+    opts.pe.translation_prior = args.translation_prior;
     bar.set_message("(then the pose estimator runs)");
     let report = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| bar.inc(1))?;
     bar.finish_and_clear();

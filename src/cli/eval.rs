@@ -46,6 +46,11 @@ pub struct EvalArgs {
     pub perturbations: Option<PathBuf>,
     #[arg(long)]
     pub coarse: bool,
+    /// Weight of the squared translation prior |t - t_init|² (the paper's L_tini); 0 lets
+    /// translation move freely (default: measured in the issue-4 note, a prior of 1 holds a
+    /// wrong initial translation and bends the rotation to fit it).
+    #[arg(long, default_value_t = 0.0)]
+    pub translation_prior: f64,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -107,7 +112,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let mut depth =
         super::open_depth(args.depth_model.as_deref(), args.model_card.as_deref(), args.depth.as_deref(), args.seed)?;
     let frames: Vec<usize> = (0..source.len().min(args.window)).collect();
-    let opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
+    let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
+    opts.pe.translation_prior = args.translation_prior;
     let bar = ProgressBar::new(args.trials as u64);
     bar.set_style(
         ProgressStyle::with_template("eval {bar:30} {pos}/{len} trials, {elapsed} ({eta} left) {msg}")
