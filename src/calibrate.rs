@@ -25,6 +25,8 @@ pub struct CalibrateOptions {
     pub coarse_search: bool,
     pub keep_fraction: f64,
     pub limits: VerdictLimits,
+    /// The edge score must rise by more than this for a moved camera centre to be published.
+    pub translation_check_margin: f64,
 }
 
 impl Default for CalibrateOptions {
@@ -36,6 +38,7 @@ impl Default for CalibrateOptions {
             coarse_search: false,
             keep_fraction: 0.3,
             limits: VerdictLimits::default(),
+            translation_check_margin: 0.0005,
         }
     }
 }
@@ -87,6 +90,9 @@ pub struct CalibrationReport {
     pub error_vs_reference: Option<crate::metrics::ExtrinsicError>,
     pub initial_error_vs_reference: Option<crate::metrics::ExtrinsicError>,
     pub seconds: f64,
+    /// Whether the camera centre moved (false: the estimator's translation was not supported
+    /// by the edge check and the initial camera centre was kept).
+    pub translation_updated: bool,
     #[serde(skip)]
     pub final_se3: Se3,
 }
@@ -173,7 +179,17 @@ pub fn calibrate(
         }
     }
     let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
-    let final_se3 = averaged.as_ref().map_or(*init, |a| a.camera_from_lidar);
+    let estimated = averaged.as_ref().map_or(*init, |a| a.camera_from_lidar);
+    // Translation is what the Chamfer estimator gets wrong (issue 4 note): publish a moved
+    // camera centre only if the depth-free edge check prefers it to the same rotation with
+    // the initial camera centre; otherwise keep the initial centre.
+    let init_centre = -(init.rotation().inverse() * init.translation());
+    let rotation_only = Se3::from_parts(estimated.rotation(), -(estimated.rotation() * init_centre));
+    let translation_updated = match (edge_score(&checks, &estimated), edge_score(&checks, &rotation_only)) {
+        (Some(full), Some(rot)) => full > rot + opts.translation_check_margin,
+        _ => false,
+    };
+    let final_se3 = if translation_updated { estimated } else { rotation_only };
     let spread = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
     let edge_i = edge_score(&checks, init).unwrap_or(f64::NAN);
     let edge_f = edge_score(&checks, &final_se3).unwrap_or(f64::NAN);
@@ -210,6 +226,7 @@ pub fn calibrate(
         error_vs_reference: reference.map(|r| crate::metrics::extrinsic_error(&final_se3, &r)),
         initial_error_vs_reference: reference.map(|r| crate::metrics::extrinsic_error(init, &r)),
         seconds: start.elapsed().as_secs_f64(),
+        translation_updated,
         final_se3,
     })
 }
