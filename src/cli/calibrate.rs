@@ -35,13 +35,8 @@ pub struct CalibrateArgs {
     /// First frame of the window.
     #[arg(long, default_value_t = 0)]
     pub start: usize,
-    #[arg(long, conflicts_with = "depth")]
-    pub depth_model: Option<PathBuf>,
-    #[arg(long)]
-    pub model_card: Option<PathBuf>,
-    /// `simulated[:PRESET]` for synthetic recordings.
-    #[arg(long)]
-    pub depth: Option<String>,
+    #[command(flatten)]
+    pub depth: super::DepthArgs,
     /// Search a rotation grid first (for initial errors beyond a few degrees).
     #[arg(long)]
     pub coarse: bool,
@@ -108,8 +103,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     }
     let first = source.frame(args.start)?;
     let init = parse_init(&args.init, first.reference.as_ref().map(|r| r.camera_from_lidar), args.seed)?;
-    let mut depth =
-        super::open_depth(args.depth_model.as_deref(), args.model_card.as_deref(), args.depth.as_deref(), args.seed)?;
+    let mut depth = args.depth.open(args.seed)?;
     let frames: Vec<usize> = (args.start..source.len().min(args.start + args.frames)).collect();
     let bar = ProgressBar::new(frames.len() as u64);
     bar.set_style(

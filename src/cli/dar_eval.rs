@@ -18,15 +18,8 @@ pub struct DarEvalArgs {
     pub source: String,
     #[arg(long)]
     pub camera: Option<String>,
-    /// The depth network (ONNX). Its model card is X.toml or X.card.toml beside it, or --model-card.
-    #[arg(long, required_unless_present = "depth", conflicts_with = "depth")]
-    pub depth_model: Option<PathBuf>,
-    /// `simulated[:PRESET]` (ideal, good, weak; default good): the synthetic world's simulated
-    /// monocular depth instead of a network (synthetic recordings only).
-    #[arg(long)]
-    pub depth: Option<String>,
-    #[arg(long)]
-    pub model_card: Option<PathBuf>,
+    #[command(flatten)]
+    pub depth: super::DepthArgs,
     /// Frames to evaluate (default: all).
     #[arg(long)]
     pub frames: Option<usize>,
@@ -48,8 +41,7 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
     let range = PerturbRange::parse(&args.perturb_range).map_err(anyhow::Error::msg).context("--perturb-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
-    let mut depth =
-        super::open_depth(args.depth_model.as_deref(), args.model_card.as_deref(), args.depth.as_deref(), args.seed)?;
+    let mut depth = args.depth.open(args.seed)?;
     let n = args.frames.unwrap_or(source.len()).min(source.len());
     if n == 0 {
         bail!("{} has no frames", source.describe());

@@ -35,12 +35,8 @@ pub struct EvalArgs {
     pub window: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    #[arg(long, conflicts_with = "depth")]
-    pub depth_model: Option<PathBuf>,
-    #[arg(long)]
-    pub model_card: Option<PathBuf>,
-    #[arg(long)]
-    pub depth: Option<String>,
+    #[command(flatten)]
+    pub depth: super::DepthArgs,
     /// LCCNet-style CSV (id,tx,ty,tz,rx,ry,rz in metres/radians): trial k uses row k.
     #[arg(long)]
     pub perturbations: Option<PathBuf>,
@@ -109,8 +105,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             );
         }
     }
-    let mut depth =
-        super::open_depth(args.depth_model.as_deref(), args.model_card.as_deref(), args.depth.as_deref(), args.seed)?;
+    let mut depth = args.depth.open(args.seed)?;
     let frames: Vec<usize> = (0..source.len().min(args.window)).collect();
     let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
     opts.pe.translation_prior = args.translation_prior;

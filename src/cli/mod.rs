@@ -65,26 +65,35 @@ pub fn main() -> ExitCode {
     }
 }
 
-/// The depth source a command was given: `--depth-model ONNX [--model-card CARD]` or
-/// `--depth simulated[:PRESET]`.
-pub fn open_depth(
-    depth_model: Option<&std::path::Path>,
-    model_card: Option<&std::path::Path>,
-    depth: Option<&str>,
-    seed: u64,
-) -> anyhow::Result<dstcalib::depth::DepthSource> {
-    use dstcalib::depth::{DepthModel, DepthSource, ModelCard};
-    match (depth_model, depth) {
-        (Some(onnx), _) => {
-            let card = match model_card {
-                Some(p) => ModelCard::read(p)?,
-                None => ModelCard::find_beside(onnx)?.0,
-            };
-            eprintln!("loading and optimising {} ...", onnx.display());
-            Ok(DepthSource::Model(Box::new(DepthModel::load(onnx, card)?)))
+/// Where a command's relative depth comes from (shared by dar-eval, calibrate, eval).
+#[derive(Debug, clap::Args)]
+pub struct DepthArgs {
+    /// The depth network (ONNX). Its model card is X.toml or X.card.toml beside it, or --model-card.
+    #[arg(long, required_unless_present = "depth", conflicts_with = "depth")]
+    pub depth_model: Option<std::path::PathBuf>,
+    #[arg(long)]
+    pub model_card: Option<std::path::PathBuf>,
+    /// `simulated[:PRESET]` (ideal, good, weak; default good): the synthetic world's simulated
+    /// monocular depth instead of a network (synthetic recordings only).
+    #[arg(long)]
+    pub depth: Option<String>,
+}
+
+impl DepthArgs {
+    pub fn open(&self, seed: u64) -> anyhow::Result<dstcalib::depth::DepthSource> {
+        use dstcalib::depth::{DepthModel, DepthSource, ModelCard};
+        match (&self.depth_model, &self.depth) {
+            (Some(onnx), _) => {
+                let card = match &self.model_card {
+                    Some(p) => ModelCard::read(p)?,
+                    None => ModelCard::find_beside(onnx)?.0,
+                };
+                eprintln!("loading and optimising {} ...", onnx.display());
+                Ok(DepthSource::Model(Box::new(DepthModel::load(onnx, card)?)))
+            }
+            (None, Some(spec)) => Ok(DepthSource::simulated(spec, seed)?),
+            (None, None) => anyhow::bail!("give --depth-model ONNX or --depth simulated[:PRESET]"),
         }
-        (None, Some(spec)) => Ok(DepthSource::simulated(spec, seed)?),
-        (None, None) => anyhow::bail!("give --depth-model ONNX or --depth simulated[:PRESET]"),
     }
 }
 
