@@ -79,11 +79,7 @@ impl Prepared {
                     _ => (0.0, 1.0),
                 };
                 let b = shape.bounds_xy();
-                let (z0, z1) = match *shape {
-                    Shape::Box { centre, half, .. } => (centre[2] - half[2], centre[2] + half[2]),
-                    Shape::Cylinder { base, height, .. } => (base[2], base[2] + height),
-                    Shape::Sphere { centre, radius } => (centre[2] - radius, centre[2] + radius),
-                };
+                let (z0, z1) = shape.bounds_z();
                 Prepared::Other(*shape, s, c, [b[0], b[1], z0], [b[2], b[3], z1])
             }
         }
@@ -171,14 +167,7 @@ impl Tracer {
             }
         }
         let n = prims.len();
-        let max_z = prims
-            .iter()
-            .map(|p| match p.shape {
-                Shape::Box { centre, half, .. } => centre[2] + half[2],
-                Shape::Cylinder { base, height, .. } => base[2] + height,
-                Shape::Sphere { centre, radius } => centre[2] + radius,
-            })
-            .fold(0.0f32, f32::max);
+        let max_z = prims.iter().map(|p| p.shape.bounds_z().1).fold(0.0f32, f32::max);
         Self {
             max_z,
             prepared: prims.iter().map(|p| Prepared::new(&p.shape)).collect(),

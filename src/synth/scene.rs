@@ -76,6 +76,15 @@ pub enum Shape {
 }
 
 impl Shape {
+    /// Vertical extent: (bottom, top).
+    pub fn bounds_z(&self) -> (f32, f32) {
+        match *self {
+            Shape::Box { centre, half, .. } => (centre[2] - half[2], centre[2] + half[2]),
+            Shape::Cylinder { base, height, .. } => (base[2], base[2] + height),
+            Shape::Sphere { centre, radius } => (centre[2] - radius, centre[2] + radius),
+        }
+    }
+
     /// Axis-aligned bounds in x, y: (min_x, min_y, max_x, max_y).
     pub fn bounds_xy(&self) -> [f32; 4] {
         match *self {
