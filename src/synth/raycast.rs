@@ -309,31 +309,8 @@ fn intersect_with(shape: &Shape, o: [f32; 3], d: [f32; 3], s: f32, c: f32) -> Op
             let p = [o[0] - centre[0], o[1] - centre[1], o[2] - centre[2]];
             let lo = [c * p[0] + s * p[1], -s * p[0] + c * p[1], p[2]];
             let ld = [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]];
-            let mut t_near = f32::NEG_INFINITY;
-            let mut t_far = f32::INFINITY;
-            let mut axis = 0;
-            for k in 0..3 {
-                if ld[k].abs() < 1e-12 {
-                    if lo[k].abs() > half[k] {
-                        return None;
-                    }
-                    continue;
-                }
-                let inv = 1.0 / ld[k];
-                let mut t1 = (-half[k] - lo[k]) * inv;
-                let mut t2 = (half[k] - lo[k]) * inv;
-                if t1 > t2 {
-                    std::mem::swap(&mut t1, &mut t2);
-                }
-                if t1 > t_near {
-                    t_near = t1;
-                    axis = k;
-                }
-                t_far = t_far.min(t2);
-                if t_near > t_far {
-                    return None;
-                }
-            }
+            let inv = [1.0 / ld[0], 1.0 / ld[1], 1.0 / ld[2]];
+            let (t_near, axis) = slab_entry(&[-half[0], -half[1], -half[2]], &half, lo, inv, f32::INFINITY)?;
             if t_near <= EPS {
                 return None;
             }
