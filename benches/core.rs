@@ -35,8 +35,7 @@ fn bench_dar(c: &mut Criterion) {
     let frame = kitti_frame();
     let reference = frame.reference.as_ref().unwrap().camera_from_lidar;
     let card =
-        ModelCard::read(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/mobile_pydnet_kitti.toml"))
-            .unwrap();
+        ModelCard::read(&PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pydnet_card.toml")).unwrap();
     let mut model = DepthModel::load(&data().join("../models/mobile_pydnet_kitti.onnx"), card).unwrap();
     let mut rel = RelativeDepth::default();
     model.relative_depth(&frame.image, &mut rel).unwrap();

@@ -21,8 +21,7 @@ fn main() {
         .map(|(i, d)| if *d > 0.0 { (1.0 - 1.0 / d).clamp(0.0, 1.0) } else { (i % 1000) as f32 / 1000.0 })
         .collect();
     if std::env::args().any(|a| a == "--with-model") {
-        let card =
-            dstcalib::depth::ModelCard::read(std::path::Path::new("tests/fixtures/mobile_pydnet_kitti.toml")).unwrap();
+        let card = dstcalib::depth::ModelCard::read(std::path::Path::new("tests/fixtures/pydnet_card.toml")).unwrap();
         let mut model =
             dstcalib::depth::DepthModel::load(&data.join("../models/mobile_pydnet_kitti.onnx"), card).unwrap();
         model.relative_depth(&frame.image, &mut dstcalib::depth::RelativeDepth::default()).unwrap();

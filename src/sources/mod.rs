@@ -6,6 +6,7 @@
 //! `camera_from_lidar` with its convention named.
 
 mod error;
+mod float_points;
 mod folder;
 mod image_io;
 mod kitti;
@@ -15,9 +16,9 @@ mod nuscenes;
 mod opencalib;
 pub mod pcd;
 mod synth_source;
-mod velodyne;
 
 pub use error::SourceError;
+pub use float_points::{read_float_points, read_kitti_bin};
 pub use folder::{FolderCalib, FolderSource};
 pub use image_io::load_rgb;
 pub use kitti::{KittiObject, KittiOdometry, KittiRaw};
@@ -25,7 +26,6 @@ pub use kitti_calib::CalibFile;
 pub use nuscenes::NuScenesSample;
 pub use opencalib::OpenCalibSource;
 pub use synth_source::{read_synthetic_truth, write_synthetic_truth, SynthSource};
-pub use velodyne::{read_float_points, read_kitti_bin};
 
 use crate::geometry::{PinholeCamera, Se3};
 use image::RgbImage;

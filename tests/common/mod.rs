@@ -27,7 +27,7 @@ pub fn pydnet(data: &std::path::Path) -> PathBuf {
 }
 
 pub fn pydnet_card() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/mobile_pydnet_kitti.toml")
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pydnet_card.toml")
 }
 
 /// Symlinks `src` at `dst`, creating parents.
