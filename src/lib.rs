@@ -13,8 +13,11 @@ pub mod extrinsic_file;
 pub mod geometry;
 pub mod metrics;
 pub mod overlay;
+pub mod pipeline;
 pub mod pose;
 pub mod sources;
+pub mod stages;
 pub mod synth;
+pub mod transport;
 
 pub use ipc_schemas::PointXYZI;

@@ -1,0 +1,143 @@
+//! The stages on threads joined by bounded crossbeam channels (ARCHITECTURE.md,
+//! `--single-process`): ingest -> depth -> refine -> infer -> average, with each window's
+//! converged result fed back to refine as the current extrinsic. The same stage structs run
+//! sequentially in [`crate::calibrate::calibrate`] and as processes over iceoryx2.
+
+use crate::calibrate::{CalibrateOptions, CalibrationReport, SensorFrame};
+use crate::dar::DarConfig;
+use crate::depth::{DepthSource, RelativeDepth};
+use crate::geometry::Se3;
+use crate::pose::Verdict;
+use crate::sources::Source;
+use crate::stages::{
+    AverageStage, DepthInput, DepthStage, FrameFeatures, InferInput, InferStage, MetricDepth, RefineInput, RefineStage,
+};
+use crate::transport::{channel, drive, Outbox, Policy, StageStats};
+use std::sync::{Arc, Mutex};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PipelineConfig {
+    /// Frames per window; each window ends in a result.
+    pub window_frames: usize,
+    pub policy: Policy,
+    /// Queue length between stages.
+    pub capacity: usize,
+}
+
+/// What a threaded run produced.
+pub struct PipelineRun {
+    /// One report per window, in order.
+    pub reports: Vec<CalibrationReport>,
+    /// Per stage, ingest first.
+    pub stages: Vec<StageStats>,
+}
+
+/// Runs the pipeline over `frames` of `source` from `init`; `on_report` sees each window's
+/// result as it is published.
+pub fn run_threads(
+    source: &dyn Source,
+    frames: &[usize],
+    init: &Se3,
+    depth: DepthSource,
+    opts: &CalibrateOptions,
+    cfg: &PipelineConfig,
+    mut on_report: impl FnMut(&CalibrationReport) + Send,
+) -> anyhow::Result<PipelineRun> {
+    let reference = frames.iter().find_map(|&i| source.frame(i).ok().and_then(|f| f.reference));
+    let current = Arc::new(Mutex::new(*init));
+    let (cap, policy) = (cfg.capacity, cfg.policy);
+    let (mut to_depth, mut depth_in) = channel::<Arc<SensorFrame>>(cap, policy);
+    let (mut to_refine, mut refine_in) = channel::<(Arc<SensorFrame>, RelativeDepth)>(cap, policy);
+    let (mut to_infer, mut infer_in) = channel::<(Arc<SensorFrame>, MetricDepth)>(cap, policy);
+    let (mut to_average, mut average_in) = channel::<Option<FrameFeatures>>(cap, policy);
+    // Results are never dropped.
+    let (mut to_main, results) = channel::<CalibrationReport>(16, Policy::Lossless);
+    let depth_id = depth.id();
+    let mut depth_stage = DepthStage::new(depth);
+    let mut refine = RefineStage::new(DarConfig::default());
+    let mut infer = InferStage::new(opts.infer_config());
+    let mut avg = AverageStage::new(opts.window_config(cfg.window_frames), *init, source.describe(), depth_id);
+    avg.reference = reference.map(|r| r.camera_from_lidar);
+    let feedback = current.clone();
+    std::thread::scope(|s| {
+        let ingest = s.spawn(move || {
+            let mut stats = StageStats { name: "ingest".into(), ..Default::default() };
+            for &i in frames {
+                match SensorFrame::load(source, i) {
+                    Ok(f) => {
+                        stats.received += 1;
+                        if !to_depth.send(Arc::new(f)) {
+                            break;
+                        }
+                        stats.sent += 1;
+                    }
+                    Err(e) => {
+                        stats.rejected += 1;
+                        tracing::warn!(frame = i, "{e:#}");
+                        stats.last_rejects.push(format!("frame {i}: {e:#}"));
+                    }
+                }
+            }
+            stats.dropped = to_depth.dropped();
+            stats
+        });
+        let depth = s.spawn(move || {
+            drive(
+                &mut depth_stage,
+                &mut depth_in,
+                &mut to_refine,
+                |f| DepthInput { seq: f.seq, index: f.index, image: &f.image, truth: f.truth.as_ref() },
+                |f, rel| (f, rel),
+            )
+        });
+        let refine = s.spawn(move || {
+            drive(
+                &mut refine,
+                &mut refine_in,
+                &mut to_infer,
+                |(f, rel)| RefineInput {
+                    seq: f.seq,
+                    points: &f.points,
+                    camera: &f.camera,
+                    relative: rel,
+                    camera_from_lidar: *current.lock().expect("extrinsic lock"),
+                },
+                |(f, _), metric| (f, metric),
+            )
+        });
+        let infer = s.spawn(move || {
+            drive(
+                &mut infer,
+                &mut infer_in,
+                &mut to_average,
+                |(f, metric)| InferInput { seq: f.seq, points: &f.points, camera: &f.camera, image: &f.image, metric },
+                |_, features| Some(features),
+            )
+        });
+        let average = s.spawn(move || {
+            drive(
+                &mut avg,
+                &mut average_in,
+                &mut to_main,
+                |m| m.take().expect("each features message is taken once"),
+                |_, report| {
+                    if report.verdict == Verdict::Converged {
+                        *feedback.lock().expect("extrinsic lock") = report.final_se3;
+                    }
+                    report
+                },
+            )
+        });
+        let mut reports = Vec::new();
+        let mut results = results;
+        while let Some(r) = crate::transport::Inbox::recv(&mut results) {
+            on_report(&r);
+            reports.push(r);
+        }
+        let mut stages = Vec::new();
+        for h in [ingest, depth, refine, infer, average] {
+            stages.push(h.join().map_err(|_| anyhow::anyhow!("a pipeline stage thread panicked"))?);
+        }
+        Ok(PipelineRun { reports, stages })
+    })
+}

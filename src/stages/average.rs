@@ -1,0 +1,201 @@
+//! The average stage: collects a window of frames, then runs the window pose estimator
+//! (METHOD §7), the per-frame refinements from its result scored by exp(-L_CD), top-x
+//! averaging (METHOD §8), the depth-free checks at the initial and final extrinsic, and the
+//! verdict. After each window its result becomes the current estimate (fed back upstream).
+
+use super::{FrameFeatures, Reject, Stage};
+use crate::calibrate::CalibrationReport;
+use crate::geometry::Se3;
+use crate::pose::{
+    average, chamfer, coarse_rotation_search, decide, edge_score, estimate, mutual_information, points_in_view,
+    self_supervised_score, CheckFrame, FrameEstimate, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits,
+    Weighting,
+};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WindowConfig {
+    /// Frames per window (each window ends in a published result).
+    pub frames: usize,
+    pub pe: PeConfig,
+    /// Search a rotation grid (±30° yaw, ±6° pitch/roll) before the estimator.
+    pub coarse_search: bool,
+    pub keep_fraction: f64,
+    pub limits: VerdictLimits,
+    /// The edge score must rise by more than this for a moved camera centre to be published.
+    pub translation_check_margin: f64,
+}
+
+pub struct AverageStage {
+    pub config: WindowConfig,
+    /// The estimate the window starts from: the initial guess, then each window's result.
+    pub current: Se3,
+    /// The recording's reference extrinsic, if any (for the report's errors only).
+    pub reference: Option<Se3>,
+    /// For the report: the source and the depth model.
+    pub source: String,
+    pub depth: String,
+    frames: Vec<(PeFrame, CheckFrame)>,
+    qualities: Vec<f64>,
+    in_view: Vec<f64>,
+    skipped: usize,
+    seen: usize,
+    started: std::time::Instant,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+impl AverageStage {
+    pub fn new(config: WindowConfig, init: Se3, source: String, depth: String) -> Self {
+        Self {
+            config,
+            current: init,
+            reference: None,
+            source,
+            depth,
+            frames: Vec::new(),
+            qualities: Vec::new(),
+            in_view: Vec::new(),
+            skipped: 0,
+            seen: 0,
+            started: std::time::Instant::now(),
+        }
+    }
+
+    /// Frames collected in the current window (usable or skipped).
+    pub fn pending(&self) -> usize {
+        self.seen
+    }
+
+    /// Counts a frame that a stage rejected before it got here.
+    pub fn skip(&mut self) {
+        self.seen += 1;
+        self.skipped += 1;
+    }
+
+    /// Adds a frame to the window.
+    pub fn push(&mut self, f: FrameFeatures) {
+        self.seen += 1;
+        self.in_view.push(f.points_in_view as f64);
+        match f.usable {
+            Ok(pair) => {
+                self.qualities.push(f.heldout_abs_rel);
+                self.frames.push(pair);
+            }
+            Err(why) => {
+                tracing::debug!(seq = f.seq, %why, "frame skipped");
+                self.skipped += 1;
+            }
+        }
+    }
+
+    /// Solves the collected window from `self.current`, empties the window, and makes the
+    /// result the current estimate if it converged.
+    pub fn solve(&mut self) -> CalibrationReport {
+        let init = self.current;
+        let opts = self.config;
+        let frames = std::mem::take(&mut self.frames);
+        let (pe_frames, checks): (Vec<PeFrame>, Vec<CheckFrame>) = frames.into_iter().unzip();
+        let start_pose = if opts.coarse_search && !pe_frames.is_empty() {
+            let yaw: Vec<f64> = (-10..=10).map(|k| 3.0 * f64::from(k)).collect();
+            let small = [-6.0, -3.0, 0.0, 3.0, 6.0];
+            coarse_rotation_search(&pe_frames, &init, &opts.pe, &yaw, &small, &small)
+        } else {
+            init
+        };
+        let window = if pe_frames.is_empty() { None } else { Some(estimate(&pe_frames, &start_pose, &opts.pe)) };
+        // Per-frame refinements from the window's result, scored by exp(-L_CD).
+        let mut estimates = Vec::new();
+        let mut buf = Vec::new();
+        if let Some(w) = &window {
+            let per_frame = PeConfig { max_iterations: 8, ..opts.pe };
+            for f in &pe_frames {
+                let r = estimate(std::slice::from_ref(f), &w.camera_from_lidar, &per_frame);
+                points_in_view(&f.lidar, &r.camera_from_lidar, &f.camera, opts.pe.max_depth_m, &mut buf);
+                if let Some(c) = chamfer(&buf, &f.cloud, opts.pe.alpha, opts.pe.beta, opts.pe.truncate_m) {
+                    estimates.push(FrameEstimate {
+                        camera_from_lidar: r.camera_from_lidar,
+                        score: self_supervised_score(c),
+                    });
+                }
+            }
+        }
+        let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
+        let estimated = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);
+        // Translation is what the Chamfer estimator gets wrong (issue 4 note): publish a moved
+        // camera centre only if the depth-free edge check prefers it to the same rotation with
+        // the initial camera centre; otherwise keep the initial centre.
+        let init_centre = -(init.rotation().inverse() * init.translation());
+        let rotation_only = Se3::from_parts(estimated.rotation(), -(estimated.rotation() * init_centre));
+        let translation_updated = match (edge_score(&checks, &estimated), edge_score(&checks, &rotation_only)) {
+            (Some(full), Some(rot)) => full > rot + opts.translation_check_margin,
+            _ => false,
+        };
+        let final_se3 = if translation_updated { estimated } else { rotation_only };
+        let spread = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
+        let edge_i = edge_score(&checks, &init).unwrap_or(f64::NAN);
+        let edge_f = edge_score(&checks, &final_se3).unwrap_or(f64::NAN);
+        let inputs = VerdictInputs {
+            frames_used: estimates.len(),
+            spread,
+            depth_abs_rel: median(std::mem::take(&mut self.qualities)),
+            points_in_view: median(std::mem::take(&mut self.in_view)) as usize,
+            check_gain: if edge_i.is_finite() && edge_f.is_finite() { edge_f - edge_i } else { f64::NEG_INFINITY },
+        };
+        let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
+        if averaged.is_none() && verdict == Verdict::Converged {
+            (verdict, reason) = (Verdict::DegenerateScene, "no frame gave a usable camera depth cloud".into());
+        }
+        let skipped = std::mem::take(&mut self.skipped);
+        self.seen = 0;
+        if verdict == Verdict::Converged {
+            self.current = final_se3;
+        }
+        let report = CalibrationReport {
+            source: self.source.clone(),
+            depth: self.depth.clone(),
+            camera_from_lidar: (&final_se3).into(),
+            lidar_from_camera: (&final_se3.inverse()).into(),
+            initial_camera_from_lidar: (&init).into(),
+            verdict,
+            reason,
+            spread,
+            frames_used: estimates.len(),
+            frames_skipped: skipped,
+            depth_quality_abs_rel: inputs.depth_abs_rel,
+            edge_score_initial: edge_i,
+            edge_score_final: edge_f,
+            mi_initial: mutual_information(&checks, &init).unwrap_or(f64::NAN),
+            mi_final: mutual_information(&checks, &final_se3).unwrap_or(f64::NAN),
+            pe_loss_initial: window.map_or(f64::NAN, |w| w.loss_initial),
+            pe_loss_final: window.map_or(f64::NAN, |w| w.loss_final),
+            error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&final_se3, &r)),
+            initial_error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&init, &r)),
+            seconds: self.started.elapsed().as_secs_f64(),
+            translation_updated,
+            final_se3,
+        };
+        self.started = std::time::Instant::now();
+        report
+    }
+}
+
+impl Stage for AverageStage {
+    type In<'a> = FrameFeatures;
+    type Out = CalibrationReport;
+
+    fn name(&self) -> &'static str {
+        "average"
+    }
+
+    /// Adds the frame; when the window is full, solves it.
+    fn process(&mut self, input: FrameFeatures) -> Result<Option<CalibrationReport>, Reject> {
+        self.push(input);
+        Ok((self.seen >= self.config.frames.max(1)).then(|| self.solve()))
+    }
+}

@@ -1,0 +1,107 @@
+//! The refine stage: robust DAR (METHOD §3) turns the relative depth into metric depth with
+//! the LiDAR points projected at the current extrinsic as anchors.
+
+use super::{Reject, Seq, Stage};
+use crate::dar::{collect_anchors, fit_robust, Anchor, DarConfig, RobustChoice};
+use crate::depth::RelativeDepth;
+use crate::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
+use ipc_schemas::PointXYZI;
+
+pub struct RefineStage {
+    pub config: DarConfig,
+    zb: ZBuffer,
+    anchors: Vec<Anchor>,
+}
+
+pub struct RefineInput<'a> {
+    pub seq: Seq,
+    /// The scan, in the LiDAR frame.
+    pub points: &'a [PointXYZI],
+    /// The undistorted camera the relative depth was computed on.
+    pub camera: &'a PinholeCamera,
+    pub relative: &'a RelativeDepth,
+    /// The current estimate (the initial guess until a result is fed back).
+    pub camera_from_lidar: Se3,
+}
+
+/// The refine stage's output. A frame whose depth could not be made metric still reports how
+/// many LiDAR points landed in view (the verdict needs it).
+#[derive(Debug, Clone)]
+pub struct MetricDepth {
+    pub seq: Seq,
+    pub width: u32,
+    pub height: u32,
+    /// Metres per pixel, row-major; or why the frame has no metric depth.
+    pub metres: Result<Vec<f32>, String>,
+    /// Robust DAR's held-out AbsRel (the frame's depth-quality score; infinity when unfitted).
+    pub heldout_abs_rel: f64,
+    pub choice: Option<RobustChoice>,
+    pub anchors: usize,
+    /// LiDAR points that landed in the image at the current extrinsic.
+    pub points_in_view: usize,
+}
+
+impl RefineStage {
+    pub fn new(config: DarConfig) -> Self {
+        Self { config, zb: ZBuffer::new(1, 1), anchors: Vec::new() }
+    }
+}
+
+impl Default for RefineStage {
+    fn default() -> Self {
+        Self::new(DarConfig::default())
+    }
+}
+
+impl Stage for RefineStage {
+    type In<'a> = RefineInput<'a>;
+    type Out = MetricDepth;
+
+    fn name(&self) -> &'static str {
+        "refine"
+    }
+
+    fn process(&mut self, input: RefineInput<'_>) -> Result<Option<MetricDepth>, Reject> {
+        let (cam, rel) = (input.camera, input.relative);
+        if rel.width != cam.width || rel.height != cam.height {
+            return Err(Reject::BadInput(format!(
+                "relative depth is {}x{} but the camera is {}x{}: the depth stage ran on another image size",
+                rel.width, rel.height, cam.width, cam.height
+            )));
+        }
+        if rel.values.len() != rel.width as usize * rel.height as usize {
+            return Err(Reject::BadInput(format!(
+                "relative depth has {} values for {}x{} pixels",
+                rel.values.len(),
+                rel.width,
+                rel.height
+            )));
+        }
+        if let Some(i) = input.points.iter().position(|p| !p.is_finite()) {
+            return Err(Reject::BadInput(format!("scan point {i} is not finite (NaN or infinite coordinate)")));
+        }
+        let landed = project_zbuffer(input.points, &input.camera_from_lidar, cam, &mut self.zb);
+        collect_anchors(&rel.values, &self.zb, |_| true, &mut self.anchors);
+        let fit = fit_robust(&self.anchors, &self.config);
+        let metres = match &fit.mapping {
+            Some(mapping) => {
+                let mut out = vec![0.0; rel.values.len()];
+                mapping.apply(&rel.values, &mut out);
+                Ok(out)
+            }
+            None => Err(fit.reason.map_or("DAR could not fit a depth mapping".to_string(), |r| {
+                format!("DAR could not fit a depth mapping: {}", r.describe())
+            })),
+        };
+        Ok(Some(MetricDepth {
+            seq: input.seq,
+            width: rel.width,
+            height: rel.height,
+            metres,
+            heldout_abs_rel: fit.heldout_abs_rel,
+            choice: fit.choice,
+            anchors: self.anchors.len(),
+            points_in_view: landed,
+        }))
+    }
+}

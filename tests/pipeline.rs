@@ -1,0 +1,134 @@
+//! The stage structs driven three ways must agree: sequentially (`calibrate`) and on threads
+//! over crossbeam channels (`pipeline::run_threads`). And the transport's queue policies do
+//! what they say.
+
+use dstcalib::calibrate::{calibrate, CalibrateOptions};
+use dstcalib::depth::DepthSource;
+use dstcalib::geometry::Se3;
+use dstcalib::pipeline::{run_threads, PipelineConfig};
+use dstcalib::sources::open_source;
+use dstcalib::stages::{Reject, Stage};
+use dstcalib::transport::{channel, drive, Inbox, Outbox, Policy};
+
+fn perturbed_reference(source: &dyn dstcalib::sources::Source) -> (Se3, Se3) {
+    let reference = source.frame(0).unwrap().reference.unwrap().camera_from_lidar;
+    let delta = Se3::from_euler_zyx_deg([2.0, -1.0, 1.5], nalgebra::Vector3::new(0.05, -0.03, 0.04));
+    (reference, delta * reference)
+}
+
+/// Bug caught: a stage that behaves differently when driven by the transport (feedback read
+/// too early, frames reordered or dropped in a lossless run, a config not passed through).
+#[test]
+fn threaded_pipeline_matches_sequential_calibrate_exactly() {
+    let source = open_source("synth:kitti-left,seed=3", None).unwrap();
+    let (_, init) = perturbed_reference(source.as_ref());
+    let frames: Vec<usize> = (0..6).collect();
+    let opts = CalibrateOptions::default();
+    let mut depth = DepthSource::simulated("simulated:good", 7).unwrap();
+    let seq = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {}).unwrap();
+    let cfg = PipelineConfig { window_frames: frames.len(), policy: Policy::Lossless, capacity: 2 };
+    let depth = DepthSource::simulated("simulated:good", 7).unwrap();
+    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| {}).unwrap();
+    assert_eq!(run.reports.len(), 1);
+    let thr = &run.reports[0];
+    assert_eq!(
+        thr.final_se3, seq.final_se3,
+        "threaded {:?} vs sequential {:?}",
+        thr.camera_from_lidar, seq.camera_from_lidar
+    );
+    assert_eq!(thr.verdict, seq.verdict);
+    assert_eq!(thr.frames_used, seq.frames_used);
+    assert_eq!(thr.error_vs_reference.unwrap().e_r_deg, seq.error_vs_reference.unwrap().e_r_deg);
+    let names: Vec<&str> = run.stages.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names, ["ingest", "depth", "refine", "infer", "average"]);
+    for s in &run.stages {
+        assert_eq!(s.received, frames.len() as u64, "{}: {s:?}", s.name);
+        assert_eq!((s.skipped, s.dropped, s.rejected), (0, 0, 0), "{}: lossless run lost data: {s:?}", s.name);
+    }
+}
+
+/// Bug caught: a window that does not start from the previous window's converged result.
+#[test]
+fn each_window_starts_from_the_fed_back_estimate() {
+    let source = open_source("synth:kitti-left,seed=4", None).unwrap();
+    let (_, init) = perturbed_reference(source.as_ref());
+    let frames: Vec<usize> = (0..8).collect();
+    let opts = CalibrateOptions {
+        limits: dstcalib::pose::VerdictLimits { min_frames: 2, ..Default::default() },
+        ..Default::default()
+    };
+    let cfg = PipelineConfig { window_frames: 4, policy: Policy::Lossless, capacity: 2 };
+    let depth = DepthSource::simulated("simulated:ideal", 1).unwrap();
+    let mut seen = 0;
+    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| seen += 1).unwrap();
+    assert_eq!((run.reports.len(), seen), (2, 2));
+    let (a, b) = (&run.reports[0], &run.reports[1]);
+    let a_init = a.initial_camera_from_lidar.matrix;
+    assert_eq!(a_init, init.to_rows());
+    let expected_b_init = if a.verdict == dstcalib::pose::Verdict::Converged { a.final_se3 } else { init };
+    assert_eq!(b.initial_camera_from_lidar.matrix, expected_b_init.to_rows(), "window 1: {:?} {}", a.verdict, a.reason);
+}
+
+struct Halver;
+impl Stage for Halver {
+    type In<'a> = &'a i32;
+    type Out = i32;
+    fn name(&self) -> &'static str {
+        "halver"
+    }
+    fn process(&mut self, x: &i32) -> Result<Option<i32>, Reject> {
+        match x {
+            x if x % 2 != 0 => Err(Reject::BadInput(format!("{x} is odd"))),
+            0 => Ok(None),
+            x => Ok(Some(x / 2)),
+        }
+    }
+}
+
+/// Bug caught: rejected or silent inputs not counted, outputs lost, or the driver stopping
+/// at the first bad input.
+#[test]
+fn drive_counts_rejects_and_goes_on() {
+    let (mut tx, mut rx) = channel::<i32>(16, Policy::Lossless);
+    let (mut out_tx, mut out_rx) = channel::<(i32, i32)>(16, Policy::Lossless);
+    for x in [4, 3, 0, 8, 5, 2] {
+        assert!(tx.send(x));
+    }
+    drop(tx);
+    let stats = drive(&mut Halver, &mut rx, &mut out_tx, |x| &*x, |x, y| (x, y));
+    drop(out_tx);
+    let mut got = Vec::new();
+    while let Some(v) = out_rx.recv() {
+        got.push(v);
+    }
+    assert_eq!(got, [(4, 2), (8, 4), (2, 1)]);
+    assert_eq!((stats.received, stats.sent, stats.rejected), (6, 3, 2));
+    assert_eq!(stats.last_rejects, ["rejected: 3 is odd", "rejected: 5 is odd"]);
+}
+
+/// Bug caught: a latest-wins queue that blocks the sender, delivers stale data, or loses
+/// count of what it dropped.
+#[test]
+fn latest_wins_never_blocks_and_counts_every_drop() {
+    let (mut tx, mut rx) = channel::<u32>(2, Policy::LatestWins);
+    for i in 0..10 {
+        assert!(tx.send(i));
+    }
+    // The queue holds the two newest; the sender dropped 8; the receiver takes the newest.
+    assert_eq!(tx.dropped(), 8);
+    assert_eq!(rx.recv(), Some(9));
+    assert_eq!(rx.skipped(), 1);
+    drop(tx);
+    assert_eq!(rx.recv(), None);
+}
+
+/// Bug caught: a lossless queue that reorders or drops.
+#[test]
+fn lossless_keeps_order_and_closes() {
+    let (mut tx, mut rx) = channel::<u32>(1, Policy::Lossless);
+    let h = std::thread::spawn(move || (0..100).all(|i| tx.send(i)));
+    let got: Vec<u32> = std::iter::from_fn(|| rx.recv()).collect();
+    assert!(h.join().unwrap());
+    assert_eq!(got, (0..100).collect::<Vec<_>>());
+    assert_eq!(rx.skipped(), 0);
+}
