@@ -1,0 +1,121 @@
+/* dstcalib wire contract (C view of the Rust crate ipc_schemas).
+ *
+ * Kept in step with ipc_schemas/src/lib.rs by a test that compiles a C file against this
+ * header with gcc and compares every size, alignment and offset (ipc_schemas/tests/c_layout.rs).
+ * Services are named "dstcalib/<rig>/<stream>" and carry one of these headers as the iceoryx2
+ * user header with the slice payload named beside it. Every header's schema_version must equal
+ * DSTCALIB_SCHEMA_VERSION; the iceoryx2 type names end in "/v1" and change with it.
+ */
+#ifndef DSTCALIB_H
+#define DSTCALIB_H
+
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define DSTCALIB_SCHEMA_VERSION 1u
+#define DSTCALIB_MAX_SCAN_POINTS 300000u
+#define DSTCALIB_MAX_IMAGE_SIDE 8192u
+#define DSTCALIB_MAX_IMAGE_BYTES (3u * 2048u * 1550u)
+#define DSTCALIB_MAX_DEPTH_PIXELS (2048u * 1550u)
+#define DSTCALIB_REASON_BYTES 96
+
+#define DSTCALIB_ENCODING_RGB8 1u
+#define DSTCALIB_DEPTH_RELATIVE 1u
+#define DSTCALIB_DEPTH_METRIC 2u
+#define DSTCALIB_DEPTH_TRUTH 3u
+#define DSTCALIB_STATUS_OK 0u
+#define DSTCALIB_STATUS_UNUSABLE 1u
+#define DSTCALIB_STATE_WARMING_UP 0u
+#define DSTCALIB_STATE_CONVERGED 1u
+#define DSTCALIB_STATE_DEGRADED 2u
+#define DSTCALIB_STATE_REFUSED 3u
+
+/* iceoryx2 type name "dstcalib/PointXYZI/v1". LiDAR frame, metres. */
+typedef struct dstcalib_point_xyzi {
+    float x;
+    float y;
+    float z;
+    float intensity;
+} dstcalib_point_xyzi;
+
+/* "lidar/scan": user header "dstcalib/ScanHeader/v1", payload dstcalib_point_xyzi[point_count]. */
+typedef struct dstcalib_scan_header {
+    uint32_t schema_version;
+    uint32_t sensor_id;
+    uint64_t seq; /* equal to the seq of the image it pairs with */
+    int64_t stamp_ns;
+    uint32_t point_count;
+    uint32_t reserved;
+} dstcalib_scan_header;
+
+/* "camera/image": user header "dstcalib/ImageHeader/v1", payload uint8_t[stride * height]. */
+typedef struct dstcalib_image_header {
+    uint32_t schema_version;
+    uint32_t sensor_id;
+    uint64_t seq;
+    int64_t stamp_ns;
+    uint32_t width;
+    uint32_t height;
+    uint32_t stride;
+    uint32_t encoding;
+    double fx;
+    double fy;
+    double cx;
+    double cy;
+    double distortion[5]; /* OpenCV k1 k2 p1 p2 k3 */
+} dstcalib_image_header;
+
+/* "depth/relative", "depth/metric", "sim/depth": "dstcalib/DepthHeader/v1", payload float[width * height]. */
+typedef struct dstcalib_depth_header {
+    uint32_t schema_version;
+    uint32_t sensor_id;
+    uint64_t seq;
+    int64_t stamp_ns;
+    uint32_t width;
+    uint32_t height;
+    uint32_t kind;
+    uint32_t status;
+    uint32_t anchors;
+    uint32_t points_in_view;
+    double heldout_abs_rel;
+    uint64_t extrinsic_seq;
+    uint8_t reason[DSTCALIB_REASON_BYTES];
+} dstcalib_depth_header;
+
+/* "depth/cloud": "dstcalib/CloudHeader/v1", payload dstcalib_point_xyzi[point_count] (camera frame). */
+typedef struct dstcalib_cloud_header {
+    uint32_t schema_version;
+    uint32_t sensor_id;
+    uint64_t seq;
+    int64_t stamp_ns;
+    uint32_t point_count;
+    uint32_t status;
+    uint32_t points_in_view;
+    uint32_t reserved;
+    double heldout_abs_rel;
+    uint8_t reason[DSTCALIB_REASON_BYTES];
+} dstcalib_cloud_header;
+
+/* "calib/extrinsic": payload "dstcalib/Extrinsic/v1" (fixed size, no slice). */
+typedef struct dstcalib_extrinsic {
+    uint32_t schema_version;
+    uint32_t state;
+    uint64_t seq;
+    int64_t stamp_ns;
+    double quaternion_wxyz[4]; /* camera_from_lidar rotation, w >= 0 */
+    double translation_m[3];
+    double spread_rotation_deg[3];
+    double spread_translation_m[3];
+    uint32_t frames_used;
+    uint32_t frames_skipped;
+    uint8_t reason[DSTCALIB_REASON_BYTES];
+} dstcalib_extrinsic;
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* DSTCALIB_H */

@@ -1,0 +1,203 @@
+//! Every field of every incoming header is checked against the payload before use: a
+//! sample from another stack (or a broken one) is rejected with a reason, never trusted.
+
+use crate::{
+    CloudHeader, DepthHeader, ImageHeader, ScanHeader, DEPTH_METRIC, DEPTH_RELATIVE, DEPTH_TRUTH, ENCODING_RGB8,
+    MAX_DEPTH_PIXELS, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, MAX_SCAN_POINTS, SCHEMA_VERSION, STATUS_OK, STATUS_UNUSABLE,
+};
+
+/// Why a sample was rejected.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum HeaderError {
+    SchemaVersion { found: u32 },
+    TooLarge { what: &'static str, count: usize, max: usize },
+    LengthMismatch { what: &'static str, header: usize, payload: usize },
+    BadField { what: &'static str, detail: String },
+}
+
+impl core::fmt::Display for HeaderError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            HeaderError::SchemaVersion { found } => write!(
+                f,
+                "schema_version {found}, this build speaks {SCHEMA_VERSION}: publisher and pipeline come from different dstcalib releases"
+            ),
+            HeaderError::TooLarge { what, count, max } => write!(f, "{what}: {count} exceeds the capacity {max}"),
+            HeaderError::LengthMismatch { what, header, payload } => {
+                write!(f, "{what}: the header says {header} but the payload holds {payload}")
+            }
+            HeaderError::BadField { what, detail } => write!(f, "{what}: {detail}"),
+        }
+    }
+}
+
+impl std::error::Error for HeaderError {}
+
+fn version(v: u32) -> Result<(), HeaderError> {
+    if v == SCHEMA_VERSION {
+        Ok(())
+    } else {
+        Err(HeaderError::SchemaVersion { found: v })
+    }
+}
+
+fn status(s: u32) -> Result<(), HeaderError> {
+    if s == STATUS_OK || s == STATUS_UNUSABLE {
+        Ok(())
+    } else {
+        Err(HeaderError::BadField { what: "status", detail: format!("unknown status {s}") })
+    }
+}
+
+impl ScanHeader {
+    /// Checks the header against a payload of `payload_len` points.
+    pub fn validate(&self, payload_len: usize) -> Result<(), HeaderError> {
+        version(self.schema_version)?;
+        let n = self.point_count as usize;
+        if n > MAX_SCAN_POINTS {
+            return Err(HeaderError::TooLarge { what: "scan point_count", count: n, max: MAX_SCAN_POINTS });
+        }
+        if n != payload_len {
+            return Err(HeaderError::LengthMismatch { what: "scan point_count", header: n, payload: payload_len });
+        }
+        Ok(())
+    }
+}
+
+impl ImageHeader {
+    /// Checks the header (size, encoding, intrinsics) against a payload of `payload_len` bytes.
+    pub fn validate(&self, payload_len: usize) -> Result<(), HeaderError> {
+        version(self.schema_version)?;
+        if self.encoding != ENCODING_RGB8 {
+            return Err(HeaderError::BadField {
+                what: "image encoding",
+                detail: format!("{} is not RGB8 ({ENCODING_RGB8}), the only encoding supported", self.encoding),
+            });
+        }
+        let (w, h) = (self.width, self.height);
+        if w == 0 || h == 0 || w > MAX_IMAGE_SIDE || h > MAX_IMAGE_SIDE {
+            return Err(HeaderError::BadField {
+                what: "image size",
+                detail: format!("{w}x{h} is outside 1..={MAX_IMAGE_SIDE} pixels per side"),
+            });
+        }
+        if (self.stride as u64) < 3 * u64::from(w) {
+            return Err(HeaderError::BadField {
+                what: "image stride",
+                detail: format!("{} bytes per row is less than 3 * width = {}", self.stride, 3 * u64::from(w)),
+            });
+        }
+        let bytes = self.stride as usize * h as usize;
+        if bytes > MAX_IMAGE_BYTES {
+            return Err(HeaderError::TooLarge { what: "image bytes", count: bytes, max: MAX_IMAGE_BYTES });
+        }
+        if bytes != payload_len {
+            return Err(HeaderError::LengthMismatch { what: "image stride * height", header: bytes, payload: payload_len });
+        }
+        let intr = [self.fx, self.fy, self.cx, self.cy];
+        if intr.iter().chain(&self.distortion).any(|v| !v.is_finite()) || self.fx <= 0.0 || self.fy <= 0.0 {
+            return Err(HeaderError::BadField {
+                what: "image intrinsics",
+                detail: format!("fx {} fy {} cx {} cy {}: need finite values and positive focal lengths", self.fx, self.fy, self.cx, self.cy),
+            });
+        }
+        Ok(())
+    }
+}
+
+impl DepthHeader {
+    /// Checks the header against a payload of `payload_len` values and the expected `kind`.
+    pub fn validate(&self, payload_len: usize, kind: u32) -> Result<(), HeaderError> {
+        version(self.schema_version)?;
+        if ![DEPTH_RELATIVE, DEPTH_METRIC, DEPTH_TRUTH].contains(&self.kind) || self.kind != kind {
+            return Err(HeaderError::BadField {
+                what: "depth kind",
+                detail: format!("{} on a stream that carries kind {kind}", self.kind),
+            });
+        }
+        status(self.status)?;
+        let n = self.width as usize * self.height as usize;
+        if n > MAX_DEPTH_PIXELS {
+            return Err(HeaderError::TooLarge { what: "depth pixels", count: n, max: MAX_DEPTH_PIXELS });
+        }
+        // An unusable metric frame may carry no values.
+        let expected = if self.status == STATUS_UNUSABLE { 0 } else { n };
+        if payload_len != expected {
+            return Err(HeaderError::LengthMismatch { what: "depth width * height", header: expected, payload: payload_len });
+        }
+        Ok(())
+    }
+}
+
+impl CloudHeader {
+    pub fn validate(&self, payload_len: usize) -> Result<(), HeaderError> {
+        version(self.schema_version)?;
+        status(self.status)?;
+        let n = self.point_count as usize;
+        if n > MAX_DEPTH_PIXELS {
+            return Err(HeaderError::TooLarge { what: "cloud point_count", count: n, max: MAX_DEPTH_PIXELS });
+        }
+        if n != payload_len {
+            return Err(HeaderError::LengthMismatch { what: "cloud point_count", header: n, payload: payload_len });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn image(w: u32, h: u32) -> ImageHeader {
+        ImageHeader {
+            schema_version: SCHEMA_VERSION,
+            width: w,
+            height: h,
+            stride: 3 * w,
+            encoding: ENCODING_RGB8,
+            fx: 700.0,
+            fy: 700.0,
+            cx: w as f64 / 2.0,
+            cy: h as f64 / 2.0,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn scan_headers_are_checked_against_their_payload() {
+        let h = ScanHeader { schema_version: SCHEMA_VERSION, point_count: 10, ..Default::default() };
+        assert_eq!(h.validate(10), Ok(()));
+        assert!(matches!(h.validate(9), Err(HeaderError::LengthMismatch { .. })));
+        let big = ScanHeader { point_count: MAX_SCAN_POINTS as u32 + 1, ..h };
+        assert!(matches!(big.validate(MAX_SCAN_POINTS + 1), Err(HeaderError::TooLarge { .. })));
+        let old = ScanHeader { schema_version: 0, ..h };
+        assert!(old.validate(10).unwrap_err().to_string().contains("different dstcalib releases"));
+    }
+
+    #[test]
+    fn image_headers_reject_every_bad_field() {
+        assert_eq!(image(4, 2).validate(24), Ok(()));
+        assert!(image(4, 2).validate(23).is_err());
+        assert!(image(0, 2).validate(0).is_err());
+        assert!(ImageHeader { stride: 11, ..image(4, 2) }.validate(22).is_err());
+        assert!(ImageHeader { encoding: 7, ..image(4, 2) }.validate(24).is_err());
+        assert!(ImageHeader { fx: f64::NAN, ..image(4, 2) }.validate(24).is_err());
+        assert!(ImageHeader { fy: -1.0, ..image(4, 2) }.validate(24).is_err());
+        // A padded stride is fine when the payload matches it.
+        assert_eq!(ImageHeader { stride: 16, ..image(4, 2) }.validate(32), Ok(()));
+        // stride * height overflowing the capacity is caught before anything is read.
+        let huge = ImageHeader { stride: u32::MAX, ..image(8192, 8192) };
+        assert!(matches!(huge.validate(0), Err(HeaderError::TooLarge { .. })));
+    }
+
+    #[test]
+    fn depth_headers_check_kind_status_and_length() {
+        let h = DepthHeader { width: 4, height: 2, kind: DEPTH_METRIC, ..Default::default() };
+        assert_eq!(h.validate(8, DEPTH_METRIC), Ok(()));
+        assert!(h.validate(8, DEPTH_RELATIVE).is_err());
+        assert!(h.validate(7, DEPTH_METRIC).is_err());
+        let unusable = DepthHeader { status: STATUS_UNUSABLE, ..h };
+        assert_eq!(unusable.validate(0, DEPTH_METRIC), Ok(()));
+        assert!(DepthHeader { status: 9, ..h }.validate(8, DEPTH_METRIC).is_err());
+    }
+}
