@@ -289,21 +289,67 @@ pub fn layout_table() -> Vec<(&'static str, usize)> {
     let mut v = Vec::new();
     t!(v, PointXYZI, "dstcalib_point_xyzi", [x, y, z, intensity]);
     t!(v, ScanHeader, "dstcalib_scan_header", [schema_version, sensor_id, seq, stamp_ns, point_count, reserved]);
-    t!(v, ImageHeader, "dstcalib_image_header", [
-        schema_version, sensor_id, seq, stamp_ns, width, height, stride, encoding, fx, fy, cx, cy, distortion
-    ]);
-    t!(v, DepthHeader, "dstcalib_depth_header", [
-        schema_version, sensor_id, seq, stamp_ns, width, height, kind, status, anchors, points_in_view,
-        heldout_abs_rel, extrinsic_seq, reason
-    ]);
-    t!(v, CloudHeader, "dstcalib_cloud_header", [
-        schema_version, sensor_id, seq, stamp_ns, point_count, status, points_in_view, reserved, heldout_abs_rel,
-        reason
-    ]);
-    t!(v, Extrinsic, "dstcalib_extrinsic", [
-        schema_version, state, seq, stamp_ns, quaternion_wxyz, translation_m, spread_rotation_deg,
-        spread_translation_m, frames_used, frames_skipped, reason
-    ]);
+    t!(
+        v,
+        ImageHeader,
+        "dstcalib_image_header",
+        [schema_version, sensor_id, seq, stamp_ns, width, height, stride, encoding, fx, fy, cx, cy, distortion]
+    );
+    t!(
+        v,
+        DepthHeader,
+        "dstcalib_depth_header",
+        [
+            schema_version,
+            sensor_id,
+            seq,
+            stamp_ns,
+            width,
+            height,
+            kind,
+            status,
+            anchors,
+            points_in_view,
+            heldout_abs_rel,
+            extrinsic_seq,
+            reason
+        ]
+    );
+    t!(
+        v,
+        CloudHeader,
+        "dstcalib_cloud_header",
+        [
+            schema_version,
+            sensor_id,
+            seq,
+            stamp_ns,
+            point_count,
+            status,
+            points_in_view,
+            reserved,
+            heldout_abs_rel,
+            reason
+        ]
+    );
+    t!(
+        v,
+        Extrinsic,
+        "dstcalib_extrinsic",
+        [
+            schema_version,
+            state,
+            seq,
+            stamp_ns,
+            quaternion_wxyz,
+            translation_m,
+            spread_rotation_deg,
+            spread_translation_m,
+            frames_used,
+            frames_skipped,
+            reason
+        ]
+    );
     v
 }
 

@@ -84,7 +84,9 @@ impl Stream {
         };
         match self {
             // The estimate: a late subscriber gets the current one at once.
-            Stream::Extrinsic => Qos { buffer: 2, max_borrowed: 2, history: 1, max_subscribers: 8, max_slice_len: 1, ..frames },
+            Stream::Extrinsic => {
+                Qos { buffer: 2, max_borrowed: 2, history: 1, max_subscribers: 8, max_slice_len: 1, ..frames }
+            }
             _ => frames,
         }
     }

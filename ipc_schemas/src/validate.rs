@@ -92,13 +92,20 @@ impl ImageHeader {
             return Err(HeaderError::TooLarge { what: "image bytes", count: bytes, max: MAX_IMAGE_BYTES });
         }
         if bytes != payload_len {
-            return Err(HeaderError::LengthMismatch { what: "image stride * height", header: bytes, payload: payload_len });
+            return Err(HeaderError::LengthMismatch {
+                what: "image stride * height",
+                header: bytes,
+                payload: payload_len,
+            });
         }
         let intr = [self.fx, self.fy, self.cx, self.cy];
         if intr.iter().chain(&self.distortion).any(|v| !v.is_finite()) || self.fx <= 0.0 || self.fy <= 0.0 {
             return Err(HeaderError::BadField {
                 what: "image intrinsics",
-                detail: format!("fx {} fy {} cx {} cy {}: need finite values and positive focal lengths", self.fx, self.fy, self.cx, self.cy),
+                detail: format!(
+                    "fx {} fy {} cx {} cy {}: need finite values and positive focal lengths",
+                    self.fx, self.fy, self.cx, self.cy
+                ),
             });
         }
         Ok(())
@@ -123,7 +130,11 @@ impl DepthHeader {
         // An unusable metric frame may carry no values.
         let expected = if self.status == STATUS_UNUSABLE { 0 } else { n };
         if payload_len != expected {
-            return Err(HeaderError::LengthMismatch { what: "depth width * height", header: expected, payload: payload_len });
+            return Err(HeaderError::LengthMismatch {
+                what: "depth width * height",
+                header: expected,
+                payload: payload_len,
+            });
         }
         Ok(())
     }

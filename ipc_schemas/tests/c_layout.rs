@@ -20,9 +20,9 @@ fn c_header_matches_rust_layouts() {
         };
         c.push_str(&format!("  printf(\"%s %zu\\n\", \"{name}\", (size_t)({expr}));\n"));
     }
-    c.push_str(&format!(
-        "  printf(\"version %u\\n\", DSTCALIB_SCHEMA_VERSION);\n  printf(\"max_points %u\\n\", DSTCALIB_MAX_SCAN_POINTS);\n  printf(\"reason %d\\n\", DSTCALIB_REASON_BYTES);\n  return 0;\n}}\n"
-    ));
+    c.push_str("  printf(\"version %u\\n\", DSTCALIB_SCHEMA_VERSION);\n");
+    c.push_str("  printf(\"max_points %u\\n\", DSTCALIB_MAX_SCAN_POINTS);\n");
+    c.push_str("  printf(\"reason %d\\n\", DSTCALIB_REASON_BYTES);\n  return 0;\n}\n");
     let src = dir.path().join("layout.c");
     std::fs::write(&src, c).unwrap();
     let exe = dir.path().join("layout");

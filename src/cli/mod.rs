@@ -1,5 +1,6 @@
 //! The command line. `main` only sets up; each command is a function over parsed args.
 
+mod bench;
 mod calibrate;
 mod dar_eval;
 mod eval;
@@ -38,6 +39,8 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Write a synthetic recording (KITTI raw layout) from a rig preset.
     Synth(synth::SynthArgs),
+    /// Benchmarks: `bench ipc` (iceoryx2 against a copying Unix socket).
+    Bench(bench::BenchArgs),
 }
 
 /// Parses the arguments, runs the command, prints an error chain once.
@@ -51,6 +54,7 @@ pub fn main() -> ExitCode {
         Command::Synth(args) => synth::run(&args),
         Command::Calibrate(args) => calibrate::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Bench(args) => bench::run(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

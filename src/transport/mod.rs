@@ -5,6 +5,7 @@
 //! over shared-memory samples.
 
 mod channel;
+pub mod ipc;
 
 pub use channel::{channel, ChannelInbox, ChannelOutbox, Policy};
 
