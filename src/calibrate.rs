@@ -8,8 +8,8 @@ use crate::geometry::{PinholeCamera, Se3};
 use crate::pose::{PeConfig, Spread, Verdict, VerdictLimits};
 use crate::sources::Source;
 use crate::stages::{
-    AverageStage, DepthInput, DepthStage, InferConfig, InferInput, InferStage, RefineInput, RefineStage, Reject, Stage,
-    WindowConfig,
+    rgb_view, AverageInput, AverageStage, DepthInput, DepthStage, FrameCloud, InferConfig, InferInput, InferStage,
+    RefineInput, RefineStage, Reject, Stage, WindowConfig,
 };
 use crate::synth::SyntheticTruth;
 use image::RgbImage;
@@ -102,12 +102,13 @@ pub struct CalibrationReport {
 
 impl CalibrateOptions {
     pub fn infer_config(&self) -> InferConfig {
-        InferConfig { lidar_stride: self.lidar_stride, q_stride: self.q_stride, max_depth_m: self.pe.max_depth_m }
+        InferConfig { q_stride: self.q_stride, max_depth_m: self.pe.max_depth_m }
     }
 
     pub fn window_config(&self, frames: usize) -> WindowConfig {
         WindowConfig {
             frames,
+            lidar_stride: self.lidar_stride,
             pe: self.pe,
             coarse_search: self.coarse_search,
             keep_fraction: self.keep_fraction,
@@ -153,10 +154,10 @@ pub fn front_stages(
     depth: &mut DepthStage<impl std::borrow::BorrowMut<DepthSource>>,
     refine: &mut RefineStage,
     infer: &mut InferStage,
-) -> Result<crate::stages::FrameFeatures, Reject> {
+) -> Result<FrameCloud, Reject> {
     let none = || Reject::Failed("stage produced no output".into());
     let rel = depth
-        .process(DepthInput { seq: f.seq, index: f.index, image: &f.image, truth: f.truth.as_ref() })?
+        .process(DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() })?
         .ok_or_else(none)?;
     let metric = refine
         .process(RefineInput {
@@ -167,9 +168,22 @@ pub fn front_stages(
             camera_from_lidar: *current,
         })?
         .ok_or_else(none)?;
-    infer
-        .process(InferInput { seq: f.seq, points: &f.points, camera: &f.camera, image: &f.image, metric: &metric })?
-        .ok_or_else(none)
+    infer.process(InferInput { seq: f.seq, camera: &f.camera, metric: &metric })?.ok_or_else(none)
+}
+
+impl SensorFrame {
+    /// The average stage's input for this frame with its camera depth cloud.
+    pub fn average_input<'a>(&'a self, c: &'a FrameCloud) -> AverageInput<'a> {
+        AverageInput {
+            seq: self.seq,
+            points_in_view: c.points_in_view,
+            heldout_abs_rel: c.heldout_abs_rel,
+            cloud: c.cloud.as_deref().map_err(String::as_str),
+            points: &self.points,
+            image: rgb_view(&self.image),
+            camera: &self.camera,
+        }
+    }
 }
 
 /// Calibrates over `frames` of `source` from `init`, running the stages one after another on
@@ -191,8 +205,8 @@ pub fn calibrate(
     for &i in frames {
         let f = SensorFrame::load(source, i)?;
         avg.reference = avg.reference.or(f.reference);
-        match front_stages(&f, init, &mut depth, &mut refine, &mut infer) {
-            Ok(features) => avg.push(features),
+        match front_stages(&f, init, &mut depth, &mut refine, &mut infer).and_then(|c| avg.push(f.average_input(&c))) {
+            Ok(()) => {}
             Err(Reject::Failed(why)) => anyhow::bail!("frame {i}: {why}"),
             Err(other) => {
                 tracing::warn!(frame = i, "{other}");

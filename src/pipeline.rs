@@ -10,7 +10,8 @@ use crate::geometry::Se3;
 use crate::pose::Verdict;
 use crate::sources::Source;
 use crate::stages::{
-    AverageStage, DepthInput, DepthStage, FrameFeatures, InferInput, InferStage, MetricDepth, RefineInput, RefineStage,
+    rgb_view, AverageStage, DepthInput, DepthStage, FrameCloud, InferInput, InferStage, MetricDepth, RefineInput,
+    RefineStage,
 };
 use crate::transport::{channel, drive, Outbox, Policy, StageStats};
 use std::sync::{Arc, Mutex};
@@ -49,7 +50,7 @@ pub fn run_threads(
     let (mut to_depth, mut depth_in) = channel::<Arc<SensorFrame>>(cap, policy);
     let (mut to_refine, mut refine_in) = channel::<(Arc<SensorFrame>, RelativeDepth)>(cap, policy);
     let (mut to_infer, mut infer_in) = channel::<(Arc<SensorFrame>, MetricDepth)>(cap, policy);
-    let (mut to_average, mut average_in) = channel::<Option<FrameFeatures>>(cap, policy);
+    let (mut to_average, mut average_in) = channel::<(Arc<SensorFrame>, FrameCloud)>(cap, policy);
     // Results are never dropped.
     let (mut to_main, results) = channel::<CalibrationReport>(16, Policy::Lossless);
     let depth_id = depth.id();
@@ -86,7 +87,7 @@ pub fn run_threads(
                 &mut depth_stage,
                 &mut depth_in,
                 &mut to_refine,
-                |f| DepthInput { seq: f.seq, index: f.index, image: &f.image, truth: f.truth.as_ref() },
+                |f| DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() },
                 |f, rel| (f, rel),
             )
         });
@@ -110,8 +111,8 @@ pub fn run_threads(
                 &mut infer,
                 &mut infer_in,
                 &mut to_average,
-                |(f, metric)| InferInput { seq: f.seq, points: &f.points, camera: &f.camera, image: &f.image, metric },
-                |_, features| Some(features),
+                |(f, metric)| InferInput { seq: f.seq, camera: &f.camera, metric },
+                |(f, _), cloud| (f, cloud),
             )
         });
         let average = s.spawn(move || {
@@ -119,7 +120,7 @@ pub fn run_threads(
                 &mut avg,
                 &mut average_in,
                 &mut to_main,
-                |m| m.take().expect("each features message is taken once"),
+                |(f, cloud)| f.average_input(cloud),
                 |_, report| {
                     if report.verdict == Verdict::Converged {
                         *feedback.lock().expect("extrinsic lock") = report.final_se3;

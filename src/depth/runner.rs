@@ -2,7 +2,6 @@
 //! relative depth d^C in [0, 1] that grows with distance (METHOD §2).
 
 use super::card::{ColourOrder, Layout, ModelCard, OutputKind, Resize};
-use image::RgbImage;
 use std::path::{Path, PathBuf};
 use tract_onnx::prelude::*;
 
@@ -101,7 +100,11 @@ impl DepthModel {
     }
 
     /// Image -> relative depth d^C at the image's resolution.
-    pub fn relative_depth(&mut self, image: &RgbImage, out: &mut RelativeDepth) -> Result<(), DepthModelError> {
+    pub fn relative_depth<C: std::ops::Deref<Target = [u8]>>(
+        &mut self,
+        image: &image::ImageBuffer<image::Rgb<u8>, C>,
+        out: &mut RelativeDepth,
+    ) -> Result<(), DepthModelError> {
         let c = &self.card.input;
         if c.resize == Resize::None && image.dimensions() != (c.width, c.height) {
             return Err(DepthModelError::ImageSize {
@@ -157,11 +160,15 @@ pub fn clear_upper_vector_state() {
 
 /// Bilinear resampling of an 8-bit RGB image straight into the network's input layout,
 /// normalised as the card says (half-pixel centres, as in OpenCV/PIL resizing).
-fn fill_input(image: &RgbImage, card: &ModelCard, out: &mut [f32]) {
+fn fill_input<C: std::ops::Deref<Target = [u8]>>(
+    image: &image::ImageBuffer<image::Rgb<u8>, C>,
+    card: &ModelCard,
+    out: &mut [f32],
+) {
     let c = &card.input;
     let (w, h) = (c.width as usize, c.height as usize);
     let (iw, ih) = (image.width() as usize, image.height() as usize);
-    let raw = image.as_raw();
+    let raw: &[u8] = image.as_raw();
     let sx = iw as f32 / w as f32;
     let sy = ih as f32 / h as f32;
     let order: [usize; 3] = match c.colour {

@@ -4,7 +4,6 @@
 use super::runner::{normalise_relative, DepthModel, DepthModelError, RelativeDepth};
 use super::OutputKind;
 use crate::synth::{mono_preset, simulate_disparity, MonoSimParams, SyntheticTruth, MONO_PRESETS};
-use image::RgbImage;
 
 pub enum DepthSource {
     Model(Box<DepthModel>),
@@ -42,10 +41,10 @@ impl DepthSource {
     }
 
     /// The relative depth d^C of frame `index`.
-    pub fn relative_depth(
+    pub fn relative_depth<C: std::ops::Deref<Target = [u8]>>(
         &mut self,
         index: usize,
-        image: &RgbImage,
+        image: &image::ImageBuffer<image::Rgb<u8>, C>,
         truth: Option<&SyntheticTruth>,
         out: &mut RelativeDepth,
     ) -> Result<(), DepthSourceError> {

@@ -3,7 +3,6 @@
 //! information between LiDAR reflectance and image intensity (Pandey et al.).
 
 use crate::geometry::{PinholeCamera, Se3};
-use image::RgbImage;
 use ipc_schemas::PointXYZI;
 
 /// Per-frame data of the checks: the image's smoothed edge map and grey levels, and the
@@ -23,7 +22,11 @@ pub const EDGE_JUMP_M: f32 = 0.3;
 impl CheckFrame {
     /// `image` must be undistorted and seen through `camera`; `points` in scan order (as
     /// every supported reader delivers them: neighbours along a ring are neighbours here).
-    pub fn new(points: &[PointXYZI], image: &RgbImage, camera: &PinholeCamera) -> Self {
+    pub fn new<C: std::ops::Deref<Target = [u8]>>(
+        points: &[PointXYZI],
+        image: &image::ImageBuffer<image::Rgb<u8>, C>,
+        camera: &PinholeCamera,
+    ) -> Self {
         let (w, h) = (image.width() as usize, image.height() as usize);
         let grey: Vec<u8> = image
             .pixels()

@@ -3,19 +3,35 @@
 //! averaging (METHOD §8), the depth-free checks at the initial and final extrinsic, and the
 //! verdict. After each window its result becomes the current estimate (fed back upstream).
 
-use super::{FrameFeatures, Reject, Stage};
+use super::{Reject, RgbView, Seq, Stage};
 use crate::calibrate::CalibrationReport;
+use crate::geometry::PinholeCamera;
 use crate::geometry::Se3;
 use crate::pose::{
     average, chamfer, coarse_rotation_search, decide, edge_score, estimate, mutual_information, points_in_view,
-    self_supervised_score, CheckFrame, FrameEstimate, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits,
-    Weighting,
+    self_supervised_score, CameraCloud, CheckFrame, FrameEstimate, PeConfig, PeFrame, Verdict, VerdictInputs,
+    VerdictLimits, Weighting,
 };
+use ipc_schemas::PointXYZI;
+
+/// One frame for the window: its camera depth cloud (from infer), the scan and the image.
+pub struct AverageInput<'a> {
+    pub seq: Seq,
+    pub points_in_view: usize,
+    pub heldout_abs_rel: f64,
+    /// Q in the camera frame, or why the frame has none.
+    pub cloud: Result<&'a [PointXYZI], &'a str>,
+    pub points: &'a [PointXYZI],
+    pub image: RgbView<'a>,
+    pub camera: &'a PinholeCamera,
+}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WindowConfig {
     /// Frames per window (each window ends in a published result).
     pub frames: usize,
+    /// Every `lidar_stride`-th LiDAR point goes into the pose estimator.
+    pub lidar_stride: usize,
     pub pe: PeConfig,
     /// Search a rotation grid (±30° yaw, ±6° pitch/roll) before the estimator.
     pub coarse_search: bool,
@@ -78,20 +94,37 @@ impl AverageStage {
         self.skipped += 1;
     }
 
-    /// Adds a frame to the window.
-    pub fn push(&mut self, f: FrameFeatures) {
+    /// Adds a frame to the window: the pose estimator's data (LiDAR subsample, Q with its
+    /// k-d tree) and the depth-free check data (edge map, grey levels).
+    pub fn push(&mut self, f: AverageInput<'_>) -> Result<(), Reject> {
+        if f.image.width() != f.camera.width || f.image.height() != f.camera.height {
+            return Err(Reject::BadInput(format!(
+                "image is {}x{} but the camera is {}x{}",
+                f.image.width(),
+                f.image.height(),
+                f.camera.width,
+                f.camera.height
+            )));
+        }
         self.seen += 1;
         self.in_view.push(f.points_in_view as f64);
-        match f.usable {
-            Ok(pair) => {
+        let cloud = f.cloud.map_err(str::to_string).and_then(|q| {
+            CameraCloud::new(q.iter().map(|p| [p.x, p.y, p.z]).collect())
+                .ok_or_else(|| "empty camera depth cloud".to_string())
+        });
+        match cloud {
+            Ok(cloud) => {
                 self.qualities.push(f.heldout_abs_rel);
-                self.frames.push(pair);
+                let lidar = f.points.iter().step_by(self.config.lidar_stride.max(1)).copied().collect();
+                let check = CheckFrame::new(f.points, &f.image, f.camera);
+                self.frames.push((PeFrame { lidar, cloud, camera: *f.camera }, check));
             }
             Err(why) => {
                 tracing::debug!(seq = f.seq, %why, "frame skipped");
                 self.skipped += 1;
             }
         }
+        Ok(())
     }
 
     /// Solves the collected window from `self.current`, empties the window, and makes the
@@ -186,7 +219,7 @@ impl AverageStage {
 }
 
 impl Stage for AverageStage {
-    type In<'a> = FrameFeatures;
+    type In<'a> = AverageInput<'a>;
     type Out = CalibrationReport;
 
     fn name(&self) -> &'static str {
@@ -194,8 +227,8 @@ impl Stage for AverageStage {
     }
 
     /// Adds the frame; when the window is full, solves it.
-    fn process(&mut self, input: FrameFeatures) -> Result<Option<CalibrationReport>, Reject> {
-        self.push(input);
+    fn process(&mut self, input: AverageInput<'_>) -> Result<Option<CalibrationReport>, Reject> {
+        self.push(input)?;
         Ok((self.seen >= self.config.frames.max(1)).then(|| self.solve()))
     }
 }

@@ -1,9 +1,8 @@
 //! The depth stage: an undistorted camera image -> relative depth d^C (METHOD §2).
 
-use super::{Reject, Seq, Stage};
+use super::{Reject, RgbView, Seq, Stage};
 use crate::depth::{DepthSource, RelativeDepth};
 use crate::synth::SyntheticTruth;
-use image::RgbImage;
 use std::borrow::BorrowMut;
 
 /// Holds its depth source by value (a stage thread or process) or borrowed (`calibrate`).
@@ -16,7 +15,7 @@ pub struct DepthInput<'a> {
     pub seq: Seq,
     /// The source's frame index (seeds the simulated depth, so it is reproducible per frame).
     pub index: usize,
-    pub image: &'a RgbImage,
+    pub image: RgbView<'a>,
     /// Exact depth, for the simulated monocular depth of synthetic recordings.
     pub truth: Option<&'a SyntheticTruth>,
 }
@@ -39,7 +38,7 @@ impl<D: BorrowMut<DepthSource>> Stage for DepthStage<D> {
         let mut out = RelativeDepth::default();
         self.depth
             .borrow_mut()
-            .relative_depth(input.index, input.image, input.truth, &mut out)
+            .relative_depth(input.index, &input.image, input.truth, &mut out)
             .map_err(|e| Reject::Failed(e.to_string()))?;
         Ok(Some(out))
     }

@@ -1,18 +1,13 @@
-//! The infer stage: the frame's camera depth cloud Q (the metric depth back-projected,
-//! subsampled) with its k-d tree, the subsampled LiDAR points for the pose estimator, and the
-//! depth-free check data (edge map, grey levels). The learned evaluation module (issue 5)
-//! plugs in here: it will add a supervised per-frame estimate to [`FrameFeatures`].
+//! The infer stage: the frame's camera depth cloud Q, the metric depth back-projected and
+//! subsampled (METHOD §7). The learned evaluation module (issue 5) plugs in here: it will add
+//! a supervised per-frame estimate to [`FrameCloud`].
 
 use super::{MetricDepth, Reject, Seq, Stage};
 use crate::geometry::{backproject_depth, PinholeCamera};
-use crate::pose::{CameraCloud, CheckFrame, PeFrame};
-use image::RgbImage;
 use ipc_schemas::PointXYZI;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InferConfig {
-    /// Every `lidar_stride`-th LiDAR point goes into the pose estimator.
-    pub lidar_stride: usize,
     /// The camera depth cloud takes every `q_stride`-th pixel in both directions.
     pub q_stride: usize,
     /// Camera depth farther than this is left out of Q, metres.
@@ -21,41 +16,38 @@ pub struct InferConfig {
 
 pub struct InferStage {
     pub config: InferConfig,
-    q: Vec<PointXYZI>,
 }
 
 pub struct InferInput<'a> {
     pub seq: Seq,
-    pub points: &'a [PointXYZI],
     pub camera: &'a PinholeCamera,
-    pub image: &'a RgbImage,
     pub metric: &'a MetricDepth,
 }
 
-/// What the average stage needs of one frame.
-pub struct FrameFeatures {
+/// One frame's camera depth cloud (camera frame, metres; intensity 0), or why it has none.
+#[derive(Debug, Clone)]
+pub struct FrameCloud {
     pub seq: Seq,
     pub points_in_view: usize,
     pub heldout_abs_rel: f64,
-    /// The pose-estimator and check data, or why this frame cannot be used.
-    pub usable: Result<(PeFrame, CheckFrame), String>,
+    pub cloud: Result<Vec<PointXYZI>, String>,
 }
 
 impl InferStage {
     pub fn new(config: InferConfig) -> Self {
-        Self { config, q: Vec::new() }
+        Self { config }
     }
 }
 
 impl Stage for InferStage {
     type In<'a> = InferInput<'a>;
-    type Out = FrameFeatures;
+    type Out = FrameCloud;
 
     fn name(&self) -> &'static str {
         "infer"
     }
 
-    fn process(&mut self, input: InferInput<'_>) -> Result<Option<FrameFeatures>, Reject> {
+    fn process(&mut self, input: InferInput<'_>) -> Result<Option<FrameCloud>, Reject> {
         let (cam, m) = (input.camera, input.metric);
         if m.width != cam.width || m.height != cam.height {
             return Err(Reject::BadInput(format!(
@@ -63,39 +55,25 @@ impl Stage for InferStage {
                 m.width, m.height, cam.width, cam.height
             )));
         }
-        if input.image.width() != cam.width || input.image.height() != cam.height {
-            return Err(Reject::BadInput(format!(
-                "image is {}x{} but the camera is {}x{}",
-                input.image.width(),
-                input.image.height(),
-                cam.width,
-                cam.height
-            )));
-        }
-        let usable = match &m.metres {
+        let cloud = match &m.metres {
             Err(why) => Err(why.clone()),
             Ok(metres) => {
-                backproject_depth(metres, cam, self.config.q_stride, &mut self.q);
+                let mut q = Vec::new();
+                backproject_depth(metres, cam, self.config.q_stride, &mut q);
                 let max = self.config.max_depth_m;
-                let pts: Vec<[f32; 3]> = self.q.iter().filter(|p| p.z < max).map(|p| [p.x, p.y, p.z]).collect();
-                match CameraCloud::new(pts) {
-                    None => Err(format!("no camera depth closer than {max} m")),
-                    Some(cloud) => Ok((
-                        PeFrame {
-                            lidar: input.points.iter().step_by(self.config.lidar_stride.max(1)).copied().collect(),
-                            cloud,
-                            camera: *cam,
-                        },
-                        CheckFrame::new(input.points, input.image, cam),
-                    )),
+                q.retain(|p| p.z < max);
+                if q.is_empty() {
+                    Err(format!("no camera depth closer than {max} m"))
+                } else {
+                    Ok(q)
                 }
             }
         };
-        Ok(Some(FrameFeatures {
+        Ok(Some(FrameCloud {
             seq: input.seq,
             points_in_view: m.points_in_view,
             heldout_abs_rel: m.heldout_abs_rel,
-            usable,
+            cloud,
         }))
     }
 }

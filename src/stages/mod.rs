@@ -14,9 +14,9 @@ mod depth;
 mod infer;
 mod refine;
 
-pub use average::{AverageStage, WindowConfig};
+pub use average::{AverageInput, AverageStage, WindowConfig};
 pub use depth::{DepthInput, DepthStage};
-pub use infer::{FrameFeatures, InferConfig, InferInput, InferStage};
+pub use infer::{FrameCloud, InferConfig, InferInput, InferStage};
 pub use refine::{MetricDepth, RefineInput, RefineStage};
 
 /// Why a stage produced nothing for an input: counted and reported, never a crash.
@@ -40,6 +40,14 @@ pub trait Stage {
     fn name(&self) -> &'static str;
     /// `Ok(None)`: the input was taken but there is nothing to send yet (a window filling up).
     fn process(&mut self, input: Self::In<'_>) -> Result<Option<Self::Out>, Reject>;
+}
+
+/// An RGB8 image borrowed from wherever it lies (a `Vec` or a shared-memory sample).
+pub type RgbView<'a> = image::ImageBuffer<image::Rgb<u8>, &'a [u8]>;
+
+/// A view of an owned image.
+pub fn rgb_view(image: &image::RgbImage) -> RgbView<'_> {
+    RgbView::from_raw(image.width(), image.height(), image.as_raw().as_slice()).expect("an RgbImage holds w*h*3 bytes")
 }
 
 /// A frame's sequence number through the pipeline (the LiDAR scan's, which the image was
