@@ -164,11 +164,11 @@ pub fn front_stages(
             seq: f.seq,
             points: &f.points,
             camera: &f.camera,
-            relative: &rel,
+            relative: &rel.values,
             camera_from_lidar: *current,
         })?
         .ok_or_else(none)?;
-    infer.process(InferInput { seq: f.seq, camera: &f.camera, metric: &metric })?.ok_or_else(none)
+    infer.process(InferInput::of(&metric, &f.camera))?.ok_or_else(none)
 }
 
 impl SensorFrame {

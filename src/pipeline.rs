@@ -100,7 +100,7 @@ pub fn run_threads(
                     seq: f.seq,
                     points: &f.points,
                     camera: &f.camera,
-                    relative: rel,
+                    relative: &rel.values,
                     camera_from_lidar: *current.lock().expect("extrinsic lock"),
                 },
                 |(f, _), metric| (f, metric),
@@ -111,7 +111,7 @@ pub fn run_threads(
                 &mut infer,
                 &mut infer_in,
                 &mut to_average,
-                |(f, metric)| InferInput { seq: f.seq, camera: &f.camera, metric },
+                |(f, metric)| InferInput::of(metric, &f.camera),
                 |(f, _), cloud| (f, cloud),
             )
         });

@@ -20,7 +20,7 @@ extern "C" {
 #define DSTCALIB_MAX_IMAGE_SIDE 8192u
 #define DSTCALIB_MAX_IMAGE_BYTES (3u * 2048u * 1550u)
 #define DSTCALIB_MAX_DEPTH_PIXELS (2048u * 1550u)
-#define DSTCALIB_REASON_BYTES 96
+#define DSTCALIB_REASON_BYTES 160
 
 #define DSTCALIB_ENCODING_RGB8 1u
 #define DSTCALIB_DEPTH_RELATIVE 1u
@@ -68,7 +68,8 @@ typedef struct dstcalib_image_header {
     double distortion[5]; /* OpenCV k1 k2 p1 p2 k3 */
 } dstcalib_image_header;
 
-/* "depth/relative", "depth/metric", "sim/depth": "dstcalib/DepthHeader/v1", payload float[width * height]. */
+/* "depth/relative", "depth/metric", "sim/depth": "dstcalib/DepthHeader/v1", payload float[width * height]
+ * ("sim/depth": 2 * width * height: exact depth, then object ids). */
 typedef struct dstcalib_depth_header {
     uint32_t schema_version;
     uint32_t sensor_id;
@@ -82,6 +83,10 @@ typedef struct dstcalib_depth_header {
     uint32_t points_in_view;
     double heldout_abs_rel;
     uint64_t extrinsic_seq;
+    double fx; /* the undistorted pinhole camera of the map */
+    double fy;
+    double cx;
+    double cy;
     uint8_t reason[DSTCALIB_REASON_BYTES];
 } dstcalib_depth_header;
 

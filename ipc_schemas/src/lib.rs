@@ -15,7 +15,7 @@ use iceoryx2::prelude::ZeroCopySend;
 mod qos;
 mod validate;
 
-pub use qos::{Qos, Stream, STREAMS};
+pub use qos::{Qos, Stream, PENDING_FRAMES, STREAMS};
 pub use validate::HeaderError;
 
 /// Version of the wire contract. Checked when a service is opened (type names end in `/v1`)
@@ -32,7 +32,7 @@ pub const MAX_IMAGE_BYTES: usize = 3 * 2048 * 1550;
 /// Largest depth map (pixels) on the depth streams.
 pub const MAX_DEPTH_PIXELS: usize = 2048 * 1550;
 /// Longest reason text in a header, bytes (UTF-8, NUL-padded).
-pub const REASON_BYTES: usize = 96;
+pub const REASON_BYTES: usize = 160;
 
 /// The service name of `stream` for `rig`: `dstcalib/<rig>/<stream>`, so several
 /// LiDAR-camera pairs share a machine.
@@ -115,7 +115,8 @@ pub const STATUS_OK: u32 = 0;
 pub const STATUS_UNUSABLE: u32 = 1;
 
 /// `depth/relative`, `depth/metric`, `sim/depth`: header of a `[f32]` payload of
-/// `width * height` values (row-major) for the image of the same `seq`.
+/// `width * height` values (row-major) for the image of the same `seq`. `sim/depth` carries
+/// `2 * width * height` values: the exact depth, then the object id of each pixel (exact in f32).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("dstcalib/DepthHeader/v1")]
@@ -136,6 +137,11 @@ pub struct DepthHeader {
     pub heldout_abs_rel: f64,
     /// Monotonic id of the extrinsic the metric depth was refined at (0 = the initial guess).
     pub extrinsic_seq: u64,
+    /// The undistorted pinhole camera of the map (the image's, distortion removed).
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
     /// UTF-8, NUL-padded.
     pub reason: [u8; REASON_BYTES],
 }
@@ -155,6 +161,10 @@ impl Default for DepthHeader {
             points_in_view: 0,
             heldout_abs_rel: f64::INFINITY,
             extrinsic_seq: 0,
+            fx: 0.0,
+            fy: 0.0,
+            cx: 0.0,
+            cy: 0.0,
             reason: [0; REASON_BYTES],
         }
     }
@@ -266,12 +276,13 @@ const _: () = assert!(offset_of!(ScanHeader, point_count) == 24);
 const _: () = assert!(size_of::<ImageHeader>() == 112);
 const _: () = assert!(offset_of!(ImageHeader, fx) == 40);
 const _: () = assert!(offset_of!(ImageHeader, distortion) == 72);
-const _: () = assert!(size_of::<DepthHeader>() == 160);
+const _: () = assert!(size_of::<DepthHeader>() == 256);
 const _: () = assert!(offset_of!(DepthHeader, heldout_abs_rel) == 48);
-const _: () = assert!(offset_of!(DepthHeader, reason) == 64);
-const _: () = assert!(size_of::<CloudHeader>() == 144);
+const _: () = assert!(offset_of!(DepthHeader, fx) == 64);
+const _: () = assert!(offset_of!(DepthHeader, reason) == 96);
+const _: () = assert!(size_of::<CloudHeader>() == 208);
 const _: () = assert!(offset_of!(CloudHeader, reason) == 48);
-const _: () = assert!(size_of::<Extrinsic>() == 232);
+const _: () = assert!(size_of::<Extrinsic>() == 296);
 const _: () = assert!(offset_of!(Extrinsic, quaternion_wxyz) == 24);
 const _: () = assert!(offset_of!(Extrinsic, frames_used) == 128);
 const _: () = assert!(offset_of!(Extrinsic, reason) == 136);

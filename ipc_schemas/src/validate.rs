@@ -127,8 +127,19 @@ impl DepthHeader {
         if n > MAX_DEPTH_PIXELS {
             return Err(HeaderError::TooLarge { what: "depth pixels", count: n, max: MAX_DEPTH_PIXELS });
         }
+        let intr = [self.fx, self.fy, self.cx, self.cy];
+        if intr.iter().any(|v| !v.is_finite()) || self.fx <= 0.0 || self.fy <= 0.0 {
+            return Err(HeaderError::BadField {
+                what: "depth intrinsics",
+                detail: format!("fx {} fy {}: need finite values and positive focal lengths", self.fx, self.fy),
+            });
+        }
         // An unusable metric frame may carry no values.
-        let expected = if self.status == STATUS_UNUSABLE { 0 } else { n };
+        let expected = match (self.status, self.kind) {
+            (STATUS_UNUSABLE, _) => 0,
+            (_, DEPTH_TRUTH) => 2 * n,
+            _ => n,
+        };
         if payload_len != expected {
             return Err(HeaderError::LengthMismatch {
                 what: "depth width * height",
@@ -203,7 +214,7 @@ mod tests {
 
     #[test]
     fn depth_headers_check_kind_status_and_length() {
-        let h = DepthHeader { width: 4, height: 2, kind: DEPTH_METRIC, ..Default::default() };
+        let h = DepthHeader { width: 4, height: 2, kind: DEPTH_METRIC, fx: 5.0, fy: 5.0, ..Default::default() };
         assert_eq!(h.validate(8, DEPTH_METRIC), Ok(()));
         assert!(h.validate(8, DEPTH_RELATIVE).is_err());
         assert!(h.validate(7, DEPTH_METRIC).is_err());

@@ -5,6 +5,8 @@ mod calibrate;
 mod dar_eval;
 mod eval;
 mod overlay;
+mod procs;
+mod run;
 mod synth;
 
 use clap::{Parser, Subcommand};
@@ -41,6 +43,19 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Benchmarks: `bench ipc` (iceoryx2 against a copying Unix socket).
     Bench(bench::BenchArgs),
+    /// The embedded default: the five stage processes over iceoryx2 on a synthetic stream,
+    /// from a perturbed extrinsic, until an estimate converges.
+    Run(run::RunArgs),
+    /// Stage process: play a recording or synthetic stream into shared memory.
+    Ingest(procs::IngestArgs),
+    /// Stage process: camera image -> relative depth.
+    Depth(procs::DepthStageArgs),
+    /// Stage process: relative -> metric depth (robust DAR) at the current extrinsic.
+    Refine(procs::RefineArgs),
+    /// Stage process: metric depth -> camera depth cloud (and the learned module, later).
+    Infer(procs::InferArgs),
+    /// Stage process: window pose estimator, averaging, checks, verdict -> calib/extrinsic.
+    Average(procs::AverageArgs),
 }
 
 /// Parses the arguments, runs the command, prints an error chain once.
@@ -55,6 +70,12 @@ pub fn main() -> ExitCode {
         Command::Calibrate(args) => calibrate::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::Run(args) => run::run(&args),
+        Command::Ingest(args) => procs::ingest(&args),
+        Command::Depth(args) => procs::depth(&args),
+        Command::Refine(args) => procs::refine(&args),
+        Command::Infer(args) => procs::infer(&args),
+        Command::Average(args) => procs::average(&args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

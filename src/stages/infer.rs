@@ -2,7 +2,7 @@
 //! subsampled (METHOD §7). The learned evaluation module (issue 5) plugs in here: it will add
 //! a supervised per-frame estimate to [`FrameCloud`].
 
-use super::{MetricDepth, Reject, Seq, Stage};
+use super::{Reject, Seq, Stage};
 use crate::geometry::{backproject_depth, PinholeCamera};
 use ipc_schemas::PointXYZI;
 
@@ -21,7 +21,23 @@ pub struct InferStage {
 pub struct InferInput<'a> {
     pub seq: Seq,
     pub camera: &'a PinholeCamera,
-    pub metric: &'a MetricDepth,
+    /// Metric depth (row-major, the camera's size), or why the frame has none.
+    pub metres: Result<&'a [f32], &'a str>,
+    pub points_in_view: usize,
+    pub heldout_abs_rel: f64,
+}
+
+impl<'a> InferInput<'a> {
+    /// The infer input of a refine output.
+    pub fn of(m: &'a super::MetricDepth, camera: &'a PinholeCamera) -> Self {
+        Self {
+            seq: m.seq,
+            camera,
+            metres: m.metres.as_deref().map_err(String::as_str),
+            points_in_view: m.points_in_view,
+            heldout_abs_rel: m.heldout_abs_rel,
+        }
+    }
 }
 
 /// One frame's camera depth cloud (camera frame, metres; intensity 0), or why it has none.
@@ -48,15 +64,19 @@ impl Stage for InferStage {
     }
 
     fn process(&mut self, input: InferInput<'_>) -> Result<Option<FrameCloud>, Reject> {
-        let (cam, m) = (input.camera, input.metric);
-        if m.width != cam.width || m.height != cam.height {
-            return Err(Reject::BadInput(format!(
-                "metric depth is {}x{} but the camera is {}x{}",
-                m.width, m.height, cam.width, cam.height
-            )));
+        let cam = input.camera;
+        if let Ok(m) = input.metres {
+            if m.len() != cam.width as usize * cam.height as usize {
+                return Err(Reject::BadInput(format!(
+                    "metric depth has {} values but the camera is {}x{}",
+                    m.len(),
+                    cam.width,
+                    cam.height
+                )));
+            }
         }
-        let cloud = match &m.metres {
-            Err(why) => Err(why.clone()),
+        let cloud = match input.metres {
+            Err(why) => Err(why.to_string()),
             Ok(metres) => {
                 let mut q = Vec::new();
                 backproject_depth(metres, cam, self.config.q_stride, &mut q);
@@ -71,8 +91,8 @@ impl Stage for InferStage {
         };
         Ok(Some(FrameCloud {
             seq: input.seq,
-            points_in_view: m.points_in_view,
-            heldout_abs_rel: m.heldout_abs_rel,
+            points_in_view: input.points_in_view,
+            heldout_abs_rel: input.heldout_abs_rel,
             cloud,
         }))
     }

@@ -3,7 +3,6 @@
 
 use super::{Reject, Seq, Stage};
 use crate::dar::{collect_anchors, fit_robust, Anchor, DarConfig, RobustChoice};
-use crate::depth::RelativeDepth;
 use crate::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
 use ipc_schemas::PointXYZI;
 
@@ -17,9 +16,10 @@ pub struct RefineInput<'a> {
     pub seq: Seq,
     /// The scan, in the LiDAR frame.
     pub points: &'a [PointXYZI],
-    /// The undistorted camera the relative depth was computed on.
+    /// The undistorted camera the relative depth was computed on (its size is the map's).
     pub camera: &'a PinholeCamera,
-    pub relative: &'a RelativeDepth,
+    /// d^C, row-major, `camera.width * camera.height` values.
+    pub relative: &'a [f32],
     /// The current estimate (the initial guess until a result is fed back).
     pub camera_from_lidar: Se3,
 }
@@ -63,30 +63,24 @@ impl Stage for RefineStage {
 
     fn process(&mut self, input: RefineInput<'_>) -> Result<Option<MetricDepth>, Reject> {
         let (cam, rel) = (input.camera, input.relative);
-        if rel.width != cam.width || rel.height != cam.height {
+        if rel.len() != cam.width as usize * cam.height as usize {
             return Err(Reject::BadInput(format!(
-                "relative depth is {}x{} but the camera is {}x{}: the depth stage ran on another image size",
-                rel.width, rel.height, cam.width, cam.height
-            )));
-        }
-        if rel.values.len() != rel.width as usize * rel.height as usize {
-            return Err(Reject::BadInput(format!(
-                "relative depth has {} values for {}x{} pixels",
-                rel.values.len(),
-                rel.width,
-                rel.height
+                "relative depth has {} values but the camera is {}x{}: the depth stage ran on another image size",
+                rel.len(),
+                cam.width,
+                cam.height
             )));
         }
         if let Some(i) = input.points.iter().position(|p| !p.is_finite()) {
             return Err(Reject::BadInput(format!("scan point {i} is not finite (NaN or infinite coordinate)")));
         }
         let landed = project_zbuffer(input.points, &input.camera_from_lidar, cam, &mut self.zb);
-        collect_anchors(&rel.values, &self.zb, |_| true, &mut self.anchors);
+        collect_anchors(rel, &self.zb, |_| true, &mut self.anchors);
         let fit = fit_robust(&self.anchors, &self.config);
         let metres = match &fit.mapping {
             Some(mapping) => {
-                let mut out = vec![0.0; rel.values.len()];
-                mapping.apply(&rel.values, &mut out);
+                let mut out = vec![0.0; rel.len()];
+                mapping.apply(rel, &mut out);
                 Ok(out)
             }
             None => Err(fit.reason.map_or("DAR could not fit a depth mapping".to_string(), |r| {
@@ -95,8 +89,8 @@ impl Stage for RefineStage {
         };
         Ok(Some(MetricDepth {
             seq: input.seq,
-            width: rel.width,
-            height: rel.height,
+            width: cam.width,
+            height: cam.height,
             metres,
             heldout_abs_rel: fit.heldout_abs_rel,
             choice: fit.choice,

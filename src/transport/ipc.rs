@@ -40,12 +40,23 @@ pub struct IpcNode {
 }
 
 impl IpcNode {
+    /// A node that leaves SIGINT/SIGTERM to the caller (tests, threads, benchmarks).
     pub fn new(prefix: &str, name: &str, rig: &str) -> Result<Self, IpcError> {
+        Self::with_signals(prefix, name, rig, SignalHandlingMode::Disabled)
+    }
+
+    /// A stage process's node: SIGINT/SIGTERM end `node.wait` and WaitSet waits, so the
+    /// process stops cleanly between samples.
+    pub fn for_process(prefix: &str, name: &str, rig: &str) -> Result<Self, IpcError> {
+        Self::with_signals(prefix, name, rig, SignalHandlingMode::HandleTerminationRequests)
+    }
+
+    fn with_signals(prefix: &str, name: &str, rig: &str, mode: SignalHandlingMode) -> Result<Self, IpcError> {
         let config = config(prefix)?;
         let node = NodeBuilder::new()
             .name(&NodeName::new(name).map_err(|e| err(format!("node name {name:?}"), e))?)
             .config(&config)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .signal_handling_mode(mode)
             .create::<ipc::Service>()
             .map_err(|e| err("creating the iceoryx2 node", e))?;
         Ok(Self { node, rig: rig.to_string() })
@@ -246,4 +257,99 @@ pub fn cleanup_prefix(prefix: &str) -> Result<usize, IpcError> {
         }
     }
     Ok(removed)
+}
+
+/// A fixed-size (non-slice) stream such as `calib/extrinsic`.
+pub struct ValuePublisher<T: Debug + ZeroCopySend + 'static> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    pub stream: Stream,
+}
+
+pub struct ValueSubscriber<T: Debug + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    pub listener: Listener<ipc::Service>,
+    pub stream: Stream,
+}
+
+impl IpcNode {
+    fn value_service<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        stream: Stream,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
+        let q = stream.qos(1);
+        self.node
+            .service_builder(&self.service_name(stream, "")?)
+            .publish_subscribe::<T>()
+            .subscriber_max_buffer_size(q.buffer)
+            .subscriber_max_borrowed_samples(q.max_borrowed)
+            .history_size(q.history)
+            .max_publishers(q.max_publishers)
+            .max_subscribers(q.max_subscribers)
+            .max_nodes(q.max_nodes)
+            .enable_safe_overflow(q.safe_overflow)
+            .open_or_create()
+            .map_err(|e| err(format!("opening {}", stream.name()), e))
+    }
+
+    pub fn value_publisher<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        stream: Stream,
+    ) -> Result<ValuePublisher<T>, IpcError> {
+        let q = stream.qos(1);
+        let publisher = self
+            .value_service::<T>(stream)?
+            .publisher_builder()
+            .max_loaned_samples(q.max_loaned)
+            .create()
+            .map_err(|e| err(format!("creating the {} publisher", stream.name()), e))?;
+        let notifier = self
+            .event(stream)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} notifier", stream.name()), e))?;
+        Ok(ValuePublisher { publisher, notifier, stream })
+    }
+
+    pub fn value_subscriber<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        stream: Stream,
+    ) -> Result<ValueSubscriber<T>, IpcError> {
+        let subscriber = self
+            .value_service::<T>(stream)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} subscriber", stream.name()), e))?;
+        let listener = self
+            .event(stream)?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} listener", stream.name()), e))?;
+        Ok(ValueSubscriber { subscriber, listener, stream })
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> ValuePublisher<T> {
+    pub fn publish(&self, value: T) -> Result<usize, IpcError> {
+        let sample =
+            self.publisher.loan_uninit().map_err(|e| err(format!("loaning a {} sample", self.stream.name()), e))?;
+        let sample = sample.write_payload(value);
+        let reached = sample.send().map_err(|e| err(format!("sending {}", self.stream.name()), e))?;
+        self.notifier.notify().map_err(|e| err(format!("notifying {}", self.stream.name()), e))?;
+        Ok(reached)
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> ValueSubscriber<T> {
+    /// The newest queued value, if any (older ones are dropped: the newest estimate wins).
+    pub fn latest(&self) -> Result<Option<T>, IpcError> {
+        let _ = self.listener.try_wait(|_| {});
+        let mut latest = None;
+        while let Some(s) =
+            self.subscriber.receive().map_err(|e| err(format!("receiving {}", self.stream.name()), e))?
+        {
+            latest = Some(*s.payload());
+        }
+        Ok(latest)
+    }
 }
