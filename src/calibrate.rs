@@ -30,6 +30,8 @@ pub struct CalibrateOptions {
     pub limits: VerdictLimits,
     /// The edge score must rise by more than this for a moved camera centre to be published.
     pub translation_check_margin: f64,
+    /// Polish the rotation by MI then the edge score after the pose estimator.
+    pub polish: bool,
 }
 
 impl Default for CalibrateOptions {
@@ -42,6 +44,7 @@ impl Default for CalibrateOptions {
             keep_fraction: 0.3,
             limits: VerdictLimits::default(),
             translation_check_margin: 0.0005,
+            polish: true,
         }
     }
 }
@@ -114,6 +117,7 @@ impl CalibrateOptions {
             keep_fraction: self.keep_fraction,
             limits: self.limits,
             translation_check_margin: self.translation_check_margin,
+            polish: self.polish,
         }
     }
 }

@@ -28,12 +28,13 @@ pub struct RunArgs {
     #[arg(long)]
     pub depth_model: Option<PathBuf>,
     /// The initial extrinsic (see `calibrate --init`).
-    #[arg(long, default_value = "reference+perturb:2,0.1")]
+    #[arg(long, default_value = "reference+perturb:3,0.05")]
     pub init: String,
-    #[arg(long, default_value_t = 1)]
+    /// Seed of the initial perturbation and of the simulated depth (seed 2 draws 1.4° / 1.6 cm).
+    #[arg(long, default_value_t = 2)]
     pub seed: u64,
     /// Frames per window (each window publishes an estimate).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 10)]
     pub window: usize,
     /// Sensor rate of the stream, Hz.
     #[arg(long, default_value_t = 10.0)]

@@ -164,6 +164,10 @@ pub struct VerdictInputs {
     /// The independent check's score at the final extrinsic minus at the initial one
     /// (higher = better aligned).
     pub check_gain: f64,
+    /// Whether the result moves the camera centre. When it does not (the edge check did not
+    /// support the estimator's translation), the translation spread of the per-frame
+    /// estimates says nothing about the published result and is not held against it.
+    pub translation_published: bool,
 }
 
 /// The verdict and a reason a user can act on.
@@ -190,7 +194,8 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
         );
     }
     let s = &inputs.spread;
-    if s.max_rotation_deg() > limits.max_spread_deg || s.max_translation_m() > limits.max_spread_m {
+    let translation_spread = if inputs.translation_published { s.max_translation_m() } else { 0.0 };
+    if s.max_rotation_deg() > limits.max_spread_deg || translation_spread > limits.max_spread_m {
         return (
             Verdict::SpreadTooLarge,
             format!(
@@ -208,15 +213,21 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
             format!("the result aligns LiDAR edges with image edges worse than the initial guess did (change {:.4}): not published", inputs.check_gain),
         );
     }
-    (
-        Verdict::Converged,
+    let reason = if inputs.translation_published {
         format!(
             "{} frames agree within {:.2}° / {:.3} m",
             inputs.frames_used,
             s.max_rotation_deg(),
             s.max_translation_m()
-        ),
-    )
+        )
+    } else {
+        format!(
+            "{} frames agree on the rotation within {:.2}°; the translation is kept at the initial guess (the edge check did not support moving the camera centre)",
+            inputs.frames_used,
+            s.max_rotation_deg()
+        )
+    };
+    (Verdict::Converged, reason)
 }
 
 #[cfg(test)]
@@ -305,6 +316,7 @@ mod tests {
             depth_abs_rel: 0.1,
             points_in_view: 5000,
             check_gain: 0.01,
+            translation_published: true,
         };
         let l = VerdictLimits::default();
         assert_eq!(decide(&ok, &l).0, Verdict::Converged);
@@ -317,5 +329,12 @@ mod tests {
         assert_eq!(v, Verdict::SpreadTooLarge);
         assert!(why.contains("2.00°"));
         assert_eq!(decide(&VerdictInputs { check_gain: -0.1, ..ok }, &l).0, Verdict::FailedIndependentCheck);
+        // A translation spread blocks a result that moves the camera centre, not one that
+        // keeps it (and says so).
+        let loose = Spread { x_m: 0.2, ..Spread::default() };
+        assert_eq!(decide(&VerdictInputs { spread: loose, ..ok }, &l).0, Verdict::SpreadTooLarge);
+        let (v, why) = decide(&VerdictInputs { spread: loose, translation_published: false, ..ok }, &l);
+        assert_eq!(v, Verdict::Converged);
+        assert!(why.contains("kept at the initial guess"), "{why}");
     }
 }

@@ -188,7 +188,38 @@ pub fn mutual_information(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Opt
 /// steps from `start_step_deg` halving down to `min_step_deg`. Translation is kept: MI does
 /// not constrain it (METHOD §7: 1.92° -> 0.82° in rotation, translation not improved).
 pub fn refine_rotation_mi(frames: &[CheckFrame], init: &Se3, start_step_deg: f64, min_step_deg: f64) -> Se3 {
-    let Some(mut best) = mutual_information(frames, init) else { return *init };
+    refine_rotation(frames, init, mutual_information, start_step_deg, min_step_deg)
+}
+
+/// Rotation-only refinement that maximises the edge-alignment score over the window (the
+/// same coordinate search as [`refine_rotation_mi`]); translation is kept.
+pub fn refine_rotation_edges(frames: &[CheckFrame], init: &Se3, start_step_deg: f64, min_step_deg: f64) -> Se3 {
+    refine_rotation(frames, init, edge_score, start_step_deg, min_step_deg)
+}
+
+/// Coordinate search over yaw, pitch, roll about the camera centre maximising `score`.
+pub fn refine_rotation(
+    frames: &[CheckFrame],
+    init: &Se3,
+    score: impl Fn(&[CheckFrame], &Se3) -> Option<f64>,
+    start_step_deg: f64,
+    min_step_deg: f64,
+) -> Se3 {
+    refine_rotation_bounded(frames, init, score, start_step_deg, min_step_deg, f64::INFINITY)
+}
+
+/// [`refine_rotation`] that never moves farther than `max_deg` (geodesic) from `init`: the
+/// checks have spurious optima a few degrees away on real scenes (measured in
+/// `examples/check_refine.rs`), so used after the pose estimator it is a local polish.
+pub fn refine_rotation_bounded(
+    frames: &[CheckFrame],
+    init: &Se3,
+    score: impl Fn(&[CheckFrame], &Se3) -> Option<f64>,
+    start_step_deg: f64,
+    min_step_deg: f64,
+    max_deg: f64,
+) -> Se3 {
+    let Some(mut best) = score(frames, init) else { return *init };
     let mut t = *init;
     let mut step = start_step_deg;
     while step >= min_step_deg {
@@ -209,7 +240,10 @@ pub fn refine_rotation_mi(frames: &[CheckFrame], init: &Se3, start_step_deg: f64
                     let centre = -(t.rotation().inverse() * t.translation());
                     let r = delta.rotation() * t.rotation();
                     let candidate = Se3::from_parts(r, -(r * centre));
-                    if let Some(mi) = mutual_information(frames, &candidate) {
+                    if r.angle_to(&init.rotation()).to_degrees() > max_deg {
+                        continue;
+                    }
+                    if let Some(mi) = score(frames, &candidate) {
                         if mi > best {
                             best = mi;
                             t = candidate;

@@ -11,5 +11,8 @@ pub use average::{
     Verdict, VerdictInputs, VerdictLimits, Weighting,
 };
 pub use chamfer::{chamfer, chamfer_brute, points_in_view, CameraCloud};
-pub use check::{edge_score, mutual_information, refine_rotation_mi, CheckFrame, EDGE_JUMP_M};
+pub use check::{
+    edge_score, mutual_information, refine_rotation, refine_rotation_bounded, refine_rotation_edges,
+    refine_rotation_mi, CheckFrame, EDGE_JUMP_M,
+};
 pub use estimator::{coarse_rotation_search, estimate, window_loss, PeConfig, PeFrame, PeResult};

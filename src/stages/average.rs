@@ -9,8 +9,8 @@ use crate::geometry::PinholeCamera;
 use crate::geometry::Se3;
 use crate::pose::{
     average, chamfer, coarse_rotation_search, decide, edge_score, estimate, mutual_information, points_in_view,
-    self_supervised_score, CameraCloud, CheckFrame, FrameEstimate, PeConfig, PeFrame, Verdict, VerdictInputs,
-    VerdictLimits, Weighting,
+    refine_rotation_bounded, self_supervised_score, CameraCloud, CheckFrame, FrameEstimate, PeConfig, PeFrame, Verdict,
+    VerdictInputs, VerdictLimits, Weighting,
 };
 use ipc_schemas::PointXYZI;
 
@@ -39,6 +39,8 @@ pub struct WindowConfig {
     pub limits: VerdictLimits,
     /// The edge score must rise by more than this for a moved camera centre to be published.
     pub translation_check_margin: f64,
+    /// Polish the rotation by MI then the edge score after the estimator (see `solve`).
+    pub polish: bool,
 }
 
 pub struct AverageStage {
@@ -169,16 +171,38 @@ impl AverageStage {
             (Some(full), Some(rot)) => full > rot + opts.translation_check_margin,
             _ => false,
         };
-        let final_se3 = if translation_updated { estimated } else { rotation_only };
+        let estimated_final = if translation_updated { estimated } else { rotation_only };
+        // Rotation polish by the depth-free checks (issue 4, measured in
+        // examples/check_refine.rs): MI first (a wide, reliable basin), then the edge score
+        // (a sharp optimum) close to MI's result, about the camera centre. The polish uses the
+        // even frames of the window; the verdict's check uses the odd ones, so the check stays
+        // independent of what was optimised (with fewer than 4 frames both use all).
+        let split = checks.len() >= 4;
+        let (mut fit, mut held_out) = (Vec::new(), Vec::new());
+        for (k, c) in checks.into_iter().enumerate() {
+            if split && k % 2 == 1 {
+                held_out.push(c);
+            } else {
+                fit.push(c);
+            }
+        }
+        let held_out: &[CheckFrame] = if split { &held_out } else { &fit };
+        let final_se3 = if opts.polish && averaged.is_some() {
+            let mi = refine_rotation_bounded(&fit, &estimated_final, mutual_information, 0.5, 0.05, 2.0);
+            refine_rotation_bounded(&fit, &mi, edge_score, 0.25, 0.05, 1.0)
+        } else {
+            estimated_final
+        };
         let spread = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
-        let edge_i = edge_score(&checks, &init).unwrap_or(f64::NAN);
-        let edge_f = edge_score(&checks, &final_se3).unwrap_or(f64::NAN);
+        let edge_i = edge_score(held_out, &init).unwrap_or(f64::NAN);
+        let edge_f = edge_score(held_out, &final_se3).unwrap_or(f64::NAN);
         let inputs = VerdictInputs {
             frames_used: estimates.len(),
             spread,
             depth_abs_rel: median(std::mem::take(&mut self.qualities)),
             points_in_view: median(std::mem::take(&mut self.in_view)) as usize,
             check_gain: if edge_i.is_finite() && edge_f.is_finite() { edge_f - edge_i } else { f64::NEG_INFINITY },
+            translation_published: translation_updated,
         };
         let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
         if averaged.is_none() && verdict == Verdict::Converged {
@@ -203,8 +227,8 @@ impl AverageStage {
             depth_quality_abs_rel: inputs.depth_abs_rel,
             edge_score_initial: edge_i,
             edge_score_final: edge_f,
-            mi_initial: mutual_information(&checks, &init).unwrap_or(f64::NAN),
-            mi_final: mutual_information(&checks, &final_se3).unwrap_or(f64::NAN),
+            mi_initial: mutual_information(held_out, &init).unwrap_or(f64::NAN),
+            mi_final: mutual_information(held_out, &final_se3).unwrap_or(f64::NAN),
             pe_loss_initial: window.map_or(f64::NAN, |w| w.loss_initial),
             pe_loss_final: window.map_or(f64::NAN, |w| w.loss_final),
             error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&final_se3, &r)),
