@@ -164,7 +164,7 @@ pub struct VerdictInputs {
     /// The independent check's score at the final extrinsic minus at the initial one
     /// (higher = better aligned).
     pub check_gain: f64,
-    /// Whether the result moves the camera centre. When it does not (the edge check did not
+    /// Whether the result has a new translation. When it does not (the edge check did not
     /// support the estimator's translation), the translation spread of the per-frame
     /// estimates says nothing about the published result and is not held against it.
     pub translation_published: bool,
@@ -222,7 +222,7 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
         )
     } else {
         format!(
-            "{} frames agree on the rotation within {:.2}°; the translation is kept at the initial guess (the edge check did not support moving the camera centre)",
+            "{} frames agree on the rotation within {:.2}°; the translation is returned as given (the edge check did not support the estimated one)",
             inputs.frames_used,
             s.max_rotation_deg()
         )
@@ -335,6 +335,6 @@ mod tests {
         assert_eq!(decide(&VerdictInputs { spread: loose, ..ok }, &l).0, Verdict::SpreadTooLarge);
         let (v, why) = decide(&VerdictInputs { spread: loose, translation_published: false, ..ok }, &l);
         assert_eq!(v, Verdict::Converged);
-        assert!(why.contains("kept at the initial guess"), "{why}");
+        assert!(why.contains("translation is returned as given"), "{why}");
     }
 }

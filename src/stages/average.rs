@@ -7,6 +7,7 @@ use super::{Reject, RgbView, Seq, Stage};
 use crate::calibrate::CalibrationReport;
 use crate::geometry::PinholeCamera;
 use crate::geometry::Se3;
+use crate::pose::Spread;
 use crate::pose::{
     average, chamfer, coarse_rotation_search, decide, edge_score, estimate, mutual_information, points_in_view,
     refine_rotation_bounded, self_supervised_score, CameraCloud, CheckFrame, FrameEstimate, PeConfig, PeFrame, Verdict,
@@ -131,81 +132,144 @@ impl AverageStage {
 
     /// Solves the collected window from `self.current`, empties the window, and makes the
     /// result the current estimate if it converged.
+    ///
+    /// Two pathways. With usable camera depth (median DAR held-out AbsRel within the limit):
+    /// the window pose estimator, per-frame refinements scored by exp(-L_CD), top-x averaging,
+    /// then the rotation polish by the depth-free checks. With depth too poor for the
+    /// estimator (the shared PyDNet on KITTI): no Chamfer step; the rotation comes from the
+    /// checks alone, polished separately on the even and on the odd frames, whose agreement is
+    /// the spread. Either way a translation the edge check does not support is returned as
+    /// given, and the verdict's check is computed on frames the polish did not see.
     pub fn solve(&mut self) -> CalibrationReport {
         let init = self.current;
         let opts = self.config;
         let frames = std::mem::take(&mut self.frames);
         let (pe_frames, checks): (Vec<PeFrame>, Vec<CheckFrame>) = frames.into_iter().unzip();
-        let start_pose = if opts.coarse_search && !pe_frames.is_empty() {
-            let yaw: Vec<f64> = (-10..=10).map(|k| 3.0 * f64::from(k)).collect();
-            let small = [-6.0, -3.0, 0.0, 3.0, 6.0];
-            coarse_rotation_search(&pe_frames, &init, &opts.pe, &yaw, &small, &small)
-        } else {
-            init
+        let depth_abs_rel = median(std::mem::take(&mut self.qualities));
+        let depth_poor = depth_abs_rel.is_nan() || depth_abs_rel > opts.limits.max_depth_abs_rel;
+        let checks_only = opts.polish && depth_poor && checks.len() >= 4;
+        let polish = |frames: &[CheckFrame], from: &Se3| {
+            let mi = refine_rotation_bounded(frames, from, mutual_information, 0.5, 0.05, 2.0);
+            refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, 1.0)
         };
-        let window = if pe_frames.is_empty() { None } else { Some(estimate(&pe_frames, &start_pose, &opts.pe)) };
-        // Per-frame refinements from the window's result, scored by exp(-L_CD).
-        let mut estimates = Vec::new();
-        let mut buf = Vec::new();
-        if let Some(w) = &window {
-            let per_frame = PeConfig { max_iterations: 8, ..opts.pe };
-            for f in &pe_frames {
-                let r = estimate(std::slice::from_ref(f), &w.camera_from_lidar, &per_frame);
-                points_in_view(&f.lidar, &r.camera_from_lidar, &f.camera, opts.pe.max_depth_m, &mut buf);
-                if let Some(c) = chamfer(&buf, &f.cloud, opts.pe.alpha, opts.pe.beta, opts.pe.truncate_m) {
-                    estimates.push(FrameEstimate {
-                        camera_from_lidar: r.camera_from_lidar,
-                        score: self_supervised_score(c),
-                    });
+        let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
+        let split = checks.len() >= 4;
+        let (mut even, mut odd) = (Vec::new(), Vec::new());
+        let mut window = None;
+        let mut frames_used;
+        let (final_se3, spread, translation_updated, check_gain, edge_i, edge_f, mi_i, mi_f);
+        if checks_only {
+            for (k, c) in checks.into_iter().enumerate() {
+                if k % 2 == 0 {
+                    even.push(c)
+                } else {
+                    odd.push(c)
                 }
             }
-        }
-        let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
-        let estimated = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);
-        // Translation is what the Chamfer estimator gets wrong (issue 4 note): publish a moved
-        // camera centre only if the depth-free edge check prefers it to the same rotation with
-        // the initial camera centre; otherwise keep the initial centre.
-        let init_centre = -(init.rotation().inverse() * init.translation());
-        let rotation_only = Se3::from_parts(estimated.rotation(), -(estimated.rotation() * init_centre));
-        let translation_updated = match (edge_score(&checks, &estimated), edge_score(&checks, &rotation_only)) {
-            (Some(full), Some(rot)) => full > rot + opts.translation_check_margin,
-            _ => false,
-        };
-        let estimated_final = if translation_updated { estimated } else { rotation_only };
-        // Rotation polish by the depth-free checks (issue 4, measured in
-        // examples/check_refine.rs): MI first (a wide, reliable basin), then the edge score
-        // (a sharp optimum) close to MI's result, about the camera centre. The polish uses the
-        // even frames of the window; the verdict's check uses the odd ones, so the check stays
-        // independent of what was optimised (with fewer than 4 frames both use all).
-        let split = checks.len() >= 4;
-        let (mut fit, mut held_out) = (Vec::new(), Vec::new());
-        for (k, c) in checks.into_iter().enumerate() {
-            if split && k % 2 == 1 {
-                held_out.push(c);
+            let a = keep_t(&polish(&even, &init));
+            let b = keep_t(&polish(&odd, &init));
+            let d = Se3::from_parts(a.rotation() * b.rotation().inverse(), nalgebra::Vector3::zeros()).euler_zyx_deg();
+            spread = Spread { yaw_deg: d[1].abs(), pitch_deg: d[2].abs(), roll_deg: d[0].abs(), ..Spread::default() };
+            // Each half's result checked on the other half: the worse gain counts.
+            let gain = |fr: &[CheckFrame], t: &Se3| match (edge_score(fr, t), edge_score(fr, &init)) {
+                (Some(f), Some(i)) => f - i,
+                _ => f64::NEG_INFINITY,
+            };
+            check_gain = gain(&odd, &a).min(gain(&even, &b));
+            let all: Vec<CheckFrame> = even.drain(..).chain(odd.drain(..)).collect();
+            final_se3 = keep_t(&polish(&all, &init));
+            translation_updated = false;
+            frames_used = all.len();
+            edge_i = edge_score(&all, &init).unwrap_or(f64::NAN);
+            edge_f = edge_score(&all, &final_se3).unwrap_or(f64::NAN);
+            mi_i = mutual_information(&all, &init).unwrap_or(f64::NAN);
+            mi_f = mutual_information(&all, &final_se3).unwrap_or(f64::NAN);
+        } else {
+            let start_pose = if opts.coarse_search && !pe_frames.is_empty() {
+                let yaw: Vec<f64> = (-10..=10).map(|k| 3.0 * f64::from(k)).collect();
+                let small = [-6.0, -3.0, 0.0, 3.0, 6.0];
+                coarse_rotation_search(&pe_frames, &init, &opts.pe, &yaw, &small, &small)
             } else {
-                fit.push(c);
+                init
+            };
+            window = if pe_frames.is_empty() { None } else { Some(estimate(&pe_frames, &start_pose, &opts.pe)) };
+            // Per-frame refinements from the window's result, scored by exp(-L_CD).
+            let mut estimates = Vec::new();
+            let mut buf = Vec::new();
+            if let Some(w) = &window {
+                let per_frame = PeConfig { max_iterations: 8, ..opts.pe };
+                for f in &pe_frames {
+                    let r = estimate(std::slice::from_ref(f), &w.camera_from_lidar, &per_frame);
+                    points_in_view(&f.lidar, &r.camera_from_lidar, &f.camera, opts.pe.max_depth_m, &mut buf);
+                    if let Some(c) = chamfer(&buf, &f.cloud, opts.pe.alpha, opts.pe.beta, opts.pe.truncate_m) {
+                        estimates.push(FrameEstimate {
+                            camera_from_lidar: r.camera_from_lidar,
+                            score: self_supervised_score(c),
+                        });
+                    }
+                }
+            }
+            frames_used = estimates.len();
+            let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
+            let estimated = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);
+            // Translation is what the Chamfer estimator gets wrong (issue 4 note): publish a
+            // new translation only if the depth-free edge check prefers it to the same rotation
+            // with the initial translation; otherwise the user's translation is returned
+            // unchanged (so an uncalibrated translation is never made worse).
+            let rotation_only = keep_t(&estimated);
+            translation_updated = match (edge_score(&checks, &estimated), edge_score(&checks, &rotation_only)) {
+                (Some(full), Some(rot)) => full > rot + opts.translation_check_margin,
+                _ => false,
+            };
+            let estimated_final = if translation_updated { estimated } else { rotation_only };
+            // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
+            // the even frames; the verdict's check the odd ones (all when fewer than 4).
+            for (k, c) in checks.into_iter().enumerate() {
+                if split && k % 2 == 1 {
+                    odd.push(c)
+                } else {
+                    even.push(c)
+                }
+            }
+            let held_out: &[CheckFrame] = if split { &odd } else { &even };
+            final_se3 = if opts.polish && averaged.is_some() {
+                let polished = polish(&even, &estimated_final);
+                if translation_updated {
+                    polished
+                } else {
+                    keep_t(&polished)
+                }
+            } else {
+                estimated_final
+            };
+            spread = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
+            edge_i = edge_score(held_out, &init).unwrap_or(f64::NAN);
+            edge_f = edge_score(held_out, &final_se3).unwrap_or(f64::NAN);
+            check_gain = if edge_i.is_finite() && edge_f.is_finite() { edge_f - edge_i } else { f64::NEG_INFINITY };
+            mi_i = mutual_information(held_out, &init).unwrap_or(f64::NAN);
+            mi_f = mutual_information(held_out, &final_se3).unwrap_or(f64::NAN);
+            if averaged.is_none() {
+                frames_used = 0;
             }
         }
-        let held_out: &[CheckFrame] = if split { &held_out } else { &fit };
-        let final_se3 = if opts.polish && averaged.is_some() {
-            let mi = refine_rotation_bounded(&fit, &estimated_final, mutual_information, 0.5, 0.05, 2.0);
-            refine_rotation_bounded(&fit, &mi, edge_score, 0.25, 0.05, 1.0)
-        } else {
-            estimated_final
-        };
-        let spread = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
-        let edge_i = edge_score(held_out, &init).unwrap_or(f64::NAN);
-        let edge_f = edge_score(held_out, &final_se3).unwrap_or(f64::NAN);
         let inputs = VerdictInputs {
-            frames_used: estimates.len(),
+            frames_used,
             spread,
-            depth_abs_rel: median(std::mem::take(&mut self.qualities)),
+            // The checks-only pathway does not use the camera depth.
+            depth_abs_rel: if checks_only { 0.0 } else { depth_abs_rel },
             points_in_view: median(std::mem::take(&mut self.in_view)) as usize,
-            check_gain: if edge_i.is_finite() && edge_f.is_finite() { edge_f - edge_i } else { f64::NEG_INFINITY },
+            check_gain,
             translation_published: translation_updated,
         };
         let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
-        if averaged.is_none() && verdict == Verdict::Converged {
+        if checks_only && verdict == Verdict::Converged {
+            reason = format!(
+                "the camera depth is too poor for the pose estimator (AbsRel {depth_abs_rel:.2}, limit {:.2}): the rotation comes from the depth-free checks, whose even- and odd-frame results agree within {:.2}°; the translation is returned as given",
+                opts.limits.max_depth_abs_rel,
+                spread.max_rotation_deg()
+            );
+        }
+        if !checks_only && frames_used == 0 && verdict == Verdict::Converged {
             (verdict, reason) = (Verdict::DegenerateScene, "no frame gave a usable camera depth cloud".into());
         }
         let skipped = std::mem::take(&mut self.skipped);
@@ -222,13 +286,13 @@ impl AverageStage {
             verdict,
             reason,
             spread,
-            frames_used: estimates.len(),
+            frames_used,
             frames_skipped: skipped,
-            depth_quality_abs_rel: inputs.depth_abs_rel,
+            depth_quality_abs_rel: depth_abs_rel,
             edge_score_initial: edge_i,
             edge_score_final: edge_f,
-            mi_initial: mutual_information(held_out, &init).unwrap_or(f64::NAN),
-            mi_final: mutual_information(held_out, &final_se3).unwrap_or(f64::NAN),
+            mi_initial: mi_i,
+            mi_final: mi_f,
             pe_loss_initial: window.map_or(f64::NAN, |w| w.loss_initial),
             pe_loss_final: window.map_or(f64::NAN, |w| w.loss_final),
             error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&final_se3, &r)),
