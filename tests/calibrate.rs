@@ -160,3 +160,34 @@ fn eval_writes_the_documented_json() {
         .unwrap();
     assert!(String::from_utf8_lossy(&o.stderr).contains("issue 5"));
 }
+
+/// Real KITTI, real PyDNet (depth too poor for the Chamfer estimator), the paper's
+/// perturbation file: no trial may be published as converged with a larger rotation or
+/// translation error than it started with, and the depth-free rotation should improve most
+/// (measured over the first 10 rows with 30-frame windows: 10/10 improved, BENCHMARKS.md).
+/// Bug caught: the confident wrong answer METHOD §7 warns about.
+#[test]
+fn real_kitti_trials_improve_or_are_refused() {
+    let Some(data) = common::data_dir("real_kitti_trials_improve_or_are_refused") else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let json = tmp.path().join("eval.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .arg("eval")
+        .arg("--source")
+        .arg(format!("kitti-raw:{}", data.join("kitti_raw_2011_09_26").display()))
+        .args(["--pathway", "pe", "--init-range", "5,0.5", "--trials", "3", "--window", "10"])
+        .arg("--perturbations")
+        .arg(data.join("perturbations/range_5deg_0.5m.csv"))
+        .arg("--depth-model")
+        .arg(common::pydnet(&data))
+        .arg("--model-card")
+        .arg(common::pydnet_card())
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["worse_but_converged"].as_u64(), Some(0), "{v}");
+    assert!(v["improved_fraction"].as_f64().unwrap() >= 0.66, "{v}");
+}

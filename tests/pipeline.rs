@@ -132,3 +132,34 @@ fn lossless_keeps_order_and_closes() {
     assert_eq!(got, (0..100).collect::<Vec<_>>());
     assert_eq!(rx.skipped(), 0);
 }
+
+/// Bug caught: with depth too poor for the pose estimator (the `weak` preset, like PyDNet on
+/// KITTI), a result that is published without improving the rotation, or a checks-only path
+/// that never runs (the reason must say where the rotation came from).
+#[test]
+fn poor_depth_falls_back_to_the_depth_free_checks_and_improves_rotation() {
+    let source = open_source("synth:kitti-left,seed=5", None).unwrap();
+    let (reference, init) = perturbed_reference(source.as_ref());
+    let frames: Vec<usize> = (0..8).collect();
+    let mut depth = DepthSource::simulated("simulated:weak", 3).unwrap();
+    let r = calibrate(source.as_ref(), &frames, &init, &mut depth, &CalibrateOptions::default(), |_| {}).unwrap();
+    let before = dstcalib::metrics::extrinsic_error(&init, &reference);
+    let after = r.error_vs_reference.unwrap();
+    assert!(r.depth_quality_abs_rel > 0.25, "the weak preset must count as poor depth: {}", r.depth_quality_abs_rel);
+    assert!(
+        after.e_r_deg < before.e_r_deg,
+        "{:.3}° -> {:.3}° ({:?}: {})",
+        before.e_r_deg,
+        after.e_r_deg,
+        r.verdict,
+        r.reason
+    );
+    if r.verdict == dstcalib::pose::Verdict::Converged {
+        assert!(r.reason.contains("depth-free checks"), "{}", r.reason);
+        assert_eq!(
+            r.camera_from_lidar.translation_m,
+            init.to_rows().map(|row| row[3])[..3],
+            "translation returned as given"
+        );
+    }
+}
