@@ -117,6 +117,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let mut finals: Vec<ExtrinsicError> = Vec::new();
     let mut inits: Vec<ExtrinsicError> = Vec::new();
     let mut verdicts = Vec::new();
+    let mut per_trial = Vec::new();
     let mut seconds = 0.0;
     for k in 0..args.trials {
         let delta = match &csv {
@@ -137,6 +138,11 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         inits.push(r.initial_error_vs_reference.expect("reference known"));
         finals.push(r.error_vs_reference.expect("reference known"));
         verdicts.push(r.verdict);
+        per_trial.push(serde_json::json!({
+            "init_e_r_deg": inits[k].e_r_deg, "init_e_t_m": inits[k].e_t_m,
+            "e_r_deg": finals[k].e_r_deg, "e_t_m": finals[k].e_t_m,
+            "verdict": r.verdict, "reason": r.reason, "translation_updated": r.translation_updated,
+        }));
         bar.set_message(format!("last: {:.2}° -> {:.2}° ({:?})", inits[k].e_r_deg, finals[k].e_r_deg, r.verdict));
         bar.inc(1);
     }
@@ -168,6 +174,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "improved_fraction": improved as f64 / n,
         "refused_fraction": refused as f64 / n,
         "worse_but_converged": worse_but_converged,
+        "per_trial": per_trial,
         "seconds_per_frame": seconds / (n * frames.len().max(1) as f64),
         "verdicts": verdicts,
     });

@@ -251,6 +251,36 @@ where
     Ok(())
 }
 
+/// Runs one input through `stage`, timing it; a reject is counted and logged (None).
+fn process<S: Stage>(stage: &mut S, status: &mut Status, input: S::In<'_>) -> Option<S::Out> {
+    let t0 = Instant::now();
+    let result = stage.process(input);
+    status.stats.busy_s += t0.elapsed().as_secs_f64();
+    match result {
+        Ok(out) => out,
+        Err(e) => {
+            status.reject(&e);
+            None
+        }
+    }
+}
+
+/// A depth-stream header for a map seen through `cam`.
+fn depth_header(seq: u64, stamp_ns: i64, cam: &PinholeCamera, kind: u32) -> DepthHeader {
+    DepthHeader {
+        seq,
+        stamp_ns,
+        width: cam.width,
+        height: cam.height,
+        kind,
+        fx: cam.fx,
+        fy: cam.fy,
+        cx: cam.cx,
+        cy: cam.cy,
+        ..Default::default()
+    }
+}
+
 fn camera_of_image(h: &ImageHeader) -> Result<PinholeCamera, Reject> {
     if h.distortion.iter().any(|&d| d != 0.0) {
         return Err(Reject::BadInput(
@@ -328,18 +358,7 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
             }
             if let (Some(tp), Some(t)) = (&truths, &f.truth) {
                 tp.publish(2 * w * h, |hd, out| {
-                    *hd = DepthHeader {
-                        seq,
-                        stamp_ns: stamp,
-                        width: cam.width,
-                        height: cam.height,
-                        kind: DEPTH_TRUTH,
-                        fx: cam.fx,
-                        fy: cam.fy,
-                        cx: cam.cx,
-                        cy: cam.cy,
-                        ..Default::default()
-                    };
+                    *hd = depth_header(seq, stamp, &cam, DEPTH_TRUTH);
                     let (d, ids) = out.split_at_mut(w * h);
                     for (o, v) in d.iter_mut().zip(&t.depth_m) {
                         o.write(*v);
@@ -479,35 +498,14 @@ pub fn depth(a: &DepthStageArgs) -> Result<()> {
             image: image_view(&h, img.payload()),
             truth: truth.as_ref(),
         };
-        let t0 = Instant::now();
-        let result = stage.process(input);
-        status.stats.busy_s += t0.elapsed().as_secs_f64();
-        let rel = match result {
-            Ok(Some(r)) => r,
-            Ok(None) => continue,
-            Err(e) => {
-                status.reject(&e);
-                continue;
-            }
-        };
+        let Some(rel) = process(&mut stage, &mut status, input) else { continue };
         drop(img);
         let n = rel.values.len();
         if out.as_ref().is_none_or(|p| p.max_slice_len < n) {
             out = Some(node.publisher::<DepthHeader, f32>(Stream::RelativeDepth, n)?);
         }
         out.as_ref().expect("created above").publish(n, |hd, o| {
-            *hd = DepthHeader {
-                seq: h.seq,
-                stamp_ns: h.stamp_ns,
-                width: cam.width,
-                height: cam.height,
-                kind: DEPTH_RELATIVE,
-                fx: cam.fx,
-                fy: cam.fy,
-                cx: cam.cx,
-                cy: cam.cy,
-                ..Default::default()
-            };
+            *hd = depth_header(h.seq, h.stamp_ns, &cam, DEPTH_RELATIVE);
             // The stage's output, written once into the loan.
             for (d, v) in o.iter_mut().zip(&rel.values) {
                 d.write(*v);
@@ -571,23 +569,14 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
                 continue;
             }
         };
-        let t0 = Instant::now();
-        let result = stage.process(RefineInput {
+        let input = RefineInput {
             seq: h.seq,
             points: scan.payload(),
             camera: &cam,
             relative: rel.payload(),
             camera_from_lidar: current,
-        });
-        status.stats.busy_s += t0.elapsed().as_secs_f64();
-        let m = match result {
-            Ok(Some(m)) => m,
-            Ok(None) => continue,
-            Err(e) => {
-                status.reject(&e);
-                continue;
-            }
         };
+        let Some(m) = process(&mut stage, &mut status, input) else { continue };
         pending_scans.drop_older(|s| s.seq, h.seq);
         let n = m.metres.as_ref().map_or(0, Vec::len);
         let cap = (cam.width * cam.height) as usize;
@@ -596,21 +585,12 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
         }
         out.as_ref().expect("created above").publish(n, |hd, o| {
             let mut header = DepthHeader {
-                seq: h.seq,
-                stamp_ns: h.stamp_ns,
-                width: cam.width,
-                height: cam.height,
-                kind: DEPTH_METRIC,
                 status: if m.metres.is_ok() { STATUS_OK } else { STATUS_UNUSABLE },
                 anchors: m.anchors as u32,
                 points_in_view: m.points_in_view as u32,
                 heldout_abs_rel: m.heldout_abs_rel,
                 extrinsic_seq,
-                fx: cam.fx,
-                fy: cam.fy,
-                cx: cam.cx,
-                cy: cam.cy,
-                ..Default::default()
+                ..depth_header(h.seq, h.stamp_ns, &cam, DEPTH_METRIC)
             };
             if let Err(why) = &m.metres {
                 set_reason(&mut header.reason, why);
@@ -663,23 +643,18 @@ pub fn infer(a: &InferArgs) -> Result<()> {
             };
             let why = reason_text(&h.reason);
             let metres = if h.status == STATUS_OK { Ok(m.payload()) } else { Err(why.as_str()) };
-            let t0 = Instant::now();
-            let result = stage.process(InferInput {
-                seq: h.seq,
-                camera: &cam,
-                metres,
-                points_in_view: h.points_in_view as usize,
-                heldout_abs_rel: h.heldout_abs_rel,
-            });
-            status.stats.busy_s += t0.elapsed().as_secs_f64();
-            let c = match result {
-                Ok(Some(c)) => c,
-                Ok(None) => continue,
-                Err(e) => {
-                    status.reject(&e);
-                    continue;
-                }
-            };
+            let done = process(
+                &mut stage,
+                &mut status,
+                InferInput {
+                    seq: h.seq,
+                    camera: &cam,
+                    metres,
+                    points_in_view: h.points_in_view as usize,
+                    heldout_abs_rel: h.heldout_abs_rel,
+                },
+            );
+            let Some(c) = done else { continue };
             let n = c.cloud.as_ref().map_or(0, Vec::len);
             let cap = ((cam.width * cam.height) as usize).max(1);
             if out.as_ref().is_none_or(|p| p.max_slice_len < cap) {
@@ -791,19 +766,10 @@ pub fn average(a: &AverageArgs) -> Result<()> {
                 image: image_view(&ih, img.payload()),
                 camera: &cam,
             };
-            let t0 = Instant::now();
-            let result = stage.process(input);
-            status.stats.busy_s += t0.elapsed().as_secs_f64();
+            let done = process(&mut stage, &mut status, input);
             pending_scans.drop_older(|s| s.seq, h.seq);
             pending_images.drop_older(|s| s.seq, h.seq);
-            let report = match result {
-                Ok(Some(r)) => r,
-                Ok(None) => continue,
-                Err(e) => {
-                    status.reject(&e);
-                    continue;
-                }
-            };
+            let Some(report) = done else { continue };
             windows += 1;
             let converged = report.verdict == Verdict::Converged;
             if converged {

@@ -44,6 +44,11 @@ pub struct WindowConfig {
     pub polish: bool,
 }
 
+/// Trust regions of the rotation polish: MI at most this far from the estimate, degrees ...
+pub const POLISH_MI_DEG: f64 = 2.0;
+/// ... then the edge score at most this far from MI's result.
+pub const POLISH_EDGE_DEG: f64 = 1.0;
+
 pub struct AverageStage {
     pub config: WindowConfig,
     /// The estimate the window starts from: the initial guess, then each window's result.
@@ -149,8 +154,8 @@ impl AverageStage {
         let depth_poor = depth_abs_rel.is_nan() || depth_abs_rel > opts.limits.max_depth_abs_rel;
         let checks_only = opts.polish && depth_poor && checks.len() >= 4;
         let polish = |frames: &[CheckFrame], from: &Se3| {
-            let mi = refine_rotation_bounded(frames, from, mutual_information, 0.5, 0.05, 2.0);
-            refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, 1.0)
+            let mi = refine_rotation_bounded(frames, from, mutual_information, 0.5, 0.05, POLISH_MI_DEG);
+            refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, POLISH_EDGE_DEG)
         };
         let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
         let split = checks.len() >= 4;
@@ -168,8 +173,32 @@ impl AverageStage {
             }
             let a = keep_t(&polish(&even, &init));
             let b = keep_t(&polish(&odd, &init));
-            let d = Se3::from_parts(a.rotation() * b.rotation().inverse(), nalgebra::Vector3::zeros()).euler_zyx_deg();
-            spread = Spread { yaw_deg: d[1].abs(), pitch_deg: d[2].abs(), roll_deg: d[0].abs(), ..Spread::default() };
+            // Start-point sensitivity: the same polish from the initial guess turned 1.5° about
+            // two axes either way must land where the unturned one does. A real optimum in
+            // reach attracts all starts; a search stopped at its trust-region edge does not.
+            let turned = |k: f64| {
+                let p = crate::geometry::Perturbation {
+                    yaw_deg: 1.5 * k,
+                    pitch_deg: 1.5 * k,
+                    roll_deg: 0.0,
+                    translation_m: [0.0; 3],
+                };
+                let r = p.to_se3().rotation() * init.rotation();
+                Se3::from_parts(r, init.translation())
+            };
+            let c = keep_t(&polish(&even, &turned(1.0)));
+            let e = keep_t(&polish(&odd, &turned(-1.0)));
+            let diff = |x: &Se3, y: &Se3| {
+                Se3::from_parts(x.rotation() * y.rotation().inverse(), nalgebra::Vector3::zeros()).euler_zyx_deg()
+            };
+            let mut d = [0.0f64; 3];
+            for (x, y) in [(&a, &b), (&a, &e), (&b, &c), (&c, &e)] {
+                let v = diff(x, y);
+                for k in 0..3 {
+                    d[k] = d[k].max(v[k].abs());
+                }
+            }
+            spread = Spread { yaw_deg: d[1], pitch_deg: d[2], roll_deg: d[0], ..Spread::default() };
             // Each half's result checked on the other half: the worse gain counts.
             let gain = |fr: &[CheckFrame], t: &Se3| match (edge_score(fr, t), edge_score(fr, &init)) {
                 (Some(f), Some(i)) => f - i,

@@ -67,6 +67,20 @@ impl IpcNode {
         ServiceName::new(&name).map_err(|e| err(format!("service name {name:?}"), e))
     }
 
+    fn notifier(&self, stream: Stream) -> Result<Notifier<ipc::Service>, IpcError> {
+        self.event(stream)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} notifier", stream.name()), e))
+    }
+
+    fn listener(&self, stream: Stream) -> Result<Listener<ipc::Service>, IpcError> {
+        self.event(stream)?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} listener", stream.name()), e))
+    }
+
     fn event(
         &self,
         stream: Stream,
@@ -129,11 +143,7 @@ impl IpcNode {
             .max_loaned_samples(q.max_loaned)
             .create()
             .map_err(|e| err(format!("creating the {} publisher", stream.name()), e))?;
-        let notifier = self
-            .event(stream)?
-            .notifier_builder()
-            .create()
-            .map_err(|e| err(format!("creating the {} notifier", stream.name()), e))?;
+        let notifier = self.notifier(stream)?;
         Ok(SlicePublisher { publisher, notifier, stream, max_slice_len })
     }
 
@@ -148,11 +158,7 @@ impl IpcNode {
             .subscriber_builder()
             .create()
             .map_err(|e| err(format!("creating the {} subscriber", stream.name()), e))?;
-        let listener = self
-            .event(stream)?
-            .listener_builder()
-            .create()
-            .map_err(|e| err(format!("creating the {} listener", stream.name()), e))?;
+        let listener = self.listener(stream)?;
         Ok(SliceSubscriber { subscriber, listener, stream })
     }
 }
@@ -303,11 +309,7 @@ impl IpcNode {
             .max_loaned_samples(q.max_loaned)
             .create()
             .map_err(|e| err(format!("creating the {} publisher", stream.name()), e))?;
-        let notifier = self
-            .event(stream)?
-            .notifier_builder()
-            .create()
-            .map_err(|e| err(format!("creating the {} notifier", stream.name()), e))?;
+        let notifier = self.notifier(stream)?;
         Ok(ValuePublisher { publisher, notifier, stream })
     }
 
@@ -320,11 +322,7 @@ impl IpcNode {
             .subscriber_builder()
             .create()
             .map_err(|e| err(format!("creating the {} subscriber", stream.name()), e))?;
-        let listener = self
-            .event(stream)?
-            .listener_builder()
-            .create()
-            .map_err(|e| err(format!("creating the {} listener", stream.name()), e))?;
+        let listener = self.listener(stream)?;
         Ok(ValueSubscriber { subscriber, listener, stream })
     }
 }
