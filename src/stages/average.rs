@@ -142,8 +142,8 @@ impl AverageStage {
     /// the window pose estimator, per-frame refinements scored by exp(-L_CD), top-x averaging,
     /// then the rotation polish by the depth-free checks. With depth too poor for the
     /// estimator (the shared PyDNet on KITTI): no Chamfer step; the rotation comes from the
-    /// checks alone, polished separately on the even and on the odd frames, whose agreement is
-    /// the spread. Either way a translation the edge check does not support is returned as
+    /// checks alone; the spread is the disagreement of the polish on the even and on the odd
+    /// frames, and of the polish from the initial guess turned ±0.75°. Either way a translation the edge check does not support is returned as
     /// given, and the verdict's check is computed on frames the polish did not see.
     pub fn solve(&mut self) -> CalibrationReport {
         let init = self.current;
@@ -173,32 +173,10 @@ impl AverageStage {
             }
             let a = keep_t(&polish(&even, &init));
             let b = keep_t(&polish(&odd, &init));
-            // Start-point sensitivity: the same polish from the initial guess turned 1.5° about
-            // two axes either way must land where the unturned one does. A real optimum in
-            // reach attracts all starts; a search stopped at its trust-region edge does not.
-            let turned = |k: f64| {
-                let p = crate::geometry::Perturbation {
-                    yaw_deg: 1.5 * k,
-                    pitch_deg: 1.5 * k,
-                    roll_deg: 0.0,
-                    translation_m: [0.0; 3],
-                };
-                let r = p.to_se3().rotation() * init.rotation();
-                Se3::from_parts(r, init.translation())
-            };
-            let c = keep_t(&polish(&even, &turned(1.0)));
-            let e = keep_t(&polish(&odd, &turned(-1.0)));
             let diff = |x: &Se3, y: &Se3| {
                 Se3::from_parts(x.rotation() * y.rotation().inverse(), nalgebra::Vector3::zeros()).euler_zyx_deg()
             };
-            let mut d = [0.0f64; 3];
-            for (x, y) in [(&a, &b), (&a, &e), (&b, &c), (&c, &e)] {
-                let v = diff(x, y);
-                for k in 0..3 {
-                    d[k] = d[k].max(v[k].abs());
-                }
-            }
-            spread = Spread { yaw_deg: d[1], pitch_deg: d[2], roll_deg: d[0], ..Spread::default() };
+            let mut d = diff(&a, &b).map(f64::abs);
             // Each half's result checked on the other half: the worse gain counts.
             let gain = |fr: &[CheckFrame], t: &Se3| match (edge_score(fr, t), edge_score(fr, &init)) {
                 (Some(f), Some(i)) => f - i,
@@ -207,6 +185,24 @@ impl AverageStage {
             check_gain = gain(&odd, &a).min(gain(&even, &b));
             let all: Vec<CheckFrame> = even.drain(..).chain(odd.drain(..)).collect();
             final_se3 = keep_t(&polish(&all, &init));
+            // Start-point sensitivity: the polish from the initial guess turned 0.75° about two
+            // axes either way must land where the unturned one does. A real optimum in reach
+            // attracts every start; a search stopped at its trust-region edge does not (at ±30°
+            // a consistent but wrong optimum 11° off passed the halves test alone).
+            for k in [1.0, -1.0] {
+                let p = crate::geometry::Perturbation {
+                    yaw_deg: 0.75 * k,
+                    pitch_deg: 0.75 * k,
+                    roll_deg: 0.0,
+                    translation_m: [0.0; 3],
+                };
+                let start = Se3::from_parts(p.to_se3().rotation() * init.rotation(), init.translation());
+                let v = diff(&final_se3, &keep_t(&polish(&all, &start)));
+                for (dk, vk) in d.iter_mut().zip(v) {
+                    *dk = dk.max(vk.abs());
+                }
+            }
+            spread = Spread { yaw_deg: d[1], pitch_deg: d[2], roll_deg: d[0], ..Spread::default() };
             translation_updated = false;
             frames_used = all.len();
             edge_i = edge_score(&all, &init).unwrap_or(f64::NAN);
