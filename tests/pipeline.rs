@@ -163,3 +163,69 @@ fn poor_depth_falls_back_to_the_depth_free_checks_and_improves_rotation() {
         );
     }
 }
+
+/// A camera facing a blank wall: LiDAR points on one plane, a textureless image, exact depth
+/// (so the simulated depth is perfect). Nothing constrains rotation about the wall's normal or
+/// translation along it, and the image has no edges. Bug caught: a confident answer where the
+/// scene cannot be calibrated.
+struct Wall;
+
+impl dstcalib::sources::Source for Wall {
+    fn describe(&self) -> String {
+        "test:wall".into()
+    }
+    fn len(&self) -> usize {
+        6
+    }
+    fn frame(&self, index: usize) -> Result<dstcalib::sources::Frame, dstcalib::sources::SourceError> {
+        use dstcalib::geometry::PinholeCamera;
+        let camera = PinholeCamera::new(320, 160, 200.0, 200.0, 160.0, 80.0);
+        // LiDAR frame: x forward, the wall 6 m ahead, points on a grid over it.
+        let mut points = Vec::new();
+        for i in -60..=60 {
+            for j in -15..=15 {
+                points.push(dstcalib::PointXYZI::new(6.0, i as f32 * 0.1, j as f32 * 0.1, 0.5));
+            }
+        }
+        let reference = wall_reference();
+        let truth = dstcalib::synth::SyntheticTruth {
+            width: 320,
+            height: 160,
+            depth_m: vec![6.0; 320 * 160],
+            object_id: vec![1; 320 * 160],
+        };
+        Ok(dstcalib::sources::Frame {
+            index,
+            name: format!("wall{index}"),
+            points,
+            dropped_nonfinite: 0,
+            image: image::RgbImage::from_pixel(320, 160, image::Rgb([128, 128, 128])),
+            camera,
+            reference: Some(dstcalib::sources::Reference {
+                camera_from_lidar: reference,
+                convention: "test".into(),
+                alternatives: vec![],
+            }),
+            lidar_stamp_ns: None,
+            camera_stamp_ns: None,
+            synthetic: Some(truth),
+        })
+    }
+}
+
+fn wall_reference() -> Se3 {
+    let r = nalgebra::Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0);
+    Se3::from_rt(&r, &nalgebra::Vector3::zeros()).unwrap()
+}
+
+#[test]
+fn a_blank_wall_is_refused() {
+    let init = Se3::from_euler_zyx_deg([1.0, 0.5, -0.5], nalgebra::Vector3::new(0.05, 0.0, 0.0)) * wall_reference();
+    let frames: Vec<usize> = (0..6).collect();
+    let mut depth = DepthSource::simulated("simulated:ideal", 1).unwrap();
+    let r = calibrate(&Wall, &frames, &init, &mut depth, &CalibrateOptions::default(), |_| {}).unwrap();
+    eprintln!("wall: {:?}: {}", r.verdict, r.reason);
+    assert_ne!(r.verdict, dstcalib::pose::Verdict::Converged, "a blank wall gave a 'converged' result: {}", r.reason);
+    assert_eq!(r.verdict, dstcalib::pose::Verdict::DegenerateScene, "{}", r.reason);
+    assert!(r.reason.contains("nothing to verify"), "{}", r.reason);
+}

@@ -207,6 +207,12 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
             ),
         );
     }
+    if !inputs.check_gain.is_finite() {
+        return (
+            Verdict::DegenerateScene,
+            "the depth-free check found no LiDAR range discontinuities landing on image edges (a blank wall, an empty road, a textureless view): nothing to verify a result against; drive on to a scene with structure".into(),
+        );
+    }
     if inputs.check_gain < 0.0 {
         return (
             Verdict::FailedIndependentCheck,
@@ -329,6 +335,8 @@ mod tests {
         assert_eq!(v, Verdict::SpreadTooLarge);
         assert!(why.contains("2.00°"));
         assert_eq!(decide(&VerdictInputs { check_gain: -0.1, ..ok }, &l).0, Verdict::FailedIndependentCheck);
+        // No edges to check against at all: the scene, not the result, is the problem.
+        assert_eq!(decide(&VerdictInputs { check_gain: f64::NEG_INFINITY, ..ok }, &l).0, Verdict::DegenerateScene);
         // A translation spread blocks a result that moves the camera centre, not one that
         // keeps it (and says so).
         let loose = Spread { x_m: 0.2, ..Spread::default() };
