@@ -124,6 +124,15 @@ fn stage_processes_match_single_process_calibrate() {
     }
     drop(procs);
     let _ = dstcalib::transport::ipc::cleanup_prefix(&prefix);
+    // At 1 Hz nothing may be lost, skipped or rejected on the way (each stage's final status).
+    for stage in ["ingest", "depth", "refine", "infer", "average"] {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(status.join(format!("{stage}.json"))).unwrap()).unwrap();
+        let st = &v["stage"];
+        for k in ["lost", "skipped", "rejected"] {
+            assert_eq!(st[k].as_u64(), Some(0), "{stage} {k}: {v}");
+        }
+    }
     let a = matrix(&single.join("result.json"), "/camera_from_lidar/matrix");
     let b = matrix(&result, "/report/camera_from_lidar/matrix");
     let (deg, m) = angle_deg(&a, &b);

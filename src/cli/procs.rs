@@ -109,9 +109,22 @@ pub struct AverageArgs {
     pub coarse_search: bool,
 }
 
+/// The sequence number of a header (frames are paired and gaps counted by it).
+trait HasSeq {
+    fn seq(&self) -> u64;
+}
+
+macro_rules! has_seq {
+    ($($t:ty),*) => { $(impl HasSeq for $t { fn seq(&self) -> u64 { self.seq } })* };
+}
+has_seq!(ScanHeader, ImageHeader, DepthHeader, CloudHeader);
+
 /// Counters and the heartbeat file.
 struct Status {
     stats: StageStats,
+    /// The last seq seen per input stream, for counting samples overwritten in the queue
+    /// before this stage took them (`StageStats::lost`).
+    last_seq: std::collections::HashMap<Stream, u64>,
     path: Option<PathBuf>,
     last: Instant,
     started: Instant,
@@ -129,12 +142,24 @@ impl Status {
         let now = Instant::now();
         let mut s = Self {
             stats: StageStats { name: name.into(), ..Default::default() },
+            last_seq: std::collections::HashMap::new(),
             path,
             last: now - Duration::from_secs(10),
             started: now,
         };
         s.beat(true);
         Ok(s)
+    }
+
+    /// Notes a sample's seq: a jump forward counts the samples in between as lost (the
+    /// subscriber queue overflowed while the stage was busy); a jump back (a replay
+    /// restarting, a restarted publisher) starts over.
+    fn saw(&mut self, stream: Stream, seq: u64) {
+        if let Some(last) = self.last_seq.insert(stream, seq) {
+            if seq > last + 1 {
+                self.stats.lost += seq - last - 1;
+            }
+        }
     }
 
     fn reject(&mut self, e: &Reject) {
@@ -233,7 +258,7 @@ fn receive_all<H, T>(
     mut keep: impl FnMut(Slice<H, T>) -> bool,
 ) -> Result<()>
 where
-    H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static,
+    H: std::fmt::Debug + ZeroCopySend + Default + Copy + HasSeq + 'static,
     T: std::fmt::Debug + ZeroCopySend + Copy + 'static,
 {
     sub.drain_events();
@@ -241,6 +266,7 @@ where
         status.stats.received += 1;
         match validate(s.user_header(), s.payload().len()) {
             Ok(()) => {
+                status.saw(sub.stream, s.user_header().seq());
                 if keep(s) {
                     status.stats.skipped += 1;
                 }

@@ -47,6 +47,9 @@ pub struct StageStats {
     /// Inputs dropped unseen (latest wins) and outputs dropped at a full queue.
     pub skipped: u64,
     pub dropped: u64,
+    /// Inputs that never reached the stage: overwritten in a full subscriber queue while the
+    /// stage was busy (counted from gaps in `seq`; shared-memory transport only).
+    pub lost: u64,
     /// The last reject reasons (at most 8), newest last.
     pub last_rejects: Vec<String>,
     /// Seconds spent inside `process`.
