@@ -682,7 +682,9 @@ pub fn infer(a: &InferArgs) -> Result<()> {
             );
             let Some(c) = done else { continue };
             let n = c.cloud.as_ref().map_or(0, Vec::len);
-            let cap = ((cam.width * cam.height) as usize).max(1);
+            // Q takes every q_stride-th pixel in both directions: size the service for that.
+            let q = stage.config.q_stride.max(1) as u32;
+            let cap = (cam.width.div_ceil(q) * cam.height.div_ceil(q)) as usize;
             if out.as_ref().is_none_or(|p| p.max_slice_len < cap) {
                 out = Some(node.publisher::<CloudHeader, PointXYZI>(Stream::Cloud, cap)?);
             }
