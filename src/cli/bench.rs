@@ -116,7 +116,11 @@ fn wait_ready(child: &mut std::process::Child) -> anyhow::Result<BufReader<std::
     Ok(out)
 }
 
-fn collect(mut out: BufReader<std::process::ChildStdout>, child: &mut std::process::Child) -> anyhow::Result<Vec<i64>> {
+fn collect(
+    mut out: BufReader<std::process::ChildStdout>,
+    child: &mut std::process::Child,
+    expected: usize,
+) -> anyhow::Result<Vec<i64>> {
     let mut text = String::new();
     out.read_to_string(&mut text)?;
     let status = child.wait()?;
@@ -124,6 +128,15 @@ fn collect(mut out: BufReader<std::process::ChildStdout>, child: &mut std::proce
         bail!("the subscriber process failed ({status})");
     }
     let v: Vec<i64> = serde_json::from_str(text.trim()).context("subscriber output")?;
+    if v.len() <= WARMUP {
+        bail!("the subscriber received only {} samples", v.len());
+    }
+    if v.len() < expected {
+        eprintln!(
+            "bench ipc: {} of {expected} samples lost (overwritten in the subscriber queue: machine busy)",
+            expected - v.len()
+        );
+    }
     Ok(v.into_iter().skip(WARMUP).collect())
 }
 
@@ -156,7 +169,7 @@ fn run_ipc(args: &IpcArgs) -> anyhow::Result<()> {
             })?;
             std::thread::sleep(interval);
         }
-        let ipc_p = percentiles(collect(out, &mut child)?);
+        let ipc_p = percentiles(collect(out, &mut child, count)?);
         drop(publisher);
         drop(node);
         dstcalib::transport::ipc::cleanup_prefix(&prefix)?;
@@ -175,7 +188,7 @@ fn run_ipc(args: &IpcArgs) -> anyhow::Result<()> {
             stream.write_all(&sources[i % 2])?;
             std::thread::sleep(interval);
         }
-        let sock_p = percentiles(collect(out, &mut child)?);
+        let sock_p = percentiles(collect(out, &mut child, count)?);
         let _ = std::fs::remove_dir_all(&dir);
         rows.push((label, ipc_p, sock_p));
         ipc.insert(label.into(), serde_json::to_value(ipc_p)?);
@@ -227,34 +240,41 @@ fn run_peer(a: &PeerArgs) -> anyhow::Result<()> {
             stdout.flush()?;
             let mut checksum = 0u64;
             let mut failed = None;
-            let on_event = |id: WaitSetAttachmentId<ipc::Service>| {
-                if id.has_event_from(&guard) {
-                    sub.drain_events();
-                    loop {
-                        match sub.receive() {
-                            Ok(Some(s)) => {
-                                let now = monotonic_ns();
-                                lat.push(now - s.user_header().stamp_ns);
-                                let p = s.payload();
-                                checksum += u64::from(p[0]) + u64::from(p[p.len() - 1]);
-                            }
-                            Ok(None) => break,
-                            Err(e) => {
-                                failed = Some(e.to_string());
-                                return CallbackProgression::Stop;
+            let mut last_seq = None;
+            let mut idle = 0;
+            // Until the last sample arrives, or 2 s pass without one (samples overwritten in a
+            // full queue on a loaded machine are reported as lost, never waited for).
+            while last_seq.is_none_or(|s| s + 1 < a.count as u64) && idle < 2 {
+                let before = lat.len();
+                let on_event = |id: WaitSetAttachmentId<ipc::Service>| {
+                    if id.has_event_from(&guard) {
+                        sub.drain_events();
+                        loop {
+                            match sub.receive() {
+                                Ok(Some(s)) => {
+                                    let now = monotonic_ns();
+                                    lat.push(now - s.user_header().stamp_ns);
+                                    last_seq = Some(s.user_header().seq);
+                                    let p = s.payload();
+                                    checksum += u64::from(p[0]) + u64::from(p[p.len() - 1]);
+                                }
+                                Ok(None) => break,
+                                Err(e) => {
+                                    failed = Some(e.to_string());
+                                    return CallbackProgression::Stop;
+                                }
                             }
                         }
                     }
-                }
-                if lat.len() >= a.count {
-                    CallbackProgression::Stop
-                } else {
                     CallbackProgression::Continue
+                };
+                waitset
+                    .wait_and_process_once_with_timeout(on_event, Duration::from_secs(1))
+                    .map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
+                idle = if lat.len() == before { idle + 1 } else { 0 };
+                if let Some(e) = failed.take() {
+                    bail!(e);
                 }
-            };
-            waitset.wait_and_process(on_event).map_err(|e| anyhow::anyhow!("waitset: {e:?}"))?;
-            if let Some(e) = failed {
-                bail!(e);
             }
             std::hint::black_box(checksum);
         }

@@ -239,13 +239,22 @@ impl AverageStage {
             let estimated = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);
             // Translation is what the Chamfer estimator gets wrong (issue 4 note): publish a
             // new translation only if the depth-free edge check prefers it to the same rotation
-            // with the initial translation; otherwise the user's translation is returned
+            // with the initial translation, frame by frame; otherwise the user's translation is returned
             // unchanged (so an uncalibrated translation is never made worse).
             let rotation_only = keep_t(&estimated);
-            translation_updated = match (edge_score(&checks, &estimated), edge_score(&checks, &rotation_only)) {
-                (Some(full), Some(rot)) => full > rot + opts.translation_check_margin,
-                _ => false,
-            };
+            // A frame-by-frame vote: at least 80 % of the frames (and 4) must prefer the new
+            // translation. A window-mean comparison let a translation 2 cm worse through.
+            let votes: Vec<bool> = checks
+                .iter()
+                .filter_map(|c| {
+                    let one = std::slice::from_ref(c);
+                    Some(
+                        edge_score(one, &estimated)? > edge_score(one, &rotation_only)? + opts.translation_check_margin,
+                    )
+                })
+                .collect();
+            let prefer = votes.iter().filter(|&&v| v).count();
+            translation_updated = votes.len() >= 4 && prefer * 5 >= votes.len() * 4;
             let estimated_final = if translation_updated { estimated } else { rotation_only };
             // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
             // the even frames; the verdict's check the odd ones (all when fewer than 4).
