@@ -147,6 +147,24 @@ impl IpcNode {
         Ok(SlicePublisher { publisher, notifier, stream, max_slice_len })
     }
 
+    /// The publisher in `slot`, (re)created for payloads of `capacity` elements when there is
+    /// none yet or the one there is too small (the first frame tells a stage its sizes).
+    pub fn publisher_in<'s, H, T>(
+        &self,
+        slot: &'s mut Option<SlicePublisher<H, T>>,
+        stream: Stream,
+        capacity: usize,
+    ) -> Result<&'s SlicePublisher<H, T>, IpcError>
+    where
+        H: Debug + ZeroCopySend + Default + Copy + 'static,
+        T: Debug + ZeroCopySend + Copy + 'static,
+    {
+        if slot.as_ref().is_none_or(|p| p.max_slice_len < capacity) {
+            *slot = Some(self.publisher(stream, capacity)?);
+        }
+        Ok(slot.as_ref().expect("set above"))
+    }
+
     /// A subscriber of `stream`, with the listener to attach to a WaitSet.
     pub fn subscriber<H, T>(&self, stream: Stream, max_slice_len: usize) -> Result<SliceSubscriber<H, T>, IpcError>
     where
@@ -203,11 +221,19 @@ where
     pub fn publish_copy(&self, header: H, data: &[T]) -> Result<usize, IpcError> {
         self.publish(data.len(), |h, out| {
             *h = header;
-            for (o, v) in out.iter_mut().zip(data) {
-                o.write(*v);
-            }
+            write_slice(out, data);
         })
     }
+}
+
+/// Copies `src` into the start of a loaned payload with one memcpy: large blocks are then
+/// written with non-temporal stores (a per-element loop made the subscriber's wake-up 4x
+/// slower at 8 MB, BENCHMARKS.md). Copies `min(out.len(), src.len())` elements.
+pub fn write_slice<T: Copy>(out: &mut [MaybeUninit<T>], src: &[T]) {
+    let n = out.len().min(src.len());
+    // SAFETY: MaybeUninit<T> has the layout of T; both ranges hold at least n elements, and a
+    // `&mut` loan cannot overlap a shared `&` slice.
+    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), out.as_mut_ptr().cast::<T>(), n) }
 }
 
 pub struct SliceSubscriber<H: Debug + ZeroCopySend + 'static, T: Debug + ZeroCopySend + 'static> {

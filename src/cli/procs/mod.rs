@@ -1,0 +1,294 @@
+//! The stage processes `dstcalib ingest|depth|refine|infer|average` over iceoryx2: each
+//! sleeps on a WaitSet, takes the newest data (counting what it skips), pairs frames by
+//! `seq` with the samples it holds back (`heapless` deques, no copies), runs the same stage
+//! struct as `calibrate` and the threaded pipeline, and writes its counters to
+//! `<status-dir>/<stage>.json` every second (the heartbeat `run` and `status` read). One
+//! file per stage; this one holds what they share.
+
+use super::DepthArgs;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dstcalib::calibrate::{CalibrateOptions, SensorFrame};
+use dstcalib::geometry::{PinholeCamera, Se3};
+use dstcalib::pose::Verdict;
+use dstcalib::stages::{
+    AverageInput, AverageStage, DepthInput, DepthStage, InferInput, InferStage, RefineInput, RefineStage, Reject,
+    RgbView, Stage,
+};
+use dstcalib::synth::SyntheticTruth;
+use dstcalib::transport::ipc::{write_slice, IpcNode, SliceSubscriber};
+use dstcalib::transport::StageStats;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2::waitset::WaitSetRunResult;
+use ipc_schemas::{
+    reason_text, set_reason, CloudHeader, DepthHeader, Extrinsic, ImageHeader, PointXYZI, ScanHeader, Stream,
+    DEPTH_METRIC, DEPTH_RELATIVE, DEPTH_TRUTH, ENCODING_RGB8, PENDING_FRAMES, SCHEMA_VERSION, STATE_CONVERGED,
+    STATE_DEGRADED, STATE_REFUSED, STATUS_OK, STATUS_UNUSABLE,
+};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+mod average;
+mod depth;
+mod infer;
+mod ingest;
+mod refine;
+
+pub use average::{average, AverageArgs};
+pub use depth::{depth, DepthStageArgs};
+pub use infer::{infer, InferArgs};
+pub use ingest::{ingest, IngestArgs};
+pub use refine::{refine, RefineArgs};
+
+/// What every stage process takes.
+#[derive(Debug, Clone, Args)]
+pub struct Common {
+    /// iceoryx2 prefix: isolates this pipeline's shared memory from every other user.
+    #[arg(long, default_value = "dstcalib_")]
+    pub prefix: String,
+    /// Rig name in the service names `dstcalib/<rig>/<stream>`.
+    #[arg(long, default_value = "default")]
+    pub rig: String,
+    /// Where the stage writes `<stage>.json` (counters, heartbeat) every second.
+    #[arg(long)]
+    pub status_dir: Option<PathBuf>,
+}
+
+/// The sequence number of a header (frames are paired and gaps counted by it).
+trait HasSeq {
+    fn seq(&self) -> u64;
+}
+
+macro_rules! has_seq {
+    ($($t:ty),*) => { $(impl HasSeq for $t { fn seq(&self) -> u64 { self.seq } })* };
+}
+has_seq!(ScanHeader, ImageHeader, DepthHeader, CloudHeader);
+
+/// Counters and the heartbeat file.
+struct Status {
+    stats: StageStats,
+    /// The last seq seen per input stream, for counting samples overwritten in the queue
+    /// before this stage took them (`StageStats::lost`).
+    last_seq: std::collections::HashMap<Stream, u64>,
+    path: Option<PathBuf>,
+    last: Instant,
+    started: Instant,
+}
+
+impl Status {
+    fn new(common: &Common, name: &str) -> Result<Self> {
+        let path = match &common.status_dir {
+            Some(d) => {
+                std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+                Some(d.join(format!("{name}.json")))
+            }
+            None => None,
+        };
+        let now = Instant::now();
+        let mut s = Self {
+            stats: StageStats { name: name.into(), ..Default::default() },
+            last_seq: std::collections::HashMap::new(),
+            path,
+            last: now - Duration::from_secs(10),
+            started: now,
+        };
+        s.beat(true);
+        Ok(s)
+    }
+
+    /// Notes a sample's seq: a jump forward counts the samples in between as lost (the
+    /// subscriber queue overflowed while the stage was busy); a jump back (a replay
+    /// restarting, a restarted publisher) starts over.
+    fn saw(&mut self, stream: Stream, seq: u64) {
+        if let Some(last) = self.last_seq.insert(stream, seq) {
+            if seq > last + 1 {
+                self.stats.lost += seq - last - 1;
+            }
+        }
+    }
+
+    fn reject(&mut self, e: &Reject) {
+        match e {
+            Reject::BadInput(_) => self.stats.rejected += 1,
+            Reject::Unusable(_) | Reject::Failed(_) => self.stats.failed += 1,
+        }
+        tracing::warn!(stage = %self.stats.name, "{e}");
+        if self.stats.last_rejects.len() == 8 {
+            self.stats.last_rejects.remove(0);
+        }
+        self.stats.last_rejects.push(e.to_string());
+    }
+
+    /// Writes the status file if a second has passed (or `force`).
+    fn beat(&mut self, force: bool) {
+        if !force && self.last.elapsed() < Duration::from_secs(1) {
+            return;
+        }
+        self.last = Instant::now();
+        if let Some(p) = &self.path {
+            let v = serde_json::json!({
+                "stage": self.stats,
+                "pid": std::process::id(),
+                "uptime_s": self.started.elapsed().as_secs_f64(),
+                "heartbeat_ns": crate::cli::bench::monotonic_ns(),
+            });
+            if let Err(e) = crate::cli::write_atomic(p, v.to_string().as_bytes()) {
+                tracing::warn!("status file {}: {e:#}", p.display());
+            }
+        }
+    }
+}
+
+fn waitset() -> Result<WaitSet<ipc::Service>> {
+    WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating the WaitSet: {e:?}"))
+}
+
+/// Sleeps until a listener fires or a second passes; false on SIGINT/SIGTERM.
+fn wait(ws: &WaitSet<ipc::Service>) -> Result<bool> {
+    match ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1)) {
+        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => Ok(false),
+        Ok(_) => Ok(true),
+        Err(e) => bail!("WaitSet: {e:?}"),
+    }
+}
+
+type Slice<H, T> = Sample<ipc::Service, [T], H>;
+
+/// Held-back samples of one stream, oldest first, matched by `seq`.
+struct Pending<H: std::fmt::Debug + ZeroCopySend + 'static, T: std::fmt::Debug + ZeroCopySend + 'static> {
+    q: heapless::Deque<Slice<H, T>, PENDING_FRAMES>,
+    expired: u64,
+}
+
+impl<H, T> Pending<H, T>
+where
+    H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static,
+    T: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+{
+    fn new() -> Self {
+        Self { q: heapless::Deque::new(), expired: 0 }
+    }
+
+    fn push(&mut self, s: Slice<H, T>) {
+        if push_newest(&mut self.q, s) {
+            self.expired += 1;
+        }
+    }
+
+    fn find(&self, seq: impl Fn(&H) -> u64, want: u64) -> Option<&Slice<H, T>> {
+        self.q.iter().find(|s| seq(s.user_header()) == want)
+    }
+
+    /// Whether a sample of `want` may still arrive (it is newer than everything held).
+    fn may_arrive(&self, seq: impl Fn(&H) -> u64, want: u64) -> bool {
+        self.q.back().is_none_or(|s| seq(s.user_header()) < want)
+    }
+
+    /// Drops what is older than `seq` (frames that can no longer pair).
+    fn drop_older(&mut self, seq: impl Fn(&H) -> u64, want: u64) {
+        while self.q.front().is_some_and(|s| seq(s.user_header()) < want) {
+            self.q.pop_front();
+        }
+    }
+}
+
+/// Appends `s`, dropping the oldest when full; true when one was dropped.
+fn push_newest<S, const N: usize>(q: &mut heapless::Deque<S, N>, s: S) -> bool {
+    let full = q.is_full();
+    if full {
+        q.pop_front();
+    }
+    let _ = q.push_back(s);
+    full
+}
+
+/// Receives everything queued on `sub`; a header that fails validation is counted and dropped.
+/// `keep` returns true when taking the sample made it drop an older one unseen (a skip).
+fn receive_all<H, T>(
+    sub: &SliceSubscriber<H, T>,
+    status: &mut Status,
+    validate: impl Fn(&H, usize) -> Result<(), ipc_schemas::HeaderError>,
+    mut keep: impl FnMut(Slice<H, T>) -> bool,
+) -> Result<()>
+where
+    H: std::fmt::Debug + ZeroCopySend + Default + Copy + HasSeq + 'static,
+    T: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+{
+    sub.drain_events();
+    while let Some(s) = sub.receive()? {
+        status.stats.received += 1;
+        match validate(s.user_header(), s.payload().len()) {
+            Ok(()) => {
+                status.saw(sub.stream, s.user_header().seq());
+                if keep(s) {
+                    status.stats.skipped += 1;
+                }
+            }
+            Err(e) => status.reject(&Reject::BadInput(format!("{}: {e}", sub.stream.name()))),
+        }
+    }
+    Ok(())
+}
+
+/// Runs one input through `stage`, timing it; a reject is counted and logged (None).
+fn process<S: Stage>(stage: &mut S, status: &mut Status, input: S::In<'_>) -> Option<S::Out> {
+    let t0 = Instant::now();
+    let result = stage.process(input);
+    status.stats.busy_s += t0.elapsed().as_secs_f64();
+    match result {
+        Ok(out) => out,
+        Err(e) => {
+            status.reject(&e);
+            None
+        }
+    }
+}
+
+/// A depth-stream header for a map seen through `cam`.
+fn depth_header(seq: u64, stamp_ns: i64, cam: &PinholeCamera, kind: u32) -> DepthHeader {
+    DepthHeader {
+        seq,
+        stamp_ns,
+        width: cam.width,
+        height: cam.height,
+        kind,
+        fx: cam.fx,
+        fy: cam.fy,
+        cx: cam.cx,
+        cy: cam.cy,
+        ..Default::default()
+    }
+}
+
+fn camera_of_image(h: &ImageHeader) -> Result<PinholeCamera, Reject> {
+    if h.distortion.iter().any(|&d| d != 0.0) {
+        return Err(Reject::BadInput(
+            "camera/image carries distortion: publish undistorted images (distortion all zero)".into(),
+        ));
+    }
+    if h.stride != 3 * h.width {
+        return Err(Reject::BadInput(format!("image rows are padded (stride {} for width {})", h.stride, h.width)));
+    }
+    let cam = PinholeCamera::new(h.width, h.height, h.fx, h.fy, h.cx, h.cy);
+    cam.validate().map_err(|e| Reject::BadInput(format!("camera/image intrinsics: {e}")))?;
+    Ok(cam)
+}
+
+fn camera_of_depth(h: &DepthHeader) -> Result<PinholeCamera, Reject> {
+    let cam = PinholeCamera::new(h.width, h.height, h.fx, h.fy, h.cx, h.cy);
+    cam.validate().map_err(|e| Reject::BadInput(format!("depth intrinsics: {e}")))?;
+    Ok(cam)
+}
+
+fn image_view<'a>(h: &ImageHeader, payload: &'a [u8]) -> RgbView<'a> {
+    RgbView::from_raw(h.width, h.height, payload).expect("validated: stride * height bytes with stride = 3 * width")
+}
+
+pub fn read_init(path: &std::path::Path) -> Result<Se3> {
+    dstcalib::extrinsic_file::read_extrinsic(path).context("--init")
+}
+
+fn extrinsic_se3(e: &Extrinsic) -> Se3 {
+    Se3::from_quaternion_wxyz(e.quaternion_wxyz, nalgebra::Vector3::from(e.translation_m))
+}
