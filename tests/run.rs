@@ -26,6 +26,23 @@ fn run_starts_five_stages_and_reports_each() {
     assert!(v["windows"].as_u64().unwrap() >= 1, "no window finished: {stdout}");
     assert!(v["e_r_deg"].as_f64().is_some() && v["initial_e_r_deg"].as_f64().is_some(), "{v}");
     assert!(stdout.contains("window   1"), "{stdout}");
+    for s in ["ingest", "depth", "refine", "infer", "average"] {
+        assert!(v["memory"][s]["max_kb"].as_u64().unwrap_or(0) > 1000, "{s} reported no resident set: {v}");
+    }
+    // `status` on the finished run: the stages' counters and the result, no live nodes.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args(["status", "--json", "--run-dir"])
+        .arg(tmp.path().join("run"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let st: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(st["prefix"], prefix.as_str(), "{st}");
+    assert!(st["stages"]["refine"]["sent"].as_u64().unwrap() > 0, "{st}");
+    assert!(st["stages"]["refine"]["input_age_ms"]["depth/relative"]["p50"].as_f64().unwrap() > 0.0, "{st}");
+    assert!(!st["stages"]["ingest"]["alive"].as_bool().unwrap(), "a stage outlived the run: {st}");
+    assert!(st["nodes"].as_array().unwrap().is_empty(), "{st}");
+    assert!(st["result"]["windows"].as_u64().unwrap() >= 1, "{st}");
     assert!(
         !std::fs::read_dir("/dev/shm").unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&prefix)),
         "shared memory left behind"

@@ -4,9 +4,11 @@ mod bench;
 mod calibrate;
 mod dar_eval;
 mod eval;
+mod launch;
 mod overlay;
 mod procs;
 mod run;
+mod status;
 mod synth;
 
 use clap::{Parser, Subcommand};
@@ -43,9 +45,14 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Benchmarks: `bench ipc` (iceoryx2 against a copying Unix socket).
     Bench(bench::BenchArgs),
+    /// The supervisor: starts, watches and restarts the stage processes of a deploy file.
+    Launch(launch::LaunchArgs),
     /// The embedded default: the five stage processes over iceoryx2 on a synthetic stream,
     /// from a perturbed extrinsic, until an estimate converges.
     Run(run::RunArgs),
+    /// What a pipeline is doing: stages, rates, skips, rejects, input ages, nodes, services,
+    /// the current estimate.
+    Status(status::StatusArgs),
     /// Stage process: play a recording or synthetic stream into shared memory.
     Ingest(procs::IngestArgs),
     /// Stage process: camera image -> relative depth.
@@ -71,6 +78,8 @@ pub fn main() -> ExitCode {
         Command::Eval(args) => eval::run(&args),
         Command::Bench(args) => bench::run(&args),
         Command::Run(args) => run::run(&args),
+        Command::Launch(args) => launch::launch(&args),
+        Command::Status(args) => status::status(&args),
         Command::Ingest(args) => procs::ingest(&args),
         Command::Depth(args) => procs::depth(&args),
         Command::Refine(args) => procs::refine(&args),

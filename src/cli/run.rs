@@ -1,19 +1,17 @@
-//! `dstcalib run`: the embedded default. Starts the five stage processes on a synthetic
-//! stream over iceoryx2 (a unique prefix), from a perturbed initial extrinsic, prints each
-//! window's estimate and its error against the synthetic ground truth, and exits 0 once an
-//! estimate converges (or after `--duration`, exit 3 if none did).
+//! `dstcalib run`: the embedded default. The supervisor ([`super::launch`]) on an embedded
+//! deploy: the five stage processes on a synthetic stream over iceoryx2 (a unique prefix),
+//! from a perturbed initial extrinsic; prints each window's estimate and its error against the
+//! synthetic ground truth, restarts a stage that dies, and exits 0 once an estimate converges
+//! (or after `--duration`, exit 3 if none did).
 
-use super::calibrate::parse_init;
-use super::procs::read_init;
+use super::launch::{extrinsic_se3, print_event, Deploy, PipelineSection, StageSection, Supervisor, SupervisorSection};
 use super::Refused;
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use clap::Args;
-use dstcalib::geometry::Se3;
 use dstcalib::metrics::extrinsic_error;
-use dstcalib::transport::ipc::{cleanup_prefix, IpcNode};
-use ipc_schemas::{reason_text, Extrinsic, Stream, STATE_CONVERGED, STATE_DEGRADED};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use ipc_schemas::{reason_text, STATE_CONVERGED};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 #[derive(Debug, Args)]
@@ -45,8 +43,8 @@ pub struct RunArgs {
     /// Keep running after convergence until --duration (soak).
     #[arg(long)]
     pub no_exit_on_converge: bool,
-    /// Run directory: init file, result.json, per-stage status files (default: a new folder
-    /// under the system temp dir).
+    /// Run directory: init file, result.json, per-stage status files and logs (default: a new
+    /// folder under the system temp dir).
     #[arg(long)]
     pub out: Option<PathBuf>,
     #[arg(long)]
@@ -54,190 +52,155 @@ pub struct RunArgs {
     /// iceoryx2 prefix (default: unique per run).
     #[arg(long)]
     pub prefix: Option<String>,
+    /// Memory is measured against each stage's resident set this many seconds in (the
+    /// `memory` block of --json: growth after warm-up).
+    #[arg(long, default_value_t = 60.0)]
+    pub warmup: f64,
+    /// Print the deploy file this run is equivalent to and exit.
+    #[arg(long)]
+    pub print_deploy: bool,
 }
 
-struct Stages {
-    children: Vec<(String, Child)>,
+fn stage(args: Vec<String>) -> StageSection {
+    StageSection { enabled: true, args, cpus: Vec::new(), heartbeat_timeout_s: None }
 }
 
-impl Stages {
-    fn stop(&mut self) {
-        for (_, c) in &self.children {
-            // SAFETY: kill(2) on our own child's pid; the worst case is ESRCH.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-        }
-        // The average stage finishes a window solve before it sees the signal.
-        let deadline = Instant::now() + Duration::from_secs(30);
-        for (name, c) in &mut self.children {
-            loop {
-                match c.try_wait() {
-                    Ok(Some(_)) => break,
-                    Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
-                    _ => {
-                        tracing::warn!("{name} did not stop on SIGTERM; killing it");
-                        let _ = c.kill();
-                        let _ = c.wait();
-                        break;
-                    }
-                }
-            }
-        }
-    }
-
-    /// The first stage that exited, with its status.
-    fn dead(&mut self) -> Option<String> {
-        self.children.iter_mut().find_map(|(n, c)| match c.try_wait() {
-            Ok(Some(st)) => Some(format!("{n} exited ({st})")),
-            _ => None,
-        })
-    }
-}
-
-impl Drop for Stages {
-    fn drop(&mut self) {
-        self.stop();
-    }
-}
-
-fn spawn(name: &str, args: &[String], log: &Path) -> Result<Child> {
-    let err = std::fs::File::create(log).with_context(|| format!("creating {}", log.display()))?;
-    Command::new(std::env::current_exe()?)
-        .arg(name)
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(err)
-        .spawn()
-        .with_context(|| format!("starting the {name} stage"))
-}
-
-fn stage_stats(dir: &Path) -> serde_json::Value {
-    let mut m = serde_json::Map::new();
-    for s in ["ingest", "depth", "refine", "infer", "average"] {
-        let v = std::fs::read_to_string(dir.join(format!("{s}.json")))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .unwrap_or(serde_json::Value::Null);
-        m.insert(s.into(), v);
-    }
-    serde_json::Value::Object(m)
-}
-
-pub fn run(a: &RunArgs) -> Result<()> {
-    let start = Instant::now();
-    let source = dstcalib::sources::open_source(&a.source, None)?;
-    let first = source.frame(0)?;
-    let truth = first.reference.as_ref().map(|r| r.camera_from_lidar);
-    let init = parse_init(&a.init, truth, a.seed)?;
-    let dir = match &a.out {
-        Some(d) => d.clone(),
-        None => std::env::temp_dir().join(format!("dstcalib-run-{}", std::process::id())),
-    };
-    let status_dir = dir.join("status");
-    std::fs::create_dir_all(&status_dir).with_context(|| format!("creating {}", status_dir.display()))?;
-    let init_path = dir.join("init.txt");
-    let rows = init.to_rows();
-    let text: Vec<String> =
-        rows.iter().map(|r| r.iter().map(|v| format!("{v:.12}")).collect::<Vec<_>>().join(" ")).collect();
-    std::fs::write(&init_path, text.join("\n") + "\n")?;
-    debug_assert!(read_init(&init_path).is_ok());
-    let prefix = a.prefix.clone().unwrap_or_else(|| format!("dstcalib_run_{}_", std::process::id()));
-    let rig = "run";
-    let common = |v: &mut Vec<String>| {
-        v.extend(["--prefix".into(), prefix.clone(), "--rig".into(), rig.into()]);
-        v.extend(["--status-dir".into(), status_dir.display().to_string()]);
-    };
-    let simulated = a.depth_model.is_none();
-    let mut stages = Stages { children: Vec::new() };
-    let result_path = dir.join("result.json");
-    let mut plan: Vec<(&str, Vec<String>)> = Vec::new();
-    let mut v = vec!["--init".into(), init_path.display().to_string(), "--window".into(), a.window.to_string()];
-    v.extend(["--out".into(), result_path.display().to_string()]);
-    plan.push(("average", v));
-    plan.push(("infer", vec![]));
-    plan.push(("refine", vec!["--init".into(), init_path.display().to_string()]));
+/// The deploy `run` stands for (`--print-deploy` shows it as TOML).
+fn deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
+    let mut stages = BTreeMap::new();
+    let mut average = stage(vec!["--window".into(), a.window.to_string()]);
+    // The average stage beats between window solves; a solve takes tens of seconds here.
+    average.heartbeat_timeout_s = Some(120.0);
+    stages.insert("average".to_string(), average);
+    stages.insert("infer".to_string(), stage(vec![]));
+    stages.insert("refine".to_string(), stage(vec![]));
     let mut v = vec!["--seed".into(), a.seed.to_string()];
     match &a.depth_model {
         Some(m) => v.extend(["--depth-model".into(), m.display().to_string()]),
         None => v.extend(["--depth".into(), a.depth.clone()]),
     }
-    plan.push(("depth", v));
-    let mut v = vec!["--source".into(), a.source.clone(), "--rate-hz".into(), a.rate_hz.to_string(), "--loop".into()];
-    if simulated {
+    stages.insert("depth".to_string(), stage(v));
+    let mut v = vec!["--rate-hz".into(), a.rate_hz.to_string(), "--loop".into()];
+    if a.depth_model.is_none() {
         v.push("--truth".into());
     }
-    plan.push(("ingest", v));
-    for (name, mut args) in plan {
-        common(&mut args);
-        let child = spawn(name, &args, &status_dir.join(format!("{name}.log")))?;
-        stages.children.push((name.to_string(), child));
-        if name != "ingest" {
-            // Subscribers first, so the first frames are not lost.
-            std::thread::sleep(Duration::from_millis(100));
+    stages.insert("ingest".to_string(), stage(v));
+    Deploy {
+        pipeline: PipelineSection {
+            rig: "run".into(),
+            prefix: Some(a.prefix.clone().unwrap_or_else(|| format!("dstcalib_run_{}_", std::process::id()))),
+            run_dir: dir,
+            source: Some(a.source.clone()),
+            camera: None,
+            init: a.init.clone(),
+            seed: a.seed,
+        },
+        supervisor: SupervisorSection::default(),
+        stages,
+    }
+}
+
+/// Resident set per stage: at warm-up (reset when a stage restarts), the last and the largest.
+#[derive(Default)]
+struct Memory {
+    /// stage -> (pid, warm KiB, last KiB, max KiB)
+    stages: BTreeMap<String, (u64, Option<u64>, u64, u64)>,
+}
+
+impl Memory {
+    fn sample(&mut self, stats: &serde_json::Value, warm: bool) {
+        for (name, v) in stats.as_object().into_iter().flatten() {
+            let (Some(pid), Some(kb)) = (v["pid"].as_u64(), v["rss_kb"].as_u64()) else { continue };
+            let e = self.stages.entry(name.clone()).or_insert((pid, None, kb, kb));
+            if e.0 != pid {
+                *e = (pid, None, kb, kb);
+            }
+            if warm && e.1.is_none() {
+                e.1 = Some(kb);
+            }
+            e.2 = kb;
+            e.3 = e.3.max(kb);
         }
     }
-    let e0 = truth.map(|t| extrinsic_error(&init, &t));
+
+    fn growth_pct(&self) -> Option<f64> {
+        self.stages
+            .values()
+            .filter_map(|&(_, w, last, _)| w.map(|w| 100.0 * (last as f64 - w as f64) / w.max(1) as f64))
+            .reduce(f64::max)
+    }
+
+    fn json(&self) -> serde_json::Value {
+        let m: serde_json::Map<String, serde_json::Value> = self
+            .stages
+            .iter()
+            .map(|(n, &(_, w, last, max))| {
+                (n.clone(), serde_json::json!({"warm_kb": w, "last_kb": last, "max_kb": max}))
+            })
+            .collect();
+        serde_json::Value::Object(m)
+    }
+}
+
+pub fn run(a: &RunArgs) -> Result<()> {
+    let start = Instant::now();
+    let dir = match &a.out {
+        Some(d) => d.clone(),
+        None => std::env::temp_dir().join(format!("dstcalib-run-{}", std::process::id())),
+    };
+    let deploy = deploy(a, dir);
+    if a.print_deploy {
+        print!("{}", super::launch::deploy_toml(&deploy)?);
+        return Ok(());
+    }
+    let simulated = a.depth_model.is_none();
+    let mut sup = Supervisor::start(deploy)?;
     println!(
-        "dstcalib run: {} -> depth ({}) -> refine -> infer -> average, 5 processes over iceoryx2 (prefix {prefix})",
-        source.describe(),
-        if simulated { a.depth.as_str() } else { "model" }
+        "dstcalib run: {} -> depth ({}) -> refine -> infer -> average, 5 processes over iceoryx2 (prefix {})",
+        a.source,
+        if simulated { a.depth.as_str() } else { "model" },
+        sup.prefix
     );
     if simulated {
         println!("  depth: the simulated monocular depth (no depth network ships yet: issue 5)");
     }
+    let e0 = sup.truth.map(|t| extrinsic_error(&sup.init, &t));
     if let Some(e) = e0 {
         println!(
             "  initial error: e_r {:.3}°  e_t {:.3} m  (window {} frames, {} Hz)",
             e.e_r_deg, e.e_t_m, a.window, a.rate_hz
         );
     }
-    println!("  run dir: {}", dir.display());
-    let node = IpcNode::new(&prefix, "run", rig)?;
-    let estimates = node.value_subscriber::<Extrinsic>(Stream::Extrinsic)?;
-    let mut last: Option<(Extrinsic, Se3)> = None;
-    let mut converged = false;
+    println!("  run dir: {} (result.json, status/<stage>.json|log)", sup.run_dir.display());
     let deadline = start + Duration::from_secs_f64(a.duration);
-    let mut failure = None;
+    let mut converged = false;
+    let mut interrupted = false;
+    let mut memory = Memory::default();
+    let mut last_mem = Instant::now();
     while Instant::now() < deadline {
-        std::thread::sleep(Duration::from_millis(200));
-        if let Some(why) = stages.dead() {
-            failure = Some(why);
+        if last_mem.elapsed() >= Duration::from_secs(1) {
+            last_mem = Instant::now();
+            memory.sample(&sup.stage_stats(), start.elapsed().as_secs_f64() >= a.warmup);
+        }
+        if !sup.wait(Duration::from_millis(200)) {
+            interrupted = true;
             break;
         }
-        if let Some(e) = estimates.latest()? {
-            let t = Se3::from_quaternion_wxyz(e.quaternion_wxyz, nalgebra::Vector3::from(e.translation_m));
-            let state = match e.state {
-                STATE_CONVERGED => "converged",
-                STATE_DEGRADED => "degraded",
-                _ => "refused",
-            };
-            let err = truth.map(|g| extrinsic_error(&t, &g));
-            println!(
-                "  window {:>3} [{:>6.1} s] {state:<9} frames {:>3}  {}  {}",
-                e.seq,
-                start.elapsed().as_secs_f64(),
-                e.frames_used,
-                err.map_or(String::new(), |x| format!("e_r {:.3}°  e_t {:.3} m", x.e_r_deg, x.e_t_m)),
-                reason_text(&e.reason)
-            );
-            converged |= e.state == STATE_CONVERGED;
-            last = Some((e, t));
-            if converged && !a.no_exit_on_converge {
-                break;
+        for e in sup.poll()? {
+            print_event(&sup, &e, start);
+            if let super::launch::Event::Estimate(x) = e {
+                converged |= x.state == STATE_CONVERGED;
             }
         }
+        if converged && !a.no_exit_on_converge {
+            break;
+        }
     }
-    let stats = stage_stats(&status_dir);
-    drop(estimates);
-    drop(node);
-    stages.stop();
-    drop(stages);
-    let _ = cleanup_prefix(&prefix);
-    if let Some(why) = &failure {
-        bail!("{why}; its log: {}", status_dir.display());
-    }
+    sup.stop();
+    let stats = sup.stage_stats();
     let frames = stats["ingest"]["stage"]["sent"].as_u64().unwrap_or(0);
-    let err = last.as_ref().and_then(|(_, t)| truth.map(|g| extrinsic_error(t, &g)));
+    let last = sup.converged.or(sup.latest);
+    let err = last.and_then(|e| sup.truth.map(|g| extrinsic_error(&extrinsic_se3(&e), &g)));
     let seconds = start.elapsed().as_secs_f64();
     if let Some(path) = &a.json {
         let v = serde_json::json!({
@@ -248,26 +211,34 @@ pub fn run(a: &RunArgs) -> Result<()> {
             "initial_e_r_deg": e0.map(|e| e.e_r_deg),
             "initial_e_t_m": e0.map(|e| e.e_t_m),
             "seconds": seconds,
-            "windows": last.as_ref().map_or(0, |(e, _)| e.seq),
+            "windows": sup.windows,
+            "restarts": sup.restarts(),
+            "memory": memory.json(),
+            "rss_growth_pct": memory.growth_pct(),
             "stages": stats,
         });
         super::write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())?;
     }
+    let result = sup.result_path.clone();
+    drop(sup);
+    if interrupted && !converged {
+        bail!("interrupted after {seconds:.1} s before any window converged; see {}", result.display());
+    }
     match (converged, err) {
         (true, Some(e)) => {
             println!("converged after {seconds:.1} s, {frames} frames: e_r {:.3}°  e_t {:.3} m", e.e_r_deg, e.e_t_m);
-            println!("result: {}", result_path.display());
+            println!("result: {}", result.display());
             Ok(())
         }
         (true, None) => {
-            println!("converged after {seconds:.1} s: {}", result_path.display());
+            println!("converged after {seconds:.1} s: {}", result.display());
             Ok(())
         }
         (false, _) => Err(Refused(format!(
             "no window converged within {:.0} s ({frames} frames{}): see {}",
             a.duration,
-            last.map_or(String::new(), |(e, _)| format!("; last: {}", reason_text(&e.reason))),
-            result_path.display()
+            last.map_or(String::new(), |e| format!("; last: {}", reason_text(&e.reason))),
+            result.display()
         ))
         .into()),
     }

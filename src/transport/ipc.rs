@@ -3,6 +3,7 @@
 //! Publishers loan a sample and write into it in place; subscribers read samples where they
 //! lie. QoS comes from [`ipc_schemas::Stream::qos`], nowhere else.
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -289,6 +290,64 @@ pub fn cleanup_prefix(prefix: &str) -> Result<usize, IpcError> {
         }
     }
     Ok(removed)
+}
+
+/// A node of a pipeline as iceoryx2 sees it (`dstcalib status`, the supervisor).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct NodeInfo {
+    pub name: String,
+    pub pid: Option<i32>,
+    pub alive: bool,
+}
+
+fn list_nodes(prefix: &str, remove_dead: bool) -> Result<Vec<NodeInfo>, IpcError> {
+    let config = config(prefix)?;
+    let mut out = Vec::new();
+    Node::<ipc::Service>::list(&config, |state| {
+        let (view_details, alive) = match &state {
+            NodeState::Alive(v) => (v.details().clone(), true),
+            NodeState::Dead(v) => (v.details().clone(), false),
+            _ => return CallbackProgression::Continue,
+        };
+        let info = NodeInfo {
+            name: view_details.as_ref().map_or_else(|| "?".into(), |d| d.name().as_str().to_string()),
+            pid: view_details.as_ref().map(|d| d.process_id().value()),
+            alive,
+        };
+        if let (NodeState::Dead(v), true) = (state, remove_dead) {
+            if let Err(e) = v.try_remove_stale_resources() {
+                tracing::warn!("removing the shared memory of dead node {}: {e:?}", info.name);
+            }
+        }
+        out.push(info);
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("listing the nodes", e))?;
+    Ok(out)
+}
+
+/// The nodes of a pipeline, alive and dead.
+pub fn nodes(prefix: &str) -> Result<Vec<NodeInfo>, IpcError> {
+    list_nodes(prefix, false)
+}
+
+/// Removes the shared memory of every dead node of `prefix` (a process killed without
+/// cleaning up) and returns those nodes; the live ones are left alone.
+pub fn remove_dead_nodes(prefix: &str) -> Result<Vec<NodeInfo>, IpcError> {
+    Ok(list_nodes(prefix, true)?.into_iter().filter(|n| !n.alive).collect())
+}
+
+/// The services of a pipeline (names as iceoryx2 holds them).
+pub fn services(prefix: &str) -> Result<Vec<String>, IpcError> {
+    let config = config(prefix)?;
+    let mut out = Vec::new();
+    ipc::Service::list(&config, |d| {
+        out.push(d.static_details.name().as_str().to_string());
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("listing the services", e))?;
+    out.sort();
+    Ok(out)
 }
 
 /// A fixed-size (non-slice) stream such as `calib/extrinsic`.

@@ -58,10 +58,15 @@ pub struct Common {
 /// The sequence number of a header (frames are paired and gaps counted by it).
 trait HasSeq {
     fn seq(&self) -> u64;
+    /// CLOCK_MONOTONIC ns when ingest made the frame (carried down the pipeline).
+    fn stamp_ns(&self) -> i64;
 }
 
 macro_rules! has_seq {
-    ($($t:ty),*) => { $(impl HasSeq for $t { fn seq(&self) -> u64 { self.seq } })* };
+    ($($t:ty),*) => { $(impl HasSeq for $t {
+        fn seq(&self) -> u64 { self.seq }
+        fn stamp_ns(&self) -> i64 { self.stamp_ns }
+    })* };
 }
 has_seq!(ScanHeader, ImageHeader, DepthHeader, CloudHeader);
 
@@ -74,6 +79,9 @@ struct Status {
     path: Option<PathBuf>,
     last: Instant,
     started: Instant,
+    /// Age of the last inputs at arrival per stream (ms since ingest stamped them), for
+    /// `status`.
+    ages_ms: Vec<(Stream, heapless::HistoryBuffer<f32, 256>)>,
 }
 
 impl Status {
@@ -92,6 +100,7 @@ impl Status {
             path,
             last: now - Duration::from_secs(10),
             started: now,
+            ages_ms: Vec::new(),
         };
         s.beat(true);
         Ok(s)
@@ -100,7 +109,20 @@ impl Status {
     /// Notes a sample's seq: a jump forward counts the samples in between as lost (the
     /// subscriber queue overflowed while the stage was busy); a jump back (a replay
     /// restarting, a restarted publisher) starts over.
-    fn saw(&mut self, stream: Stream, seq: u64) {
+    fn saw(&mut self, stream: Stream, seq: u64, stamp_ns: i64) {
+        let age = crate::cli::bench::monotonic_ns() - stamp_ns;
+        // Only stamps from this machine's monotonic clock mean anything here (an external
+        // publisher may stamp with sensor time).
+        if (0..60_000_000_000).contains(&age) {
+            let i = match self.ages_ms.iter().position(|(s, _)| *s == stream) {
+                Some(i) => i,
+                None => {
+                    self.ages_ms.push((stream, heapless::HistoryBuffer::new()));
+                    self.ages_ms.len() - 1
+                }
+            };
+            self.ages_ms[i].1.write(age as f32 * 1e-6);
+        }
         if let Some(last) = self.last_seq.insert(stream, seq) {
             if seq > last + 1 {
                 self.stats.lost += seq - last - 1;
@@ -120,6 +142,17 @@ impl Status {
         self.stats.last_rejects.push(e.to_string());
     }
 
+    fn age_percentiles(&self) -> serde_json::Value {
+        let mut m = serde_json::Map::new();
+        for (stream, h) in &self.ages_ms {
+            let mut v: Vec<f32> = h.as_slice().to_vec();
+            v.sort_by(f32::total_cmp);
+            let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+            m.insert(stream.name().into(), serde_json::json!({"p50": at(0.5), "p99": at(0.99), "n": v.len()}));
+        }
+        serde_json::Value::Object(m)
+    }
+
     /// Writes the status file if a second has passed (or `force`).
     fn beat(&mut self, force: bool) {
         if !force && self.last.elapsed() < Duration::from_secs(1) {
@@ -132,12 +165,23 @@ impl Status {
                 "pid": std::process::id(),
                 "uptime_s": self.started.elapsed().as_secs_f64(),
                 "heartbeat_ns": crate::cli::bench::monotonic_ns(),
+                "input_age_ms": self.age_percentiles(),
+                "rss_kb": rss_kb(),
             });
             if let Err(e) = crate::cli::write_atomic(p, v.to_string().as_bytes()) {
                 tracing::warn!("status file {}: {e:#}", p.display());
             }
         }
     }
+}
+
+/// This process's resident set (KiB), from /proc/self/statm.
+pub fn rss_kb() -> Option<u64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
+    Some(pages * page.max(1) as u64 / 1024)
 }
 
 fn waitset() -> Result<WaitSet<ipc::Service>> {
@@ -163,14 +207,20 @@ struct Pending<H: std::fmt::Debug + ZeroCopySend + 'static, T: std::fmt::Debug +
 
 impl<H, T> Pending<H, T>
 where
-    H: std::fmt::Debug + ZeroCopySend + Default + Copy + 'static,
+    H: std::fmt::Debug + ZeroCopySend + Default + Copy + HasSeq + 'static,
     T: std::fmt::Debug + ZeroCopySend + Copy + 'static,
 {
     fn new() -> Self {
         Self { q: heapless::Deque::new(), expired: 0 }
     }
 
+    /// Holds `s`. A seq older than the newest held one means the publisher started over (a
+    /// restarted ingest, a replay from the top): what is held belongs to the old run and can
+    /// never pair again, so it is let go.
     fn push(&mut self, s: Slice<H, T>) {
+        if self.q.back().is_some_and(|b| b.user_header().seq() > s.user_header().seq()) {
+            self.q.clear();
+        }
         if push_newest(&mut self.q, s) {
             self.expired += 1;
         }
@@ -220,7 +270,7 @@ where
         status.stats.received += 1;
         match validate(s.user_header(), s.payload().len()) {
             Ok(()) => {
-                status.saw(sub.stream, s.user_header().seq());
+                status.saw(sub.stream, s.user_header().seq(), s.user_header().stamp_ns());
                 if keep(s) {
                     status.stats.skipped += 1;
                 }

@@ -1,0 +1,721 @@
+//! `dstcalib launch --deploy FILE`: the supervisor. Starts the stage processes of one deploy
+//! file (subscribers first), watches them — a child that exits, a heartbeat file that goes
+//! stale, a node iceoryx2 reports dead — removes the shared memory a dead stage left, restarts
+//! it with exponential backoff (a restarted `refine`/`average` resumes from the last converged
+//! extrinsic, not from the initial guess), stops everything in order on SIGINT/SIGTERM, and
+//! keeps `<run_dir>/result.json` current with atomic writes (a reader never sees a torn file).
+//! `dstcalib run` is this supervisor on an embedded deploy.
+
+use super::calibrate::parse_init;
+use super::procs::read_init;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dstcalib::geometry::Se3;
+use dstcalib::metrics::extrinsic_error;
+use dstcalib::transport::ipc::{cleanup_prefix, remove_dead_nodes, IpcNode, ValueSubscriber};
+use ipc_schemas::{reason_text, Extrinsic, Stream, SCHEMA_VERSION, STATE_CONVERGED, STATE_DEGRADED};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The stages in start order: every subscriber exists before the stage that feeds it.
+pub const STAGES: [&str; 5] = ["average", "infer", "refine", "depth", "ingest"];
+
+/// Flags the supervisor sets itself; a deploy file that sets them in `args` is refused.
+const SUPERVISOR_FLAGS: [&str; 6] = ["--prefix", "--rig", "--status-dir", "--init", "--out", "--source"];
+
+/// How long a starting stage may take before its first heartbeat.
+const STARTUP_GRACE: Duration = Duration::from_secs(120);
+
+/// A deploy file (`deploy/*.toml`, format in deploy/README.md).
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct Deploy {
+    pub pipeline: PipelineSection,
+    #[serde(default)]
+    pub supervisor: SupervisorSection,
+    #[serde(default)]
+    pub stages: BTreeMap<String, StageSection>,
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineSection {
+    /// `dstcalib/<rig>/<stream>` service names.
+    #[serde(default = "default_rig")]
+    pub rig: String,
+    /// iceoryx2 prefix (default `dstcalib_<rig>_`).
+    pub prefix: Option<String>,
+    /// result.json, average-report.json, init.txt, status/ (relative to the deploy file).
+    pub run_dir: PathBuf,
+    /// What `ingest` plays (any source spec); leave out when another stack publishes
+    /// `lidar/scan` and `camera/image` (then `ingest` does not run).
+    pub source: Option<String>,
+    pub camera: Option<String>,
+    /// The initial extrinsic: a file (4x4 or 3x4 rows, relative to the deploy file), or
+    /// `reference[+perturb:DEG,M]` against `source`'s reference.
+    pub init: String,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_rig() -> String {
+    "default".into()
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorSection {
+    /// A stage whose heartbeat file is older than this is killed and restarted.
+    pub heartbeat_timeout_s: f64,
+    /// First restart delay; doubled after each failure up to `backoff_max_s`.
+    pub backoff_initial_s: f64,
+    pub backoff_max_s: f64,
+    /// A stage that ran this long without failing starts over at `backoff_initial_s`.
+    pub stable_after_s: f64,
+    /// The supervisor gives up (stops everything, exit 1) when one stage failed this many
+    /// times in a row without a stable run in between.
+    pub max_restarts: u32,
+    /// How long a stage gets to stop on SIGTERM before SIGKILL.
+    pub stop_grace_s: f64,
+}
+
+impl Default for SupervisorSection {
+    fn default() -> Self {
+        Self {
+            heartbeat_timeout_s: 15.0,
+            backoff_initial_s: 0.5,
+            backoff_max_s: 30.0,
+            stable_after_s: 60.0,
+            max_restarts: 10,
+            stop_grace_s: 30.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSection {
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// The stage's own flags (`dstcalib <stage> --help`).
+    #[serde(default)]
+    pub args: Vec<String>,
+    /// CPUs the stage may run on (sched_setaffinity); empty = any.
+    #[serde(default)]
+    pub cpus: Vec<usize>,
+    /// Overrides `supervisor.heartbeat_timeout_s` (the average stage beats only between
+    /// window solves, which take tens of seconds on a slow CPU).
+    pub heartbeat_timeout_s: Option<f64>,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Deploy {
+    /// Reads and checks a deploy file. Relative paths in it (run_dir, init, source, args) are
+    /// taken from the working directory, as on a command line.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading the deploy file {}", path.display()))?;
+        let d: Deploy = toml::from_str(&text).with_context(|| format!("parsing the deploy file {}", path.display()))?;
+        d.check().with_context(|| format!("in the deploy file {}", path.display()))?;
+        Ok(d)
+    }
+
+    pub fn check(&self) -> Result<()> {
+        for (name, s) in &self.stages {
+            if !STAGES.contains(&name.as_str()) {
+                bail!("[stages.{name}]: no such stage (stages: {})", STAGES.join(", "));
+            }
+            if let Some(f) = s.args.iter().find(|a| SUPERVISOR_FLAGS.contains(&a.split('=').next().unwrap_or(""))) {
+                bail!("[stages.{name}] args: {f} is set by the supervisor (from [pipeline]); remove it");
+            }
+            if let Some(c) = s.cpus.iter().find(|&&c| c >= libc::CPU_SETSIZE as usize) {
+                bail!("[stages.{name}] cpus: {c} is not a CPU number");
+            }
+        }
+        // Each stage's flags as the stage will parse them: a typo fails here, not in a
+        // restart loop.
+        for name in STAGES.iter().filter(|n| self.enabled(n)) {
+            let mut argv = vec!["dstcalib".to_string(), name.to_string()];
+            let supervisor_set: &[&str] = match *name {
+                "ingest" => &["--source", "synth:kitti-left"],
+                "refine" => &["--init", "init.txt"],
+                "average" => &["--init", "init.txt", "--out", "result.json"],
+                _ => &[],
+            };
+            argv.extend(supervisor_set.iter().map(|s| s.to_string()));
+            argv.extend(self.stages.get(*name).map(|s| s.args.clone()).unwrap_or_default());
+            if let Err(e) = <super::Cli as clap::Parser>::try_parse_from(&argv) {
+                let msg = e.to_string();
+                bail!("[stages.{name}] args: {}", msg.lines().next().unwrap_or(&msg).trim_start_matches("error: "));
+            }
+        }
+        let sup = &self.supervisor;
+        for (what, v) in [
+            ("heartbeat_timeout_s", sup.heartbeat_timeout_s),
+            ("backoff_initial_s", sup.backoff_initial_s),
+            ("backoff_max_s", sup.backoff_max_s),
+            ("stop_grace_s", sup.stop_grace_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("[supervisor] {what} = {v}: must be a positive number of seconds");
+            }
+        }
+        if self.enabled("ingest") && self.pipeline.source.is_none() {
+            bail!("[stages.ingest] is enabled but [pipeline] has no source: give a source or set enabled = false");
+        }
+        if self.pipeline.init.starts_with("reference") && self.pipeline.source.is_none() {
+            bail!("[pipeline] init = {:?} needs a source with a reference extrinsic", self.pipeline.init);
+        }
+        Ok(())
+    }
+
+    pub fn enabled(&self, stage: &str) -> bool {
+        self.stages.get(stage).is_none_or(|s| s.enabled)
+    }
+
+    pub fn prefix(&self) -> String {
+        self.pipeline.prefix.clone().unwrap_or_else(|| format!("dstcalib_{}_", self.pipeline.rig))
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct LaunchArgs {
+    /// The deploy file (see deploy/README.md; examples in deploy/).
+    #[arg(long)]
+    pub deploy: PathBuf,
+    /// Stop after this many seconds (default: until SIGINT/SIGTERM).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Overrides `[pipeline] run_dir`.
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Overrides `[pipeline] prefix` (one pipeline per prefix on a machine).
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// Check the deploy file and print the command line of every stage; start nothing.
+    #[arg(long)]
+    pub check: bool,
+}
+
+/// One supervised stage process.
+struct Supervised {
+    name: &'static str,
+    args: Vec<String>,
+    cpus: Vec<usize>,
+    heartbeat_timeout: Duration,
+    child: Option<Child>,
+    started: Instant,
+    /// When the next start is due (after a failure).
+    due: Option<Instant>,
+    backoff: Duration,
+    /// Failures since the last stable run.
+    failures: u32,
+    restarts: u32,
+    last_failure: Option<String>,
+}
+
+/// What happened in one [`Supervisor::poll`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    /// A stage died or hung and was (or will be) restarted.
+    Failed {
+        stage: &'static str,
+        why: String,
+    },
+    Restarted {
+        stage: &'static str,
+        restarts: u32,
+    },
+    /// Shared memory of dead nodes removed.
+    CleanedUp {
+        nodes: Vec<String>,
+    },
+    /// A new estimate arrived on `calib/extrinsic`.
+    Estimate(Box<Extrinsic>),
+}
+
+/// The running pipeline of one deploy.
+pub struct Supervisor {
+    pub deploy: Deploy,
+    pub prefix: String,
+    pub run_dir: PathBuf,
+    pub status_dir: PathBuf,
+    pub result_path: PathBuf,
+    init_path: PathBuf,
+    /// The last converged extrinsic (restarted stages resume from it).
+    resume_path: PathBuf,
+    pub init: Se3,
+    /// The source's reference, when it has one (errors are reported against it).
+    pub truth: Option<Se3>,
+    stages: Vec<Supervised>,
+    /// The supervisor's node and its `calib/extrinsic` subscriber (None once dropped).
+    ipc: Option<(ValueSubscriber<Extrinsic>, IpcNode)>,
+    pub latest: Option<Extrinsic>,
+    pub converged: Option<Extrinsic>,
+    pub windows: u64,
+    last_sweep: Instant,
+    started: Instant,
+}
+
+impl Supervisor {
+    /// Writes the init file and starts every enabled stage, subscribers first.
+    pub fn start(deploy: Deploy) -> Result<Self> {
+        deploy.check()?;
+        let p = &deploy.pipeline;
+        let truth = match &p.source {
+            Some(src) => {
+                let source = dstcalib::sources::open_source(src, p.camera.as_deref())?;
+                source.frame(0)?.reference.map(|r| r.camera_from_lidar)
+            }
+            None => None,
+        };
+        let init = if p.init.starts_with("reference") {
+            parse_init(&p.init, truth, p.seed)?
+        } else {
+            read_init(Path::new(&p.init))?
+        };
+        let run_dir = p.run_dir.clone();
+        let status_dir = run_dir.join("status");
+        std::fs::create_dir_all(&status_dir).with_context(|| format!("creating {}", status_dir.display()))?;
+        let init_path = run_dir.join("init.txt");
+        super::write_atomic(&init_path, init_text(&init).as_bytes())?;
+        let resume_path = run_dir.join("resume.txt");
+        let _ = std::fs::remove_file(&resume_path);
+        let prefix = deploy.prefix();
+        // What a previous run of this prefix left behind (a crashed supervisor).
+        let _ = cleanup_prefix(&prefix);
+        let node = IpcNode::for_process(&prefix, "supervisor", &p.rig)?;
+        let estimates = node.value_subscriber::<Extrinsic>(Stream::Extrinsic)?;
+        let sup = &deploy.supervisor;
+        let mut stages = Vec::new();
+        for name in STAGES {
+            if !deploy.enabled(name) {
+                continue;
+            }
+            let section = deploy.stages.get(name);
+            let mut args = vec!["--prefix".into(), prefix.clone(), "--rig".into(), p.rig.clone()];
+            args.extend(["--status-dir".into(), status_dir.display().to_string()]);
+            match name {
+                "average" => args.extend(["--out".into(), run_dir.join("average-report.json").display().to_string()]),
+                "ingest" => {
+                    args.extend(["--source".into(), p.source.clone().unwrap_or_default()]);
+                    if let Some(c) = &p.camera {
+                        args.extend(["--camera".into(), c.clone()]);
+                    }
+                }
+                _ => {}
+            }
+            args.extend(section.map(|s| s.args.clone()).unwrap_or_default());
+            stages.push(Supervised {
+                name,
+                args,
+                cpus: section.map(|s| s.cpus.clone()).unwrap_or_default(),
+                heartbeat_timeout: Duration::from_secs_f64(
+                    section.and_then(|s| s.heartbeat_timeout_s).unwrap_or(sup.heartbeat_timeout_s),
+                ),
+                child: None,
+                started: Instant::now(),
+                due: Some(Instant::now()),
+                backoff: Duration::from_secs_f64(sup.backoff_initial_s),
+                failures: 0,
+                restarts: 0,
+                last_failure: None,
+            });
+        }
+        let now = Instant::now();
+        let mut s = Self {
+            prefix,
+            result_path: run_dir.join("result.json"),
+            run_dir,
+            status_dir,
+            init_path,
+            resume_path,
+            init,
+            truth,
+            stages,
+            ipc: Some((estimates, node)),
+            latest: None,
+            converged: None,
+            windows: 0,
+            last_sweep: now,
+            started: now,
+            deploy,
+        };
+        for i in 0..s.stages.len() {
+            s.spawn(i)?;
+            if s.stages[i].name != "ingest" {
+                // Subscribers first, so the first frames are not lost.
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }
+        s.write_result()?;
+        Ok(s)
+    }
+
+    fn spawn(&mut self, i: usize) -> Result<()> {
+        let resume = self.resume_path.exists();
+        let st = &mut self.stages[i];
+        let mut args = st.args.clone();
+        if matches!(st.name, "refine" | "average") {
+            let init = if resume { &self.resume_path } else { &self.init_path };
+            args.extend(["--init".into(), init.display().to_string()]);
+        }
+        let log_path = self.status_dir.join(format!("{}.log", st.name));
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .with_context(|| format!("opening {}", log_path.display()))?;
+        let mut cmd = Command::new(std::env::current_exe()?);
+        cmd.arg(st.name).args(&args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
+        let cpus = st.cpus.clone();
+        // SAFETY: between fork and exec only async-signal-safe calls: prctl(2) and
+        // sched_setaffinity(2) on the child itself, on a cpu_set_t built on the stack.
+        unsafe {
+            cmd.pre_exec(move || {
+                // The stage stops (SIGTERM) when the supervisor dies, even by SIGKILL.
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                if !cpus.is_empty() {
+                    let mut set: libc::cpu_set_t = std::mem::zeroed();
+                    for &c in &cpus {
+                        libc::CPU_SET(c, &mut set);
+                    }
+                    if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) != 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                }
+                Ok(())
+            });
+        }
+        // Its own process group: a Ctrl-C in the terminal reaches the supervisor only, which
+        // then stops the stages in order instead of racing them.
+        cmd.process_group(0);
+        let child = cmd.spawn().with_context(|| format!("starting the {} stage", st.name))?;
+        tracing::info!(stage = st.name, pid = child.id(), "started");
+        st.child = Some(child);
+        st.started = Instant::now();
+        st.due = None;
+        Ok(())
+    }
+
+    /// Restarts per stage.
+    pub fn restarts(&self) -> BTreeMap<String, u32> {
+        self.stages.iter().map(|s| (s.name.to_string(), s.restarts)).collect()
+    }
+
+    /// Sleeps up to `dt` (false on SIGINT/SIGTERM), then checks every stage and the estimate
+    /// stream once.
+    pub fn wait(&self, dt: Duration) -> bool {
+        self.ipc.as_ref().is_some_and(|(_, n)| n.node.wait(dt).is_ok())
+    }
+
+    pub fn poll(&mut self) -> Result<Vec<Event>> {
+        let mut events = Vec::new();
+        let sup = self.deploy.supervisor.clone();
+        let mut failed_any = false;
+        for st in &mut self.stages {
+            let Some(child) = st.child.as_mut() else { continue };
+            let why = match child.try_wait() {
+                Ok(Some(status)) => Some(format!("exited ({status})")),
+                Ok(None) => {
+                    let age = heartbeat_age(&self.status_dir, st.name, child.id());
+                    let up = st.started.elapsed();
+                    match age {
+                        Some(a) if a > st.heartbeat_timeout => Some(format!(
+                            "hung: no heartbeat for {:.0} s (limit {:.0} s); killed",
+                            a.as_secs_f64(),
+                            st.heartbeat_timeout.as_secs_f64()
+                        )),
+                        // Loading and optimising a depth network takes a while before the first beat.
+                        None if up > st.heartbeat_timeout.max(STARTUP_GRACE) => Some(format!(
+                            "wrote no heartbeat within {:.0} s of starting; killed",
+                            st.heartbeat_timeout.max(STARTUP_GRACE).as_secs_f64()
+                        )),
+                        _ => None,
+                    }
+                }
+                Err(e) => Some(format!("cannot be waited for: {e}")),
+            };
+            let Some(why) = why else {
+                if st.started.elapsed().as_secs_f64() > sup.stable_after_s {
+                    st.failures = 0;
+                    st.backoff = Duration::from_secs_f64(sup.backoff_initial_s);
+                }
+                continue;
+            };
+            let _ = child.kill();
+            let _ = child.wait();
+            st.child = None;
+            st.failures += 1;
+            let log = self.status_dir.join(format!("{}.log", st.name));
+            tracing::info!(
+                stage = st.name,
+                "{why}; restarting in {:.1} s (log: {})",
+                st.backoff.as_secs_f64(),
+                log.display()
+            );
+            st.last_failure = Some(why.clone());
+            if st.failures > sup.max_restarts {
+                bail!(
+                    "the {} stage failed {} times in a row (last: {why}); giving up. Its log: {}",
+                    st.name,
+                    st.failures,
+                    log.display()
+                );
+            }
+            st.due = Some(Instant::now() + st.backoff);
+            st.backoff = (st.backoff * 2).min(Duration::from_secs_f64(sup.backoff_max_s));
+            events.push(Event::Failed { stage: st.name, why });
+            failed_any = true;
+        }
+        if failed_any || self.last_sweep.elapsed() > Duration::from_secs(5) {
+            // iceoryx2's view: the dead stage's ports, segments and node files.
+            self.last_sweep = Instant::now();
+            let dead = remove_dead_nodes(&self.prefix)?;
+            if !dead.is_empty() {
+                events.push(Event::CleanedUp { nodes: dead.into_iter().map(|n| n.name).collect() });
+            }
+        }
+        for i in 0..self.stages.len() {
+            if self.stages[i].due.is_some_and(|d| Instant::now() >= d) {
+                let was_started = self.stages[i].failures > 0;
+                self.spawn(i)?;
+                if was_started {
+                    self.stages[i].restarts += 1;
+                    events.push(Event::Restarted { stage: self.stages[i].name, restarts: self.stages[i].restarts });
+                }
+            }
+        }
+        let latest = match &self.ipc {
+            Some((estimates, _)) => estimates.latest()?,
+            None => None,
+        };
+        if let Some(e) = latest {
+            if e.schema_version == SCHEMA_VERSION {
+                self.windows += 1;
+                self.latest = Some(e);
+                if e.state == STATE_CONVERGED {
+                    self.converged = Some(e);
+                    super::write_atomic(&self.resume_path, init_text(&extrinsic_se3(&e)).as_bytes())?;
+                }
+                self.write_result()?;
+                events.push(Event::Estimate(Box::new(e)));
+            }
+        }
+        Ok(events)
+    }
+
+    /// `result.json`: the extrinsic to use (the last converged one, else the initial guess,
+    /// marked as such), the latest window's verdict, restarts; replaced atomically.
+    fn write_result(&self) -> Result<()> {
+        let published = self.converged.map(|e| extrinsic_se3(&e)).unwrap_or(self.init);
+        let state = match (self.converged, self.latest) {
+            (Some(_), Some(l)) if l.state == STATE_CONVERGED => "converged",
+            (Some(_), _) => "degraded",
+            (None, _) => "not converged",
+        };
+        let err = |t: &Se3| {
+            self.truth.map(|g| {
+                let e = extrinsic_error(t, &g);
+                serde_json::json!({"e_r_deg": e.e_r_deg, "e_t_m": e.e_t_m,
+                    "roll_deg": e.roll_deg, "pitch_deg": e.pitch_deg, "yaw_deg": e.yaw_deg,
+                    "x_m": e.x_m, "y_m": e.y_m, "z_m": e.z_m})
+            })
+        };
+        let v = serde_json::json!({
+            "state": state,
+            "camera_from_lidar": published.to_rows(),
+            "source": if self.converged.is_some() { "converged window" } else { "initial guess (nothing converged yet)" },
+            "converged_window": self.converged.map(|e| window_json(&e)),
+            "latest_window": self.latest.map(|e| window_json(&e)),
+            "windows": self.windows,
+            "error_vs_reference": err(&published),
+            "initial_error_vs_reference": err(&self.init),
+            "restarts": self.restarts(),
+            "uptime_s": self.started.elapsed().as_secs_f64(),
+            "prefix": self.prefix,
+            "rig": self.deploy.pipeline.rig,
+        });
+        super::write_atomic(&self.result_path, serde_json::to_string_pretty(&v)?.as_bytes())
+    }
+
+    /// Stops every stage: SIGTERM in reverse start order (the source first), SIGKILL after
+    /// the grace period; then removes the prefix's shared memory.
+    pub fn stop(&mut self) {
+        let grace = Duration::from_secs_f64(self.deploy.supervisor.stop_grace_s);
+        for st in self.stages.iter().rev() {
+            if let Some(c) = &st.child {
+                // SAFETY: kill(2) on our own child's pid; the worst case is ESRCH.
+                unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+            }
+        }
+        let deadline = Instant::now() + grace;
+        for st in &mut self.stages {
+            let Some(mut c) = st.child.take() else { continue };
+            loop {
+                match c.try_wait() {
+                    Ok(Some(_)) => break,
+                    Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+                    _ => {
+                        tracing::warn!("{} did not stop on SIGTERM within {grace:?}; killing it", st.name);
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        break;
+                    }
+                }
+            }
+        }
+        let _ = self.write_result();
+    }
+
+    /// The stages' status files, by stage.
+    pub fn stage_stats(&self) -> serde_json::Value {
+        stage_stats(&self.status_dir)
+    }
+}
+
+impl Drop for Supervisor {
+    fn drop(&mut self) {
+        self.stop();
+        // The supervisor's own node must be gone before the prefix can be removed.
+        drop(self.ipc.take());
+        let _ = cleanup_prefix(&self.prefix);
+    }
+}
+
+/// A deploy as TOML (what `run --print-deploy` shows: a starting point for a deploy file).
+pub fn deploy_toml(d: &Deploy) -> Result<String> {
+    Ok(toml::to_string_pretty(d)?)
+}
+
+fn window_json(e: &Extrinsic) -> serde_json::Value {
+    serde_json::json!({
+        "seq": e.seq,
+        "state": match e.state { STATE_CONVERGED => "converged", STATE_DEGRADED => "degraded", _ => "refused" },
+        "quaternion_wxyz": e.quaternion_wxyz,
+        "translation_m": e.translation_m,
+        "spread_rotation_deg": e.spread_rotation_deg,
+        "spread_translation_m": e.spread_translation_m,
+        "frames_used": e.frames_used,
+        "frames_skipped": e.frames_skipped,
+        "reason": reason_text(&e.reason),
+    })
+}
+
+pub fn extrinsic_se3(e: &Extrinsic) -> Se3 {
+    Se3::from_quaternion_wxyz(e.quaternion_wxyz, nalgebra::Vector3::from(e.translation_m))
+}
+
+pub fn init_text(t: &Se3) -> String {
+    let rows: Vec<String> =
+        t.to_rows().iter().map(|r| r.iter().map(|v| format!("{v:.12}")).collect::<Vec<_>>().join(" ")).collect();
+    rows.join("\n") + "\n"
+}
+
+/// Age of a stage's heartbeat, if its status file is from this process (`pid`).
+fn heartbeat_age(dir: &Path, stage: &str, pid: u32) -> Option<Duration> {
+    let text = std::fs::read_to_string(dir.join(format!("{stage}.json"))).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    if v["pid"].as_u64()? != u64::from(pid) {
+        return None;
+    }
+    let beat = v["heartbeat_ns"].as_i64()?;
+    Some(Duration::from_nanos(super::bench::monotonic_ns().saturating_sub(beat).max(0) as u64))
+}
+
+/// Every stage's status file (null where there is none).
+pub fn stage_stats(dir: &Path) -> serde_json::Value {
+    let mut m = serde_json::Map::new();
+    for s in STAGES.iter().rev() {
+        let v = std::fs::read_to_string(dir.join(format!("{s}.json")))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .unwrap_or(serde_json::Value::Null);
+        m.insert(s.to_string(), v);
+    }
+    serde_json::Value::Object(m)
+}
+
+/// Prints what happened; true when something worth a line happened.
+pub fn print_event(sup: &Supervisor, e: &Event, t0: Instant) {
+    let t = t0.elapsed().as_secs_f64();
+    match e {
+        Event::Failed { stage, why } => println!("  [{t:>6.1} s] {stage} {why}; restarting it"),
+        Event::Restarted { stage, restarts } => println!("  [{t:>6.1} s] {stage} restarted (restart {restarts})"),
+        Event::CleanedUp { nodes } => {
+            println!("  [{t:>6.1} s] removed the shared memory of dead node(s): {}", nodes.join(", "))
+        }
+        Event::Estimate(e) => {
+            let state = match e.state {
+                STATE_CONVERGED => "converged",
+                STATE_DEGRADED => "degraded",
+                _ => "refused",
+            };
+            let err = sup.truth.map(|g| extrinsic_error(&extrinsic_se3(e), &g));
+            println!(
+                "  window {:>3} [{t:>6.1} s] {state:<9} frames {:>3}  {}  {}",
+                e.seq,
+                e.frames_used,
+                err.map_or(String::new(), |x| format!("e_r {:.3}°  e_t {:.3} m", x.e_r_deg, x.e_t_m)),
+                reason_text(&e.reason)
+            );
+        }
+    }
+}
+
+pub fn launch(a: &LaunchArgs) -> Result<()> {
+    let mut deploy = Deploy::read(&a.deploy)?;
+    if let Some(d) = &a.run_dir {
+        deploy.pipeline.run_dir = d.clone();
+    }
+    if let Some(p) = &a.prefix {
+        deploy.pipeline.prefix = Some(p.clone());
+    }
+    if a.check {
+        let p = &deploy.pipeline;
+        println!(
+            "{}: valid; prefix {}, rig {}, run dir {}",
+            a.deploy.display(),
+            deploy.prefix(),
+            p.rig,
+            p.run_dir.display()
+        );
+        for name in STAGES.iter().rev() {
+            let s = deploy.stages.get(*name);
+            match deploy.enabled(name) {
+                true => println!("  dstcalib {name} {}", s.map(|s| s.args.join(" ")).unwrap_or_default()),
+                false => println!("  {name}: not run (another process publishes its streams)"),
+            }
+        }
+        return Ok(());
+    }
+    let t0 = Instant::now();
+    let mut sup = Supervisor::start(deploy)?;
+    println!(
+        "dstcalib launch: {} stage(s) of {} (prefix {}); result: {}",
+        sup.stages.len(),
+        a.deploy.display(),
+        sup.prefix,
+        sup.result_path.display()
+    );
+    let deadline = a.duration.map(|d| t0 + Duration::from_secs_f64(d));
+    while deadline.is_none_or(|d| Instant::now() < d) {
+        if !sup.wait(Duration::from_millis(200)) {
+            println!("stopping (signal)");
+            break;
+        }
+        for e in sup.poll()? {
+            print_event(&sup, &e, t0);
+        }
+    }
+    sup.stop();
+    println!("stopped; result: {}", sup.result_path.display());
+    Ok(())
+}
