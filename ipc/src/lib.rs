@@ -1,0 +1,466 @@
+//! The iceoryx2 transport: slice services with a fixed-size user header (ipc_schemas), each
+//! with a same-named event service so subscribers sleep on a WaitSet instead of polling.
+//! Publishers loan a sample and write into it in place; subscribers read samples where they
+//! lie. QoS comes from [`ipc_schemas::Stream::qos`], nowhere else.
+
+use iceoryx2::node::NodeView;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use ipc_schemas::Stream;
+use std::fmt::Debug;
+use std::mem::MaybeUninit;
+
+/// Why the iceoryx2 side failed, in words a user can act on.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("iceoryx2: {what} failed: {detail}")]
+    Iceoryx { what: String, detail: String },
+}
+
+fn err(what: impl Into<String>, e: impl Debug) -> IpcError {
+    IpcError::Iceoryx { what: what.into(), detail: format!("{e:?}") }
+}
+
+/// The iceoryx2 config of one pipeline: a prefix isolates a pipeline (and each test) from
+/// every other user of shared memory on the machine. Never read from config files.
+pub fn config(prefix: &str) -> Result<Config, IpcError> {
+    let mut config = Config::default();
+    config.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| err(format!("prefix {prefix:?} (letters, digits, _ and -)"), e))?;
+    Ok(config)
+}
+
+/// A node of a pipeline: one per process (or per stage thread).
+pub struct IpcNode {
+    pub node: Node<ipc::Service>,
+    pub rig: String,
+}
+
+impl IpcNode {
+    /// A node that leaves SIGINT/SIGTERM to the caller (tests, threads, benchmarks).
+    pub fn new(prefix: &str, name: &str, rig: &str) -> Result<Self, IpcError> {
+        Self::with_signals(prefix, name, rig, SignalHandlingMode::Disabled)
+    }
+
+    /// A stage process's node: SIGINT/SIGTERM end `node.wait` and WaitSet waits, so the
+    /// process stops cleanly between samples.
+    pub fn for_process(prefix: &str, name: &str, rig: &str) -> Result<Self, IpcError> {
+        Self::with_signals(prefix, name, rig, SignalHandlingMode::HandleTerminationRequests)
+    }
+
+    fn with_signals(prefix: &str, name: &str, rig: &str, mode: SignalHandlingMode) -> Result<Self, IpcError> {
+        let config = config(prefix)?;
+        let node = NodeBuilder::new()
+            .name(&NodeName::new(name).map_err(|e| err(format!("node name {name:?}"), e))?)
+            .config(&config)
+            .signal_handling_mode(mode)
+            .create::<ipc::Service>()
+            .map_err(|e| err("creating the iceoryx2 node", e))?;
+        Ok(Self { node, rig: rig.to_string() })
+    }
+
+    fn service_name(&self, stream: Stream, suffix: &str) -> Result<ServiceName, IpcError> {
+        let name = format!("{}{suffix}", ipc_schemas::service_name(&self.rig, stream));
+        ServiceName::new(&name).map_err(|e| err(format!("service name {name:?}"), e))
+    }
+
+    fn notifier(&self, stream: Stream) -> Result<Notifier<ipc::Service>, IpcError> {
+        self.event(stream)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} notifier", stream.name()), e))
+    }
+
+    fn listener(&self, stream: Stream) -> Result<Listener<ipc::Service>, IpcError> {
+        self.event(stream)?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} listener", stream.name()), e))
+    }
+
+    fn event(
+        &self,
+        stream: Stream,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+        self.node
+            .service_builder(&self.service_name(stream, "/event")?)
+            .event()
+            .max_notifiers(4)
+            .max_listeners(8)
+            .max_nodes(16)
+            .open_or_create()
+            .map_err(|e| err(format!("opening the event service of {}", stream.name()), e))
+    }
+
+    fn pubsub<H, T>(
+        &self,
+        stream: Stream,
+        max_slice_len: usize,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], H>, IpcError>
+    where
+        H: Debug + ZeroCopySend + Default + Copy + 'static,
+        T: Debug + ZeroCopySend + Copy + 'static,
+    {
+        let q = stream.qos(max_slice_len);
+        self.node
+            .service_builder(&self.service_name(stream, "")?)
+            .publish_subscribe::<[T]>()
+            .user_header::<H>()
+            .subscriber_max_buffer_size(q.buffer)
+            .subscriber_max_borrowed_samples(q.max_borrowed)
+            .history_size(q.history)
+            .max_publishers(q.max_publishers)
+            .max_subscribers(q.max_subscribers)
+            .max_nodes(q.max_nodes)
+            .enable_safe_overflow(q.safe_overflow)
+            .open_or_create()
+            .map_err(|e| {
+                err(
+                    format!(
+                        "opening {} (a different schema version or dstcalib release on the other side gives IncompatibleTypes)",
+                        stream.name()
+                    ),
+                    e,
+                )
+            })
+    }
+
+    /// A publisher of `stream` with payloads of up to `max_slice_len` elements.
+    pub fn publisher<H, T>(&self, stream: Stream, max_slice_len: usize) -> Result<SlicePublisher<H, T>, IpcError>
+    where
+        H: Debug + ZeroCopySend + Default + Copy + 'static,
+        T: Debug + ZeroCopySend + Copy + 'static,
+    {
+        let q = stream.qos(max_slice_len);
+        let service = self.pubsub::<H, T>(stream, max_slice_len)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_slice_len.max(1))
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(q.max_loaned)
+            .create()
+            .map_err(|e| err(format!("creating the {} publisher", stream.name()), e))?;
+        let notifier = self.notifier(stream)?;
+        Ok(SlicePublisher { publisher, notifier, stream, max_slice_len })
+    }
+
+    /// The publisher in `slot`, (re)created for payloads of `capacity` elements when there is
+    /// none yet or the one there is too small (the first frame tells a stage its sizes).
+    pub fn publisher_in<'s, H, T>(
+        &self,
+        slot: &'s mut Option<SlicePublisher<H, T>>,
+        stream: Stream,
+        capacity: usize,
+    ) -> Result<&'s SlicePublisher<H, T>, IpcError>
+    where
+        H: Debug + ZeroCopySend + Default + Copy + 'static,
+        T: Debug + ZeroCopySend + Copy + 'static,
+    {
+        if slot.as_ref().is_none_or(|p| p.max_slice_len < capacity) {
+            *slot = Some(self.publisher(stream, capacity)?);
+        }
+        Ok(slot.as_ref().expect("set above"))
+    }
+
+    /// A subscriber of `stream`, with the listener to attach to a WaitSet.
+    pub fn subscriber<H, T>(&self, stream: Stream, max_slice_len: usize) -> Result<SliceSubscriber<H, T>, IpcError>
+    where
+        H: Debug + ZeroCopySend + Default + Copy + 'static,
+        T: Debug + ZeroCopySend + Copy + 'static,
+    {
+        let service = self.pubsub::<H, T>(stream, max_slice_len)?;
+        let subscriber = service
+            .subscriber_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} subscriber", stream.name()), e))?;
+        let listener = self.listener(stream)?;
+        Ok(SliceSubscriber { subscriber, listener, stream })
+    }
+}
+
+/// A loaned, not yet sent slice sample.
+pub type Loan<H, T> = iceoryx2::sample_mut_uninit::SampleMutUninit<ipc::Service, [MaybeUninit<T>], H>;
+
+pub struct SlicePublisher<H: Debug + ZeroCopySend + 'static, T: Debug + ZeroCopySend + 'static> {
+    publisher: Publisher<ipc::Service, [T], H>,
+    notifier: Notifier<ipc::Service>,
+    pub stream: Stream,
+    pub max_slice_len: usize,
+}
+
+impl<H, T> SlicePublisher<H, T>
+where
+    H: Debug + ZeroCopySend + Default + Copy + 'static,
+    T: Debug + ZeroCopySend + Copy + 'static,
+{
+    /// Loans a sample of `len` elements, lets `fill` write the header and every element in
+    /// place, sends it and wakes the subscribers. Returns the subscribers reached.
+    pub fn publish(&self, len: usize, fill: impl FnOnce(&mut H, &mut [MaybeUninit<T>])) -> Result<usize, IpcError> {
+        if len > self.max_slice_len {
+            return Err(IpcError::Iceoryx {
+                what: format!("publishing {}", self.stream.name()),
+                detail: format!("{len} elements exceed the service's capacity of {}", self.max_slice_len),
+            });
+        }
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| err(format!("loaning a {} sample", self.stream.name()), e))?;
+        let mut header = H::default();
+        fill(&mut header, sample.payload_mut());
+        *sample.user_header_mut() = header;
+        // SAFETY: `fill` is required to initialise every element; every caller writes the
+        // whole slice (see the call sites), and T is Copy (no drop).
+        let sample = unsafe { sample.assume_init() };
+        let reached = sample.send().map_err(|e| err(format!("sending {}", self.stream.name()), e))?;
+        self.notifier.notify().map_err(|e| err(format!("notifying {}", self.stream.name()), e))?;
+        Ok(reached)
+    }
+
+    /// Loans a sample of `len` elements for a caller that fills it across calls (the C ABI);
+    /// [`SlicePublisher::send`] sends it.
+    pub fn loan(&self, len: usize) -> Result<Loan<H, T>, IpcError> {
+        if len > self.max_slice_len {
+            return Err(IpcError::Iceoryx {
+                what: format!("loaning a {} sample", self.stream.name()),
+                detail: format!("{len} elements exceed the service's capacity of {}", self.max_slice_len),
+            });
+        }
+        self.publisher.loan_slice_uninit(len).map_err(|e| err(format!("loaning a {} sample", self.stream.name()), e))
+    }
+
+    /// Sends a loan whose header and every element the caller has written, and wakes the
+    /// subscribers.
+    ///
+    /// # Safety
+    /// Every element of the payload must have been initialised.
+    pub unsafe fn send(&self, sample: Loan<H, T>) -> Result<usize, IpcError> {
+        // SAFETY: the caller's contract.
+        let sample = unsafe { sample.assume_init() };
+        let reached = sample.send().map_err(|e| err(format!("sending {}", self.stream.name()), e))?;
+        self.notifier.notify().map_err(|e| err(format!("notifying {}", self.stream.name()), e))?;
+        Ok(reached)
+    }
+
+    /// Publishes a copy of `data` (for small payloads and tests).
+    pub fn publish_copy(&self, header: H, data: &[T]) -> Result<usize, IpcError> {
+        self.publish(data.len(), |h, out| {
+            *h = header;
+            write_slice(out, data);
+        })
+    }
+}
+
+/// Copies `src` into the start of a loaned payload with one memcpy: large blocks are then
+/// written with non-temporal stores (a per-element loop made the subscriber's wake-up 4x
+/// slower at 8 MB, BENCHMARKS.md). Copies `min(out.len(), src.len())` elements.
+pub fn write_slice<T: Copy>(out: &mut [MaybeUninit<T>], src: &[T]) {
+    let n = out.len().min(src.len());
+    // SAFETY: MaybeUninit<T> has the layout of T; both ranges hold at least n elements, and a
+    // `&mut` loan cannot overlap a shared `&` slice.
+    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), out.as_mut_ptr().cast::<T>(), n) }
+}
+
+pub struct SliceSubscriber<H: Debug + ZeroCopySend + 'static, T: Debug + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, [T], H>,
+    pub listener: Listener<ipc::Service>,
+    pub stream: Stream,
+}
+
+impl<H, T> SliceSubscriber<H, T>
+where
+    H: Debug + ZeroCopySend + Default + Copy + 'static,
+    T: Debug + ZeroCopySend + Copy + 'static,
+{
+    /// The next queued sample, if any.
+    pub fn receive(&self) -> Result<Option<Sample<ipc::Service, [T], H>>, IpcError> {
+        self.subscriber.receive().map_err(|e| err(format!("receiving {}", self.stream.name()), e))
+    }
+
+    /// Empties the listener's wake-ups (after a WaitSet woke on it).
+    pub fn drain_events(&self) {
+        let _ = self.listener.try_wait(|_| {});
+    }
+}
+
+/// Removes what a pipeline with `prefix` left in shared memory and in iceoryx2's root
+/// directory: first the resources of dead nodes (iceoryx2's own cleanup), then, if no node
+/// of the prefix is alive any more, the prefix's remaining files (the global management
+/// segment stays behind otherwise). Returns the files removed.
+pub fn cleanup_prefix(prefix: &str) -> Result<usize, IpcError> {
+    let config = config(prefix)?;
+    let mut alive = 0;
+    Node::<ipc::Service>::list(&config, |state| {
+        match state {
+            NodeState::Dead(view) => {
+                let _ = view.try_remove_stale_resources();
+            }
+            NodeState::Alive(_) => alive += 1,
+            _ => {}
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("listing the nodes", e))?;
+    if alive > 0 {
+        return Ok(0);
+    }
+    let mut removed = 0;
+    for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
+        let Ok(entries) = std::fs::read_dir(dir) else { continue };
+        for e in entries.flatten() {
+            if e.file_name().to_string_lossy().starts_with(prefix) && e.path().is_file() {
+                removed += usize::from(std::fs::remove_file(e.path()).is_ok());
+            }
+        }
+    }
+    Ok(removed)
+}
+
+/// A node of a pipeline as iceoryx2 sees it (`dstcalib status`, the supervisor).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct NodeInfo {
+    pub name: String,
+    pub pid: Option<i32>,
+    pub alive: bool,
+}
+
+fn list_nodes(prefix: &str, remove_dead: bool) -> Result<Vec<NodeInfo>, IpcError> {
+    let config = config(prefix)?;
+    let mut out = Vec::new();
+    Node::<ipc::Service>::list(&config, |state| {
+        let (view_details, alive) = match &state {
+            NodeState::Alive(v) => (v.details().clone(), true),
+            NodeState::Dead(v) => (v.details().clone(), false),
+            _ => return CallbackProgression::Continue,
+        };
+        let info = NodeInfo {
+            name: view_details.as_ref().map_or_else(|| "?".into(), |d| d.name().as_str().to_string()),
+            pid: view_details.as_ref().map(|d| d.process_id().value()),
+            alive,
+        };
+        if let (NodeState::Dead(v), true) = (state, remove_dead) {
+            if let Err(e) = v.try_remove_stale_resources() {
+                tracing::warn!("removing the shared memory of dead node {}: {e:?}", info.name);
+            }
+        }
+        out.push(info);
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("listing the nodes", e))?;
+    Ok(out)
+}
+
+/// The nodes of a pipeline, alive and dead.
+pub fn nodes(prefix: &str) -> Result<Vec<NodeInfo>, IpcError> {
+    list_nodes(prefix, false)
+}
+
+/// Removes the shared memory of every dead node of `prefix` (a process killed without
+/// cleaning up) and returns those nodes; the live ones are left alone.
+pub fn remove_dead_nodes(prefix: &str) -> Result<Vec<NodeInfo>, IpcError> {
+    Ok(list_nodes(prefix, true)?.into_iter().filter(|n| !n.alive).collect())
+}
+
+/// The services of a pipeline (names as iceoryx2 holds them).
+pub fn services(prefix: &str) -> Result<Vec<String>, IpcError> {
+    let config = config(prefix)?;
+    let mut out = Vec::new();
+    ipc::Service::list(&config, |d| {
+        out.push(d.static_details.name().as_str().to_string());
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err("listing the services", e))?;
+    out.sort();
+    Ok(out)
+}
+
+/// A fixed-size (non-slice) stream such as `calib/extrinsic`.
+pub struct ValuePublisher<T: Debug + ZeroCopySend + 'static> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    pub stream: Stream,
+}
+
+pub struct ValueSubscriber<T: Debug + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    pub listener: Listener<ipc::Service>,
+    pub stream: Stream,
+}
+
+impl IpcNode {
+    fn value_service<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        stream: Stream,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
+        let q = stream.qos(1);
+        self.node
+            .service_builder(&self.service_name(stream, "")?)
+            .publish_subscribe::<T>()
+            .subscriber_max_buffer_size(q.buffer)
+            .subscriber_max_borrowed_samples(q.max_borrowed)
+            .history_size(q.history)
+            .max_publishers(q.max_publishers)
+            .max_subscribers(q.max_subscribers)
+            .max_nodes(q.max_nodes)
+            .enable_safe_overflow(q.safe_overflow)
+            .open_or_create()
+            .map_err(|e| err(format!("opening {}", stream.name()), e))
+    }
+
+    pub fn value_publisher<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        stream: Stream,
+    ) -> Result<ValuePublisher<T>, IpcError> {
+        let q = stream.qos(1);
+        let publisher = self
+            .value_service::<T>(stream)?
+            .publisher_builder()
+            .max_loaned_samples(q.max_loaned)
+            .create()
+            .map_err(|e| err(format!("creating the {} publisher", stream.name()), e))?;
+        let notifier = self.notifier(stream)?;
+        Ok(ValuePublisher { publisher, notifier, stream })
+    }
+
+    pub fn value_subscriber<T: Debug + ZeroCopySend + Copy + 'static>(
+        &self,
+        stream: Stream,
+    ) -> Result<ValueSubscriber<T>, IpcError> {
+        let subscriber = self
+            .value_service::<T>(stream)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| err(format!("creating the {} subscriber", stream.name()), e))?;
+        let listener = self.listener(stream)?;
+        Ok(ValueSubscriber { subscriber, listener, stream })
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> ValuePublisher<T> {
+    pub fn publish(&self, value: T) -> Result<usize, IpcError> {
+        let sample =
+            self.publisher.loan_uninit().map_err(|e| err(format!("loaning a {} sample", self.stream.name()), e))?;
+        let sample = sample.write_payload(value);
+        let reached = sample.send().map_err(|e| err(format!("sending {}", self.stream.name()), e))?;
+        self.notifier.notify().map_err(|e| err(format!("notifying {}", self.stream.name()), e))?;
+        Ok(reached)
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> ValueSubscriber<T> {
+    /// The newest queued value, if any (older ones are dropped: the newest estimate wins).
+    pub fn latest(&self) -> Result<Option<T>, IpcError> {
+        let _ = self.listener.try_wait(|_| {});
+        let mut latest = None;
+        while let Some(s) =
+            self.subscriber.receive().map_err(|e| err(format!("receiving {}", self.stream.name()), e))?
+        {
+            latest = Some(*s.payload());
+        }
+        Ok(latest)
+    }
+}
