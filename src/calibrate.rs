@@ -118,6 +118,7 @@ impl CalibrateOptions {
             limits: self.limits,
             translation_check_margin: self.translation_check_margin,
             polish: self.polish,
+            confirm_translation: false,
         }
     }
 }

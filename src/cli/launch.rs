@@ -139,23 +139,6 @@ impl Deploy {
                 bail!("[stages.{name}] cpus: {c} is not a CPU number");
             }
         }
-        // Each stage's flags as the stage will parse them: a typo fails here, not in a
-        // restart loop.
-        for name in STAGES.iter().filter(|n| self.enabled(n)) {
-            let mut argv = vec!["dstcalib".to_string(), name.to_string()];
-            let supervisor_set: &[&str] = match *name {
-                "ingest" => &["--source", "synth:kitti-left"],
-                "refine" => &["--init", "init.txt"],
-                "average" => &["--init", "init.txt", "--out", "result.json"],
-                _ => &[],
-            };
-            argv.extend(supervisor_set.iter().map(|s| s.to_string()));
-            argv.extend(self.stages.get(*name).map(|s| s.args.clone()).unwrap_or_default());
-            if let Err(e) = <super::Cli as clap::Parser>::try_parse_from(&argv) {
-                let msg = e.to_string();
-                bail!("[stages.{name}] args: {}", msg.lines().next().unwrap_or(&msg).trim_start_matches("error: "));
-            }
-        }
         let sup = &self.supervisor;
         for (what, v) in [
             ("heartbeat_timeout_s", sup.heartbeat_timeout_s),
@@ -172,6 +155,29 @@ impl Deploy {
         }
         if self.pipeline.init.starts_with("reference") && self.pipeline.source.is_none() {
             bail!("[pipeline] init = {:?} needs a source with a reference extrinsic", self.pipeline.init);
+        }
+        // Each stage's flags as the stage will parse them: a typo fails here, not in a
+        // restart loop.
+        for name in STAGES.iter().filter(|n| self.enabled(n)) {
+            let mut argv = vec!["dstcalib".to_string(), name.to_string()];
+            let supervisor_set: &[&str] = match *name {
+                "ingest" => &["--source", "synth:kitti-left"],
+                "refine" => &["--init", "init.txt"],
+                "average" => &["--init", "init.txt", "--out", "result.json"],
+                _ => &[],
+            };
+            argv.extend(supervisor_set.iter().map(|s| s.to_string()));
+            argv.extend(self.stages.get(*name).map(|s| s.args.clone()).unwrap_or_default());
+            if let Err(e) = <super::Cli as clap::Parser>::try_parse_from(&argv) {
+                let msg = e.to_string();
+                let what: Vec<&str> = msg
+                    .lines()
+                    .take_while(|l| !l.starts_with("Usage:"))
+                    .map(str::trim)
+                    .filter(|l| !l.is_empty())
+                    .collect();
+                bail!("[stages.{name}] args: {}", what.join(" ").trim_start_matches("error: "));
+            }
         }
         Ok(())
     }

@@ -42,7 +42,14 @@ pub struct WindowConfig {
     pub translation_check_margin: f64,
     /// Polish the rotation by MI then the edge score after the estimator (see `solve`).
     pub polish: bool,
+    /// Streaming (one window after another): a new translation is published only when the
+    /// next window's estimate, from the same starting point, also passes the vote and lands
+    /// within [`TRANSLATION_CONFIRM_M`] of it. Off for a single window (`calibrate`).
+    pub confirm_translation: bool,
 }
+
+/// Two windows' translations confirm each other when they are this close, metres.
+pub const TRANSLATION_CONFIRM_M: f64 = 0.02;
 
 /// Trust regions of the rotation polish: MI at most this far from the estimate, degrees ...
 pub const POLISH_MI_DEG: f64 = 2.0;
@@ -64,6 +71,8 @@ pub struct AverageStage {
     skipped: usize,
     seen: usize,
     started: std::time::Instant,
+    /// A translation one window voted for, awaiting the next window's confirmation.
+    translation_candidate: Option<nalgebra::Vector3<f64>>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -88,6 +97,7 @@ impl AverageStage {
             skipped: 0,
             seen: 0,
             started: std::time::Instant::now(),
+            translation_candidate: None,
         }
     }
 
@@ -163,6 +173,7 @@ impl AverageStage {
         let mut window = None;
         let mut frames_used;
         let (final_se3, spread, translation_updated, check_gain, edge_i, edge_f, mi_i, mi_f);
+        let mut awaiting: Option<f64> = None;
         if checks_only {
             for (k, c) in checks.into_iter().enumerate() {
                 if k % 2 == 0 {
@@ -254,7 +265,24 @@ impl AverageStage {
                 })
                 .collect();
             let prefer = votes.iter().filter(|&&v| v).count();
-            translation_updated = votes.len() >= 4 && prefer * 5 >= votes.len() * 4;
+            let voted = votes.len() >= 4 && prefer * 5 >= votes.len() * 4;
+            // In a stream, one window's vote is not enough: a biased Chamfer translation
+            // passed it once in ten minutes and each later window started from it
+            // (BENCHMARKS.md, "10 minutes"); the next window must agree.
+            let t_new = estimated.translation();
+            translation_updated = if !voted {
+                self.translation_candidate = None;
+                false
+            } else if !opts.confirm_translation {
+                true
+            } else if self.translation_candidate.is_some_and(|c| (c - t_new).norm() <= TRANSLATION_CONFIRM_M) {
+                self.translation_candidate = None;
+                true
+            } else {
+                self.translation_candidate = Some(t_new);
+                awaiting = Some((t_new - init.translation()).norm());
+                false
+            };
             let estimated_final = if translation_updated { estimated } else { rotation_only };
             // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
             // the even frames; the verdict's check the odd ones (all when fewer than 4).
@@ -296,6 +324,12 @@ impl AverageStage {
             translation_published: translation_updated,
         };
         let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
+        if let (Some(d), Verdict::Converged) = (awaiting, verdict) {
+            reason = format!(
+                "{reason}; a new translation ({:.1} cm from the given one) awaits confirmation by the next window",
+                d * 100.0
+            );
+        }
         if checks_only && verdict == Verdict::Converged {
             reason = format!(
                 "the camera depth is too poor for the pose estimator (AbsRel {depth_abs_rel:.2}, limit {:.2}): the rotation comes from the depth-free checks, whose even- and odd-frame results agree within {:.2}°; the translation is returned as given",

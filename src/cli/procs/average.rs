@@ -17,13 +17,17 @@ pub struct AverageArgs {
     /// Search a rotation grid before the estimator in the first window.
     #[arg(long)]
     pub coarse_search: bool,
+    /// Publish a new translation on one window's evidence (as `calibrate` does) instead of
+    /// waiting for the next window to confirm it.
+    #[arg(long)]
+    pub single_window_translation: bool,
 }
 
 pub fn average(a: &AverageArgs) -> Result<()> {
     let init = read_init(&a.init)?;
     let opts = CalibrateOptions { coarse_search: a.coarse_search, ..Default::default() };
-    let mut stage =
-        AverageStage::new(opts.window_config(a.window), init, format!("ipc:{}", a.common.rig), "ipc".into());
+    let config = WindowConfig { confirm_translation: !a.single_window_translation, ..opts.window_config(a.window) };
+    let mut stage = AverageStage::new(config, init, format!("ipc:{}", a.common.rig), "ipc".into());
     let node = IpcNode::for_process(&a.common.prefix, "average", &a.common.rig)?;
     let mut status = Status::new(&a.common, "average")?;
     let clouds = node.subscriber::<CloudHeader, PointXYZI>(Stream::Cloud, 0)?;

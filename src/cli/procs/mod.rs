@@ -13,7 +13,7 @@ use dstcalib::geometry::{PinholeCamera, Se3};
 use dstcalib::pose::Verdict;
 use dstcalib::stages::{
     AverageInput, AverageStage, DepthInput, DepthStage, InferInput, InferStage, RefineInput, RefineStage, Reject,
-    RgbView, Stage,
+    RgbView, Stage, WindowConfig,
 };
 use dstcalib::synth::SyntheticTruth;
 use dstcalib::transport::ipc::{write_slice, IpcNode, SliceSubscriber};
