@@ -152,3 +152,27 @@ fn bad_deploy_files_are_refused_with_the_field_to_fix() {
     let e = launch_err(&format!("{base}[supervisor]\nheartbeat = 3\n"));
     assert!(e.contains("unknown field"), "{e}");
 }
+
+#[test]
+fn a_prefix_in_use_by_another_pipeline_is_refused() {
+    let prefix = format!("dstcalib_t_{}_busy_", std::process::id());
+    let other = dstcalib::transport::ipc::IpcNode::new(&prefix, "ingest", "x").unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("deploy.toml");
+    std::fs::write(
+        &p,
+        format!(
+            "[pipeline]\nprefix = \"{prefix}\"\nrun_dir = \"{}\"\ninit = \"reference\"\nsource = \"synth:kitti-left\"\n\
+             [stages.depth]\nargs = [\"--depth\", \"simulated:good\"]\n",
+            tmp.path().join("run").display()
+        ),
+    )
+    .unwrap();
+    let o = Command::new(BIN).args(["launch", "--deploy"]).arg(&p).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(e.contains("is in use by 1 live node(s): ingest"), "{e}");
+    assert!(!tmp.path().join("run/status/average.json").exists(), "a stage was started anyway");
+    drop(other);
+    let _ = dstcalib::transport::ipc::cleanup_prefix(&prefix);
+}

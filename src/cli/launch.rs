@@ -295,6 +295,18 @@ impl Supervisor {
         let resume_path = run_dir.join("resume.txt");
         let _ = std::fs::remove_file(&resume_path);
         let prefix = deploy.prefix();
+        let alive: Vec<String> = dstcalib::transport::ipc::nodes(&prefix)?
+            .into_iter()
+            .filter(|n| n.alive)
+            .map(|n| format!("{} (pid {})", n.name, n.pid.unwrap_or(0)))
+            .collect();
+        if !alive.is_empty() {
+            bail!(
+                "the iceoryx2 prefix {prefix} is in use by {} live node(s): {}. Another pipeline runs with it: stop it, or give this one its own prefix",
+                alive.len(),
+                alive.join(", ")
+            );
+        }
         // What a previous run of this prefix left behind (a crashed supervisor).
         let _ = cleanup_prefix(&prefix);
         let node = IpcNode::for_process(&prefix, "supervisor", &p.rig)?;

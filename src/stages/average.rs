@@ -325,9 +325,10 @@ impl AverageStage {
         };
         let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
         if let (Some(d), Verdict::Converged) = (awaiting, verdict) {
-            reason = format!(
-                "{reason}; a new translation ({:.1} cm from the given one) awaits confirmation by the next window",
-                d * 100.0
+            reason = reason.replace(
+                "(the edge check did not support the estimated one)",
+                // Short: the wire's reason field holds 160 bytes.
+                &format!("(a new one {:.1} cm away awaits the next window's confirmation)", d * 100.0),
             );
         }
         if checks_only && verdict == Verdict::Converged {
