@@ -54,6 +54,7 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
     let lib = target.join("libdstcalib_capi.so");
     let bin = target.join("dstcalib");
     assert!(lib.exists() && bin.exists(), "{} / {} not built", lib.display(), bin.display());
+    assert!(target.join("libdstcalib_capi.a").exists(), "the staticlib was not built");
     let tmp = tempfile::tempdir().unwrap();
 
     // The C program, as a user would build it.
@@ -71,6 +72,19 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
         .output()
         .unwrap();
     assert!(o.status.success(), "gcc: {}", String::from_utf8_lossy(&o.stderr));
+    // The staticlib links too (what a C++ stack that ships one binary uses): link only.
+    let o = Command::new("gcc")
+        .args(["-std=c11", "-O2"])
+        .arg(format!("-I{CRATE}/include"))
+        .arg(format!("-I{CRATE}/../ipc_schemas/include"))
+        .arg(format!("{CRATE}/examples/feed_kitti.c"))
+        .arg(target.join("libdstcalib_capi.a"))
+        .args(["-lpthread", "-ldl", "-lm", "-lrt", "-lgcc_s", "-lc"])
+        .arg("-o")
+        .arg(tmp.path().join("feed_kitti_static"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "gcc (static): {}", String::from_utf8_lossy(&o.stderr));
 
     // KITTI frames as the C side reads them: the velodyne .bin as is, the image as PPM.
     let n = 20;
