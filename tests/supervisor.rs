@@ -176,3 +176,64 @@ fn a_prefix_in_use_by_another_pipeline_is_refused() {
     drop(other);
     let _ = dstcalib::transport::ipc::cleanup_prefix(&prefix);
 }
+
+/// `launch` on a deploy whose heartbeat limit (4 s) is far shorter than a window solve in a
+/// debug build (10-30 s). Bug caught: a stage that stops beating while it works (the average
+/// stage solving on its receive thread) is taken for hung and killed in a loop.
+#[test]
+fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let prefix = format!("dstcalib_t_{}_launch_", std::process::id());
+    let deploy = tmp.path().join("deploy.toml");
+    std::fs::write(
+        &deploy,
+        format!(
+            "[pipeline]\nrig = \"l\"\nprefix = \"{prefix}\"\nrun_dir = \"{}\"\nsource = \"synth:kitti-left,frames=60\"\n\
+             init = \"reference+perturb:3,0.05\"\nseed = 2\n[supervisor]\nheartbeat_timeout_s = 4.0\n\
+             [stages.ingest]\nargs = [\"--rate-hz\", \"10\", \"--loop\", \"--truth\"]\n\
+             [stages.depth]\nargs = [\"--depth\", \"simulated:good\", \"--seed\", \"2\"]\n\
+             [stages.average]\nargs = [\"--window\", \"10\"]\n",
+            run.display()
+        ),
+    )
+    .unwrap();
+    let mut child = Command::new(BIN)
+        .args(["launch", "--duration", "150", "--deploy"])
+        .arg(&deploy)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    let result = run.join("result.json");
+    loop {
+        let r: Option<serde_json::Value> =
+            std::fs::read_to_string(&result).ok().and_then(|t| serde_json::from_str(&t).ok());
+        if r.as_ref().is_some_and(|r| r["windows"].as_u64().unwrap_or(0) >= 1)
+            || t0.elapsed() > Duration::from_secs(140)
+        {
+            break;
+        }
+        assert!(child.try_wait().unwrap().is_none(), "launch ended early");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // SAFETY: SIGTERM to our own child: the supervisor stops the stages in order.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let o = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(o.status.code(), Some(0), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("stopping (signal)"), "{stdout}");
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&result).unwrap()).unwrap();
+    assert!(r["windows"].as_u64().unwrap() >= 1, "no window within 140 s: {r}");
+    for (stage, n) in r["restarts"].as_object().unwrap() {
+        assert_eq!(n.as_u64(), Some(0), "{stage} was restarted (taken for hung?): {stdout}");
+    }
+    assert_eq!(r["state"], "converged", "{r}");
+    let e = r["error_vs_reference"]["e_r_deg"].as_f64().unwrap();
+    assert!(e < r["initial_error_vs_reference"]["e_r_deg"].as_f64().unwrap(), "{r}");
+    assert!(
+        !std::fs::read_dir("/dev/shm").unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&prefix)),
+        "shared memory left behind"
+    );
+}

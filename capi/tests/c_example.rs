@@ -132,7 +132,7 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
             "[pipeline]\nrig = \"c-front\"\nprefix = \"{prefix}\"\nrun_dir = \"{}\"\ninit = \"{}\"\n\
              [stages.ingest]\nenabled = false\n\
              [stages.depth]\nargs = [\"--depth-model\", \"{}\", \"--model-card\", \"{}\"]\n\
-             [stages.average]\nargs = [\"--window\", \"10\"]\nheartbeat_timeout_s = 300.0\n",
+             [stages.average]\nargs = [\"--window\", \"10\"]\n",
             run_dir.display(),
             init_path.display(),
             model.display(),

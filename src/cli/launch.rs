@@ -107,8 +107,7 @@ pub struct StageSection {
     /// CPUs the stage may run on (sched_setaffinity); empty = any.
     #[serde(default)]
     pub cpus: Vec<usize>,
-    /// Overrides `supervisor.heartbeat_timeout_s` (the average stage beats only between
-    /// window solves, which take tens of seconds on a slow CPU).
+    /// Overrides `supervisor.heartbeat_timeout_s` for this stage.
     pub heartbeat_timeout_s: Option<f64>,
 }
 

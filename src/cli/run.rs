@@ -68,10 +68,7 @@ fn stage(args: Vec<String>) -> StageSection {
 /// The deploy `run` stands for (`--print-deploy` shows it as TOML).
 fn deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
     let mut stages = BTreeMap::new();
-    let mut average = stage(vec!["--window".into(), a.window.to_string()]);
-    // The average stage beats between window solves; a solve takes tens of seconds here.
-    average.heartbeat_timeout_s = Some(120.0);
-    stages.insert("average".to_string(), average);
+    stages.insert("average".to_string(), stage(vec!["--window".into(), a.window.to_string()]));
     stages.insert("infer".to_string(), stage(vec![]));
     stages.insert("refine".to_string(), stage(vec![]));
     let mut v = vec!["--seed".into(), a.seed.to_string()];

@@ -56,6 +56,16 @@ pub const POLISH_MI_DEG: f64 = 2.0;
 /// ... then the edge score at most this far from MI's result.
 pub const POLISH_EDGE_DEG: f64 = 1.0;
 
+/// One window's collected frames, as it moves from the collecting to the solving thread.
+pub struct Window {
+    frames: Vec<(PeFrame, CheckFrame)>,
+    qualities: Vec<f64>,
+    in_view: Vec<f64>,
+    skipped: usize,
+    seen: usize,
+    started: std::time::Instant,
+}
+
 pub struct AverageStage {
     pub config: WindowConfig,
     /// The estimate the window starts from: the initial guess, then each window's result.
@@ -104,6 +114,31 @@ impl AverageStage {
     /// Frames collected in the current window (usable or skipped).
     pub fn pending(&self) -> usize {
         self.seen
+    }
+
+    /// Hands the collected window over (to a solver on another thread) and starts a new one.
+    pub fn take_window(&mut self) -> Window {
+        let w = Window {
+            frames: std::mem::take(&mut self.frames),
+            qualities: std::mem::take(&mut self.qualities),
+            in_view: std::mem::take(&mut self.in_view),
+            skipped: std::mem::take(&mut self.skipped),
+            seen: std::mem::take(&mut self.seen),
+            started: self.started,
+        };
+        self.started = std::time::Instant::now();
+        w
+    }
+
+    /// Takes a window collected elsewhere ([`AverageStage::take_window`]) as this stage's
+    /// current one, to [`AverageStage::solve`] it here.
+    pub fn put_window(&mut self, w: Window) {
+        self.frames = w.frames;
+        self.qualities = w.qualities;
+        self.in_view = w.in_view;
+        self.skipped = w.skipped;
+        self.seen = w.seen;
+        self.started = w.started;
     }
 
     /// Counts a frame that a stage rejected before it got here.

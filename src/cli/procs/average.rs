@@ -27,7 +27,25 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let init = read_init(&a.init)?;
     let opts = CalibrateOptions { coarse_search: a.coarse_search, ..Default::default() };
     let config = WindowConfig { confirm_translation: !a.single_window_translation, ..opts.window_config(a.window) };
-    let mut stage = AverageStage::new(config, init, format!("ipc:{}", a.common.rig), "ipc".into());
+    // Frames are collected here (the stage's `push`: the zero-copy samples are read in place
+    // and only the estimator's subsample and the check data are kept); a full window is
+    // solved on its own thread, so this loop keeps beating, counting and answering SIGTERM
+    // while a solve takes tens of seconds.
+    let mut collector = AverageStage::new(config, init, format!("ipc:{}", a.common.rig), "ipc".into());
+    let (jobs, job_rx) = crossbeam_channel::bounded::<dstcalib::stages::Window>(1);
+    let (report_tx, reports) = crossbeam_channel::bounded::<(dstcalib::calibrate::CalibrationReport, f64)>(1);
+    let solver = std::thread::Builder::new().name("solve".into()).spawn(move || {
+        let mut stage = AverageStage::new(config, init, String::new(), String::new());
+        for w in job_rx {
+            let t0 = Instant::now();
+            stage.put_window(w);
+            let report = stage.solve();
+            if report_tx.send((report, t0.elapsed().as_secs_f64())).is_err() {
+                break;
+            }
+        }
+    })?;
+    let mut solving = false;
     let node = IpcNode::for_process(&a.common.prefix, "average", &a.common.rig)?;
     let mut status = Status::new(&a.common, "average")?;
     let clouds = node.subscriber::<CloudHeader, PointXYZI>(Stream::Cloud, 0)?;
@@ -90,44 +108,95 @@ pub fn average(a: &AverageArgs) -> Result<()> {
                 image: image_view(&ih, img.payload()),
                 camera: &cam,
             };
-            let done = process(&mut stage, &mut status, input);
+            let done = if solving {
+                // The previous window is still being solved: this frame would join a window
+                // that starts before its result is fed back (counted, as a newest-wins skip).
+                status.stats.skipped += 1;
+                None
+            } else {
+                process_push(&mut collector, &mut status, input)
+            };
             pending_scans.drop_older(|s| s.seq, h.seq);
             pending_images.drop_older(|s| s.seq, h.seq);
-            let Some(report) = done else { continue };
-            windows += 1;
-            let converged = report.verdict == Verdict::Converged;
-            if converged {
-                last_converged = Some(report.final_se3);
+            if done.is_some() {
+                jobs.send(collector.take_window()).map_err(|_| anyhow::anyhow!("the solver thread died"))?;
+                solving = true;
             }
-            let published = if converged { report.final_se3 } else { last_converged.unwrap_or(init) };
-            let v = published.translation();
-            let s = &report.spread;
-            let mut e = Extrinsic {
-                state: match (converged, last_converged.is_some()) {
-                    (true, _) => STATE_CONVERGED,
-                    (false, true) => STATE_DEGRADED,
-                    (false, false) => STATE_REFUSED,
-                },
-                seq: windows,
-                stamp_ns: crate::cli::bench::monotonic_ns(),
-                quaternion_wxyz: published.quaternion_wxyz(),
-                translation_m: [v.x, v.y, v.z],
-                spread_rotation_deg: [s.roll_deg, s.pitch_deg, s.yaw_deg],
-                spread_translation_m: [s.x_m, s.y_m, s.z_m],
-                frames_used: report.frames_used as u32,
-                frames_skipped: report.frames_skipped as u32,
-                ..Default::default()
-            };
-            set_reason(&mut e.reason, &report.reason);
-            publisher.publish(e)?;
-            status.stats.sent += 1;
-            if let Some(path) = &a.out {
-                let json = serde_json::json!({ "window": windows, "report": report });
-                crate::cli::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
-            }
-            tracing::info!(window = windows, verdict = ?report.verdict, "{}", report.reason);
+        }
+        if let Ok((report, secs)) = reports.try_recv() {
+            solving = false;
+            status.stats.busy_s += secs;
+            publish_report(report, &mut windows, &mut last_converged, init, &publisher, &mut status, a.out.as_deref())?;
         }
     }
+    // SIGTERM during a solve: the supervisor's grace period lets it finish and be published.
+    if solving {
+        if let Ok((report, secs)) = reports.recv_timeout(Duration::from_secs(25)) {
+            status.stats.busy_s += secs;
+            publish_report(report, &mut windows, &mut last_converged, init, &publisher, &mut status, a.out.as_deref())?;
+        }
+    }
+    drop(jobs);
+    let _ = solver.join();
     status.beat(true);
     Ok(())
+}
+
+/// Publishes a window's result on `calib/extrinsic` (the last converged estimate when this
+/// window did not converge) and writes the report file.
+fn publish_report(
+    report: dstcalib::calibrate::CalibrationReport,
+    windows: &mut u64,
+    last_converged: &mut Option<Se3>,
+    init: Se3,
+    publisher: &dstcalib::transport::ipc::ValuePublisher<Extrinsic>,
+    status: &mut Status,
+    out: Option<&std::path::Path>,
+) -> Result<()> {
+    *windows += 1;
+    let converged = report.verdict == Verdict::Converged;
+    if converged {
+        *last_converged = Some(report.final_se3);
+    }
+    let published = if converged { report.final_se3 } else { last_converged.unwrap_or(init) };
+    let v = published.translation();
+    let s = &report.spread;
+    let mut e = Extrinsic {
+        state: match (converged, last_converged.is_some()) {
+            (true, _) => STATE_CONVERGED,
+            (false, true) => STATE_DEGRADED,
+            (false, false) => STATE_REFUSED,
+        },
+        seq: *windows,
+        stamp_ns: crate::cli::bench::monotonic_ns(),
+        quaternion_wxyz: published.quaternion_wxyz(),
+        translation_m: [v.x, v.y, v.z],
+        spread_rotation_deg: [s.roll_deg, s.pitch_deg, s.yaw_deg],
+        spread_translation_m: [s.x_m, s.y_m, s.z_m],
+        frames_used: report.frames_used as u32,
+        frames_skipped: report.frames_skipped as u32,
+        ..Default::default()
+    };
+    set_reason(&mut e.reason, &report.reason);
+    publisher.publish(e)?;
+    status.stats.sent += 1;
+    if let Some(path) = out {
+        let json = serde_json::json!({ "window": *windows, "report": report });
+        crate::cli::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    }
+    tracing::info!(window = *windows, verdict = ?report.verdict, "{}", report.reason);
+    status.beat(true);
+    Ok(())
+}
+
+/// Adds a frame to the collecting window (timed; a reject is counted and logged); Some when
+/// the window is full.
+fn process_push(stage: &mut AverageStage, status: &mut Status, input: AverageInput<'_>) -> Option<()> {
+    let t0 = Instant::now();
+    let r = stage.push(input);
+    status.stats.busy_s += t0.elapsed().as_secs_f64();
+    if let Err(e) = r {
+        status.reject(&e);
+    }
+    (stage.pending() >= stage.config.frames.max(1)).then_some(())
 }
