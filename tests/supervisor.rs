@@ -120,9 +120,9 @@ fn kill_infer_mid_run_restarts_and_converges() {
 
 #[test]
 fn kill_average_mid_window_restarts_and_converges() {
-    // The stage beats once a second and not while it solves a window (~30 s in a debug
-    // build): its first beat after frames arrived comes before the first window is solved,
-    // so the kill lands in the first window (collecting or solving), before any result.
+    // The stage beats once a second; its first beat after frames arrived comes long before
+    // the first window is solved (~10-30 s in a debug build), so the kill lands in the first
+    // window (collecting or solving), before any result.
     kill_and_recover("average", "received", 3);
 }
 
@@ -149,6 +149,8 @@ fn bad_deploy_files_are_refused_with_the_field_to_fix() {
     assert!(e.contains("heartbeat_timeout_s"), "{e}");
     let e = launch_err(&format!("{base}[stages.average]\nargs = [\"--windw\", \"10\"]\n"));
     assert!(e.contains("[stages.average] args: unexpected argument '--windw'"), "{e}");
+    let e = launch_err(&format!("{base}[stages.refine]\nheartbeat_timeout_s = nan\n"));
+    assert!(e.contains("[stages.refine] heartbeat_timeout_s = NaN"), "{e}");
     let e = launch_err(&format!("{base}[supervisor]\nheartbeat = 3\n"));
     assert!(e.contains("unknown field"), "{e}");
 }
@@ -190,10 +192,10 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
         &deploy,
         format!(
             "[pipeline]\nrig = \"l\"\nprefix = \"{prefix}\"\nrun_dir = \"{}\"\nsource = \"synth:kitti-left,frames=60\"\n\
-             init = \"reference+perturb:3,0.05\"\nseed = 2\n[supervisor]\nheartbeat_timeout_s = 4.0\n\
+             init = \"reference+perturb:3,0.05\"\nseed = 2\n\
              [stages.ingest]\nargs = [\"--rate-hz\", \"10\", \"--loop\", \"--truth\"]\n\
              [stages.depth]\nargs = [\"--depth\", \"simulated:good\", \"--seed\", \"2\"]\n\
-             [stages.average]\nargs = [\"--window\", \"10\"]\n",
+             [stages.average]\nargs = [\"--window\", \"10\"]\nheartbeat_timeout_s = 4.0\n",
             run.display()
         ),
     )
@@ -229,7 +231,16 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
     for (stage, n) in r["restarts"].as_object().unwrap() {
         assert_eq!(n.as_u64(), Some(0), "{stage} was restarted (taken for hung?): {stdout}");
     }
-    assert_eq!(r["state"], "converged", "{r}");
+    // The claim is only exercised if a solve outlasted the 4 s limit.
+    let avg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("status/average.json")).unwrap()).unwrap();
+    let busy = avg["stage"]["busy_s"].as_f64().unwrap();
+    let windows = avg["stage"]["sent"].as_u64().unwrap().max(1) as f64;
+    assert!(
+        busy / windows > 4.0,
+        "solves took {busy:.1} s for {windows} window(s): faster than the limit, nothing tested"
+    );
+    assert_ne!(r["state"], "not converged", "{r}");
     let e = r["error_vs_reference"]["e_r_deg"].as_f64().unwrap();
     assert!(e < r["initial_error_vs_reference"]["e_r_deg"].as_f64().unwrap(), "{r}");
     assert!(

@@ -12,7 +12,10 @@
  *
  * Every call returns DSTCALIB_OK (0), a positive informational code, or a negative error;
  * dstcalib_last_error() then says what went wrong. The prefix and rig must be those of the
- * pipeline's deploy file ([pipeline] prefix, rig). Stamp samples with CLOCK_MONOTONIC for
+ * pipeline's deploy file ([pipeline] prefix, rig). Threads: a node and every handle made
+ * from it belong to the thread that created them (iceoryx2's ipc service is single-threaded:
+ * its reference counts are not atomic); a stack with a scan thread and an image thread opens
+ * one node per thread. Stamp samples with CLOCK_MONOTONIC for
  * `dstcalib status` to report latencies. Example: capi/examples/feed_kitti.c.
  */
 #ifndef DSTCALIB_CAPI_H

@@ -3,7 +3,9 @@
 //! talk to 0.10. Open a node on the pipeline's prefix and rig, open a scan or image
 //! publisher, loan a sample, fill it in place (the payload is shared memory: no copy after
 //! the caller's own write), send; read the latest extrinsic. Every call returns a status
-//! code; `dstcalib_last_error` says what went wrong in words. No call panics across the ABI
+//! code; `dstcalib_last_error` says what went wrong in words. A node and its handles belong
+//! to the creating thread (`ipc::Service` is single-threaded: non-atomic reference counts):
+//! one node per thread. No call panics across the ABI
 //! (each body runs under `catch_unwind`), and every pointer is checked for NULL.
 
 use dstcalib_ipc::{IpcNode, Loan, SlicePublisher, ValueSubscriber};
@@ -74,6 +76,7 @@ pub extern "C" fn dstcalib_last_error() -> *const c_char {
     LAST_ERROR.with(|e| e.borrow().as_ptr())
 }
 
+/// Not Send/Sync (the iceoryx2 node inside is not): one thread per node, as the header says.
 pub struct DstcalibNode(IpcNode);
 
 /// Opens a node on the pipeline's iceoryx2 `prefix` (the deploy file's `[pipeline] prefix`)

@@ -40,21 +40,20 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
     let Some(data) = data_dir() else { return };
     let data = std::fs::canonicalize(data).unwrap();
     let target = target_dir();
-    // Cargo builds a test against the rlib only: the cdylib (and the pipeline binary when
-    // this package is tested alone) come from a cargo build of the same profile, which is a
-    // no-op when they are fresh.
-    let profile = target.file_name().unwrap().to_str().unwrap();
-    let mut cargo = Command::new(env!("CARGO"));
-    cargo.args(["build", "--locked", "-p", "dstcalib_capi", "-p", "dstcalib", "--lib", "--bin", "dstcalib"]);
-    if profile == "release" {
-        cargo.arg("--release");
-    }
-    let o = cargo.current_dir(format!("{CRATE}/..")).output().unwrap();
-    assert!(o.status.success(), "building the C library: {}", String::from_utf8_lossy(&o.stderr));
-    let lib = target.join("libdstcalib_capi.so");
+    // Cargo builds every crate type of the library for this test, into deps/ (only a direct
+    // `cargo build -p dstcalib_capi` copies them up). No nested cargo build here: its feature
+    // set differs from the workspace test build's and would rebuild tract and relink the
+    // `dstcalib` binary under the other tests' feet.
+    let deps = target.join("deps");
+    let lib = deps.join("libdstcalib_capi.so");
     let bin = target.join("dstcalib");
-    assert!(lib.exists() && bin.exists(), "{} / {} not built", lib.display(), bin.display());
-    assert!(target.join("libdstcalib_capi.a").exists(), "the staticlib was not built");
+    assert!(lib.exists(), "{} not built", lib.display());
+    assert!(
+        bin.exists(),
+        "{} not built: run this test with the workspace (cargo nextest run --workspace)",
+        bin.display()
+    );
+    assert!(deps.join("libdstcalib_capi.a").exists(), "the staticlib was not built");
     let tmp = tempfile::tempdir().unwrap();
 
     // The C program, as a user would build it.
@@ -64,9 +63,9 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
         .arg(format!("-I{CRATE}/include"))
         .arg(format!("-I{CRATE}/../ipc_schemas/include"))
         .arg(format!("{CRATE}/examples/feed_kitti.c"))
-        .arg(format!("-L{}", target.display()))
+        .arg(format!("-L{}", deps.display()))
         .arg("-ldstcalib_capi")
-        .arg(format!("-Wl,-rpath,{}", target.display()))
+        .arg(format!("-Wl,-rpath,{}", deps.display()))
         .arg("-o")
         .arg(&exe)
         .output()
@@ -78,7 +77,7 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
         .arg(format!("-I{CRATE}/include"))
         .arg(format!("-I{CRATE}/../ipc_schemas/include"))
         .arg(format!("{CRATE}/examples/feed_kitti.c"))
-        .arg(target.join("libdstcalib_capi.a"))
+        .arg(deps.join("libdstcalib_capi.a"))
         .args(["-lpthread", "-ldl", "-lm", "-lrt", "-lgcc_s", "-lc"])
         .arg("-o")
         .arg(tmp.path().join("feed_kitti_static"))

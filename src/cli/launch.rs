@@ -76,8 +76,8 @@ pub struct SupervisorSection {
     pub backoff_max_s: f64,
     /// A stage that ran this long without failing starts over at `backoff_initial_s`.
     pub stable_after_s: f64,
-    /// The supervisor gives up (stops everything, exit 1) when one stage failed this many
-    /// times in a row without a stable run in between.
+    /// The supervisor gives up (stops everything, exit 1) when one stage failed more than this
+    /// many times in a row without a stable run in between.
     pub max_restarts: u32,
     /// How long a stage gets to stop on SIGTERM before SIGKILL.
     pub stop_grace_s: f64,
@@ -137,6 +137,9 @@ impl Deploy {
             if let Some(c) = s.cpus.iter().find(|&&c| c >= libc::CPU_SETSIZE as usize) {
                 bail!("[stages.{name}] cpus: {c} is not a CPU number");
             }
+            if let Some(v) = s.heartbeat_timeout_s.filter(|v| !(v.is_finite() && *v > 0.0)) {
+                bail!("[stages.{name}] heartbeat_timeout_s = {v}: must be a positive number of seconds");
+            }
         }
         let sup = &self.supervisor;
         for (what, v) in [
@@ -144,6 +147,7 @@ impl Deploy {
             ("backoff_initial_s", sup.backoff_initial_s),
             ("backoff_max_s", sup.backoff_max_s),
             ("stop_grace_s", sup.stop_grace_s),
+            ("stable_after_s", sup.stable_after_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 bail!("[supervisor] {what} = {v}: must be a positive number of seconds");
@@ -238,6 +242,10 @@ pub enum Event {
         stage: &'static str,
         restarts: u32,
     },
+    /// The source reached the end of its recording (exit 0; not restarted).
+    Finished {
+        stage: &'static str,
+    },
     /// Shared memory of dead nodes removed.
     CleanedUp {
         nodes: Vec<String>,
@@ -265,6 +273,8 @@ pub struct Supervisor {
     pub latest: Option<Extrinsic>,
     pub converged: Option<Extrinsic>,
     pub windows: u64,
+    /// An estimate that arrived while stopping (printed by the caller).
+    pub stopped_with: Option<Extrinsic>,
     last_sweep: Instant,
     started: Instant,
 }
@@ -361,6 +371,7 @@ impl Supervisor {
             latest: None,
             converged: None,
             windows: 0,
+            stopped_with: None,
             last_sweep: now,
             started: now,
             deploy,
@@ -440,6 +451,12 @@ impl Supervisor {
         for st in &mut self.stages {
             let Some(child) = st.child.as_mut() else { continue };
             let why = match child.try_wait() {
+                // A replay without --loop that reached its end: done, not failed.
+                Ok(Some(status)) if status.success() && st.name == "ingest" => {
+                    st.child = None;
+                    events.push(Event::Finished { stage: st.name });
+                    continue;
+                }
                 Ok(Some(status)) => Some(format!("exited ({status})")),
                 Ok(None) => {
                     let age = heartbeat_age(&self.status_dir, st.name, child.id());
@@ -495,38 +512,69 @@ impl Supervisor {
         if failed_any || self.last_sweep.elapsed() > Duration::from_secs(5) {
             // iceoryx2's view: the dead stage's ports, segments and node files.
             self.last_sweep = Instant::now();
-            let dead = remove_dead_nodes(&self.prefix)?;
-            if !dead.is_empty() {
-                events.push(Event::CleanedUp { nodes: dead.into_iter().map(|n| n.name).collect() });
+            match remove_dead_nodes(&self.prefix) {
+                Ok(dead) if !dead.is_empty() => {
+                    events.push(Event::CleanedUp { nodes: dead.into_iter().map(|n| n.name).collect() })
+                }
+                Ok(_) => {}
+                Err(e) => tracing::warn!("{e}; trying again in 5 s"),
             }
         }
         for i in 0..self.stages.len() {
             if self.stages[i].due.is_some_and(|d| Instant::now() >= d) {
                 let was_started = self.stages[i].failures > 0;
-                self.spawn(i)?;
+                if let Err(e) = self.spawn(i) {
+                    // Counted like a crash: backoff, and the give-up limit.
+                    let st = &mut self.stages[i];
+                    st.failures += 1;
+                    let why = format!("could not be started: {e:#}");
+                    if st.failures > sup.max_restarts {
+                        bail!("the {} stage {why} ({} times in a row); giving up", st.name, st.failures);
+                    }
+                    st.due = Some(Instant::now() + st.backoff);
+                    st.backoff = (st.backoff * 2).min(Duration::from_secs_f64(sup.backoff_max_s));
+                    events.push(Event::Failed { stage: st.name, why });
+                    continue;
+                }
                 if was_started {
                     self.stages[i].restarts += 1;
                     events.push(Event::Restarted { stage: self.stages[i].name, restarts: self.stages[i].restarts });
                 }
             }
         }
-        let latest = match &self.ipc {
-            Some((estimates, _)) => estimates.latest()?,
-            None => None,
-        };
-        if let Some(e) = latest {
-            if e.schema_version == SCHEMA_VERSION {
-                self.windows += 1;
-                self.latest = Some(e);
-                if e.state == STATE_CONVERGED {
-                    self.converged = Some(e);
-                    super::write_atomic(&self.resume_path, init_text(&extrinsic_se3(&e)).as_bytes())?;
-                }
-                self.write_result()?;
-                events.push(Event::Estimate(Box::new(e)));
-            }
+        if let Some(e) = self.take_estimate() {
+            events.push(Event::Estimate(Box::new(e)));
         }
         Ok(events)
+    }
+
+    /// A new estimate from `calib/extrinsic`, if one arrived: remembered, `resume.txt` and
+    /// `result.json` rewritten. Write failures (a full disk) are logged, not fatal: the stages
+    /// go on and the next window tries again.
+    fn take_estimate(&mut self) -> Option<Extrinsic> {
+        let latest = match &self.ipc {
+            Some((estimates, _)) => match estimates.latest() {
+                Ok(l) => l,
+                Err(e) => {
+                    tracing::warn!("{e}");
+                    None
+                }
+            },
+            None => None,
+        };
+        let e = latest.filter(|e| e.schema_version == SCHEMA_VERSION)?;
+        self.windows += 1;
+        self.latest = Some(e);
+        if e.state == STATE_CONVERGED {
+            self.converged = Some(e);
+            if let Err(err) = super::write_atomic(&self.resume_path, init_text(&extrinsic_se3(&e)).as_bytes()) {
+                tracing::warn!("{err:#}");
+            }
+        }
+        if let Err(err) = self.write_result() {
+            tracing::warn!("result.json not updated: {err:#}");
+        }
+        Some(e)
     }
 
     /// `result.json`: the extrinsic to use (the last converged one, else the initial guess,
@@ -588,6 +636,10 @@ impl Supervisor {
                     }
                 }
             }
+        }
+        // A window the average stage finished while stopping.
+        if let Some(e) = self.take_estimate() {
+            self.stopped_with = Some(e);
         }
         let _ = self.write_result();
     }
@@ -666,6 +718,7 @@ pub fn print_event(sup: &Supervisor, e: &Event, t0: Instant) {
     match e {
         Event::Failed { stage, why } => println!("  [{t:>6.1} s] {stage} {why}; restarting it"),
         Event::Restarted { stage, restarts } => println!("  [{t:>6.1} s] {stage} restarted (restart {restarts})"),
+        Event::Finished { stage } => println!("  [{t:>6.1} s] {stage} reached the end of its recording"),
         Event::CleanedUp { nodes } => {
             println!("  [{t:>6.1} s] removed the shared memory of dead node(s): {}", nodes.join(", "))
         }
@@ -733,6 +786,9 @@ pub fn launch(a: &LaunchArgs) -> Result<()> {
         }
     }
     sup.stop();
+    if let Some(e) = sup.stopped_with {
+        print_event(&sup, &Event::Estimate(Box::new(e)), t0);
+    }
     println!("stopped; result: {}", sup.result_path.display());
     Ok(())
 }

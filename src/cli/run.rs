@@ -194,6 +194,10 @@ pub fn run(a: &RunArgs) -> Result<()> {
         }
     }
     sup.stop();
+    if let Some(e) = sup.stopped_with {
+        print_event(&sup, &super::launch::Event::Estimate(Box::new(e)), start);
+        converged |= e.state == STATE_CONVERGED;
+    }
     let stats = sup.stage_stats();
     let frames = stats["ingest"]["stage"]["sent"].as_u64().unwrap_or(0);
     let last = sup.converged.or(sup.latest);

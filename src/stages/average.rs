@@ -210,6 +210,8 @@ impl AverageStage {
         let (final_se3, spread, translation_updated, check_gain, edge_i, edge_f, mi_i, mi_f);
         let mut awaiting: Option<f64> = None;
         if checks_only {
+            // No translation is estimated on this pathway: nothing to confirm later.
+            self.translation_candidate = None;
             for (k, c) in checks.into_iter().enumerate() {
                 if k % 2 == 0 {
                     even.push(c)
@@ -359,6 +361,11 @@ impl AverageStage {
             translation_published: translation_updated,
         };
         let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
+        if verdict != Verdict::Converged {
+            // Only a proposal from a trusted window may be confirmed by the next one.
+            self.translation_candidate = None;
+            awaiting = None;
+        }
         if let (Some(d), Verdict::Converged) = (awaiting, verdict) {
             reason = reason.replace(
                 "(the edge check did not support the estimated one)",

@@ -34,8 +34,9 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let mut collector = AverageStage::new(config, init, format!("ipc:{}", a.common.rig), "ipc".into());
     let (jobs, job_rx) = crossbeam_channel::bounded::<dstcalib::stages::Window>(1);
     let (report_tx, reports) = crossbeam_channel::bounded::<(dstcalib::calibrate::CalibrationReport, f64)>(1);
+    let rig = a.common.rig.clone();
     let solver = std::thread::Builder::new().name("solve".into()).spawn(move || {
-        let mut stage = AverageStage::new(config, init, String::new(), String::new());
+        let mut stage = AverageStage::new(config, init, format!("ipc:{rig}"), "ipc".into());
         for w in job_rx {
             let t0 = Instant::now();
             stage.put_window(w);
@@ -123,21 +124,53 @@ pub fn average(a: &AverageArgs) -> Result<()> {
                 solving = true;
             }
         }
-        if let Ok((report, secs)) = reports.try_recv() {
-            solving = false;
-            status.stats.busy_s += secs;
-            publish_report(report, &mut windows, &mut last_converged, init, &publisher, &mut status, a.out.as_deref())?;
+        match reports.try_recv() {
+            Ok((report, secs)) => {
+                solving = false;
+                status.stats.busy_s += secs;
+                publish_report(
+                    report,
+                    &mut windows,
+                    &mut last_converged,
+                    init,
+                    &publisher,
+                    &mut status,
+                    a.out.as_deref(),
+                )?;
+            }
+            // The solver panicked: exit (non-zero) so that the supervisor restarts the stage,
+            // instead of beating on without ever publishing again.
+            Err(crossbeam_channel::TryRecvError::Disconnected) => bail!("the window solver thread died (see above)"),
+            Err(crossbeam_channel::TryRecvError::Empty) => {}
         }
     }
     // SIGTERM during a solve: the supervisor's grace period lets it finish and be published.
     if solving {
-        if let Ok((report, secs)) = reports.recv_timeout(Duration::from_secs(25)) {
-            status.stats.busy_s += secs;
-            publish_report(report, &mut windows, &mut last_converged, init, &publisher, &mut status, a.out.as_deref())?;
+        match reports.recv_timeout(Duration::from_secs(25)) {
+            Ok((report, secs)) => {
+                status.stats.busy_s += secs;
+                publish_report(
+                    report,
+                    &mut windows,
+                    &mut last_converged,
+                    init,
+                    &publisher,
+                    &mut status,
+                    a.out.as_deref(),
+                )?;
+            }
+            Err(_) => {
+                // Still solving: leave it (the process exit ends the thread).
+                tracing::warn!("stopping with a window solve unfinished; its result is dropped");
+                status.beat(true);
+                return Ok(());
+            }
         }
     }
     drop(jobs);
-    let _ = solver.join();
+    if solver.join().is_err() {
+        bail!("the window solver thread panicked");
+    }
     status.beat(true);
     Ok(())
 }
