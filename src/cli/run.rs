@@ -52,8 +52,9 @@ pub struct RunArgs {
     /// iceoryx2 prefix (default: unique per run).
     #[arg(long)]
     pub prefix: Option<String>,
-    /// Memory is measured against each stage's resident set this many seconds in (the
-    /// `memory` block of --json: growth after warm-up).
+    /// Memory growth (the `memory` block of --json): the peak resident set of each stage in
+    /// the first this-many seconds after this many seconds, against the peak in the last
+    /// this-many seconds (runs shorter than three times this report no growth).
     #[arg(long, default_value_t = 60.0)]
     pub warmup: f64,
     /// Print the deploy file this run is equivalent to and exit.
@@ -97,33 +98,47 @@ fn deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
     }
 }
 
-/// Resident set per stage: at warm-up (reset when a stage restarts), the last and the largest.
+/// Resident set per stage, sampled every second. Growth compares peaks, not single samples (a
+/// stage's RSS swings with the window it holds): the largest RSS in the first warm-up-long
+/// stretch after warm-up against the largest in the last one. A restarted stage starts over.
 #[derive(Default)]
 struct Memory {
-    /// stage -> (pid, warm KiB, last KiB, max KiB)
-    stages: BTreeMap<String, (u64, Option<u64>, u64, u64)>,
+    /// stage -> (pid, [(seconds, KiB)])
+    stages: BTreeMap<String, (u64, Vec<(f64, u64)>)>,
+    warmup: f64,
 }
 
 impl Memory {
-    fn sample(&mut self, stats: &serde_json::Value, warm: bool) {
+    fn sample(&mut self, stats: &serde_json::Value, t: f64) {
         for (name, v) in stats.as_object().into_iter().flatten() {
             let (Some(pid), Some(kb)) = (v["pid"].as_u64(), v["rss_kb"].as_u64()) else { continue };
-            let e = self.stages.entry(name.clone()).or_insert((pid, None, kb, kb));
+            let e = self.stages.entry(name.clone()).or_insert((pid, Vec::new()));
             if e.0 != pid {
-                *e = (pid, None, kb, kb);
+                *e = (pid, Vec::new());
             }
-            if warm && e.1.is_none() {
-                e.1 = Some(kb);
-            }
-            e.2 = kb;
-            e.3 = e.3.max(kb);
+            e.1.push((t, kb));
         }
+    }
+
+    /// (early peak, late peak, max) of one stage; early/late None when the run was too short.
+    fn peaks(&self, samples: &[(f64, u64)]) -> (Option<u64>, Option<u64>, u64) {
+        let max = samples.iter().map(|s| s.1).max().unwrap_or(0);
+        let end = samples.last().map_or(0.0, |s| s.0);
+        let w = self.warmup.max(1.0);
+        if end < 3.0 * w {
+            return (None, None, max);
+        }
+        let peak = |lo: f64, hi: f64| samples.iter().filter(|s| s.0 >= lo && s.0 <= hi).map(|s| s.1).max();
+        (peak(w, 2.0 * w), peak(end - w, end), max)
     }
 
     fn growth_pct(&self) -> Option<f64> {
         self.stages
             .values()
-            .filter_map(|&(_, w, last, _)| w.map(|w| 100.0 * (last as f64 - w as f64) / w.max(1) as f64))
+            .filter_map(|(_, s)| match self.peaks(s) {
+                (Some(e), Some(l), _) => Some(100.0 * (l as f64 - e as f64) / e.max(1) as f64),
+                _ => None,
+            })
             .reduce(f64::max)
     }
 
@@ -131,8 +146,9 @@ impl Memory {
         let m: serde_json::Map<String, serde_json::Value> = self
             .stages
             .iter()
-            .map(|(n, &(_, w, last, max))| {
-                (n.clone(), serde_json::json!({"warm_kb": w, "last_kb": last, "max_kb": max}))
+            .map(|(n, (_, s))| {
+                let (early, late, max) = self.peaks(s);
+                (n.clone(), serde_json::json!({"early_peak_kb": early, "late_peak_kb": late, "max_kb": max}))
             })
             .collect();
         serde_json::Value::Object(m)
@@ -172,12 +188,12 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let deadline = start + Duration::from_secs_f64(a.duration);
     let mut converged = false;
     let mut interrupted = false;
-    let mut memory = Memory::default();
+    let mut memory = Memory { warmup: a.warmup, ..Default::default() };
     let mut last_mem = Instant::now();
     while Instant::now() < deadline {
         if last_mem.elapsed() >= Duration::from_secs(1) {
             last_mem = Instant::now();
-            memory.sample(&sup.stage_stats(), start.elapsed().as_secs_f64() >= a.warmup);
+            memory.sample(&sup.stage_stats(), start.elapsed().as_secs_f64());
         }
         if !sup.wait(Duration::from_millis(200)) {
             interrupted = true;
