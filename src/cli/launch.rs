@@ -404,12 +404,18 @@ impl Supervisor {
         let mut cmd = Command::new(std::env::current_exe()?);
         cmd.arg(st.name).args(&args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
         let cpus = st.cpus.clone();
-        // SAFETY: between fork and exec only async-signal-safe calls: prctl(2) and
-        // sched_setaffinity(2) on the child itself, on a cpu_set_t built on the stack.
+        let supervisor = std::process::id();
+        // SAFETY: between fork and exec only async-signal-safe calls: prctl(2), getppid(2) and
+        // sched_setaffinity(2) on the child itself, on a cpu_set_t built on the stack; the
+        // error values are made from raw OS codes (no allocation).
         unsafe {
             cmd.pre_exec(move || {
-                // The stage stops (SIGTERM) when the supervisor dies, even by SIGKILL.
+                // The stage stops (SIGTERM) when the supervisor dies, even by SIGKILL ...
                 libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                // ... and if it died between fork and prctl, the signal never comes: don't start.
+                if libc::getppid() as u32 != supervisor {
+                    return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
+                }
                 if !cpus.is_empty() {
                     let mut set: libc::cpu_set_t = std::mem::zeroed();
                     for &c in &cpus {
