@@ -62,5 +62,6 @@ fn a_scan_crosses_intact() {
     assert!(publisher.publish_copy(h, &vec![PointXYZI::default(); 101]).is_err(), "beyond capacity");
     drop((s, sub, publisher, a, b));
     assert!(dstcalib::transport::ipc::cleanup_prefix(&p).unwrap() > 0);
-    assert!(!std::fs::read_dir("/dev/shm").unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&p)));
+    let left = dstcalib::transport::ipc::files_of_prefix(&p);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }

@@ -43,8 +43,6 @@ fn run_starts_five_stages_and_reports_each() {
     assert!(!st["stages"]["ingest"]["alive"].as_bool().unwrap(), "a stage outlived the run: {st}");
     assert!(st["nodes"].as_array().unwrap().is_empty(), "{st}");
     assert!(st["result"]["windows"].as_u64().unwrap() >= 1, "{st}");
-    assert!(
-        !std::fs::read_dir("/dev/shm").unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&prefix)),
-        "shared memory left behind"
-    );
+    let left = dstcalib::transport::ipc::files_of_prefix(&prefix);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }

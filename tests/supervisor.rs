@@ -92,10 +92,8 @@ fn kill_and_recover(stage: &str, field: &str, after: u64) {
         serde_json::from_str(&std::fs::read_to_string(dir.join("result.json")).unwrap()).unwrap();
     assert_eq!(result["state"], "converged", "{result}");
     assert!(result["restarts"][stage].as_u64().unwrap() >= 1, "{result}");
-    assert!(
-        !std::fs::read_dir("/dev/shm").unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&prefix)),
-        "shared memory left behind"
-    );
+    let left = dstcalib::transport::ipc::files_of_prefix(&prefix);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
 #[test]
@@ -243,8 +241,6 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
     assert_ne!(r["state"], "not converged", "{r}");
     let e = r["error_vs_reference"]["e_r_deg"].as_f64().unwrap();
     assert!(e < r["initial_error_vs_reference"]["e_r_deg"].as_f64().unwrap(), "{r}");
-    assert!(
-        !std::fs::read_dir("/dev/shm").unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&prefix)),
-        "shared memory left behind"
-    );
+    let left = dstcalib::transport::ipc::files_of_prefix(&prefix);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }

@@ -209,10 +209,8 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
         assert_eq!(v["stage"]["rejected"], 0, "{stage} rejected C samples: {v}");
         assert!(v["stage"]["received"].as_u64().unwrap() >= 10, "{stage}: {v}");
     }
-    assert!(
-        !std::fs::read_dir("/dev/shm").unwrap().flatten().any(|e| e.file_name().to_string_lossy().starts_with(&prefix)),
-        "shared memory left behind"
-    );
+    let left = dstcalib_ipc::files_of_prefix(&prefix);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
 extern "C" {

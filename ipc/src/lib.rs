@@ -34,6 +34,25 @@ pub fn config(prefix: &str) -> Result<Config, IpcError> {
     Ok(config)
 }
 
+/// Applies a stream's QoS to a publish-subscribe service builder (slice and value services
+/// alike): the one place the QoS meets iceoryx2.
+fn with_qos<P, H>(
+    b: iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service>,
+    q: &ipc_schemas::Qos,
+) -> iceoryx2::service::builder::publish_subscribe::Builder<P, H, ipc::Service>
+where
+    P: Debug + IceoryxSend + ?Sized,
+    H: Debug + ZeroCopySend,
+{
+    b.subscriber_max_buffer_size(q.buffer)
+        .subscriber_max_borrowed_samples(q.max_borrowed)
+        .history_size(q.history)
+        .max_publishers(q.max_publishers)
+        .max_subscribers(q.max_subscribers)
+        .max_nodes(q.max_nodes)
+        .enable_safe_overflow(q.safe_overflow)
+}
+
 /// A node of a pipeline: one per process (or per stage thread).
 pub struct IpcNode {
     pub node: Node<ipc::Service>,
@@ -106,17 +125,7 @@ impl IpcNode {
         T: Debug + ZeroCopySend + Copy + 'static,
     {
         let q = stream.qos(max_slice_len);
-        self.node
-            .service_builder(&self.service_name(stream, "")?)
-            .publish_subscribe::<[T]>()
-            .user_header::<H>()
-            .subscriber_max_buffer_size(q.buffer)
-            .subscriber_max_borrowed_samples(q.max_borrowed)
-            .history_size(q.history)
-            .max_publishers(q.max_publishers)
-            .max_subscribers(q.max_subscribers)
-            .max_nodes(q.max_nodes)
-            .enable_safe_overflow(q.safe_overflow)
+        with_qos(self.node.service_builder(&self.service_name(stream, "")?).publish_subscribe::<[T]>().user_header::<H>(), &q)
             .open_or_create()
             .map_err(|e| {
                 err(
@@ -200,25 +209,13 @@ where
     /// Loans a sample of `len` elements, lets `fill` write the header and every element in
     /// place, sends it and wakes the subscribers. Returns the subscribers reached.
     pub fn publish(&self, len: usize, fill: impl FnOnce(&mut H, &mut [MaybeUninit<T>])) -> Result<usize, IpcError> {
-        if len > self.max_slice_len {
-            return Err(IpcError::Iceoryx {
-                what: format!("publishing {}", self.stream.name()),
-                detail: format!("{len} elements exceed the service's capacity of {}", self.max_slice_len),
-            });
-        }
-        let mut sample = self
-            .publisher
-            .loan_slice_uninit(len)
-            .map_err(|e| err(format!("loaning a {} sample", self.stream.name()), e))?;
+        let mut sample = self.loan(len)?;
         let mut header = H::default();
         fill(&mut header, sample.payload_mut());
         *sample.user_header_mut() = header;
         // SAFETY: `fill` is required to initialise every element; every caller writes the
         // whole slice (see the call sites), and T is Copy (no drop).
-        let sample = unsafe { sample.assume_init() };
-        let reached = sample.send().map_err(|e| err(format!("sending {}", self.stream.name()), e))?;
-        self.notifier.notify().map_err(|e| err(format!("notifying {}", self.stream.name()), e))?;
-        Ok(reached)
+        unsafe { self.send(sample) }
     }
 
     /// Loans a sample of `len` elements for a caller that fills it across calls (the C ABI);
@@ -309,15 +306,25 @@ pub fn cleanup_prefix(prefix: &str) -> Result<usize, IpcError> {
         return Ok(0);
     }
     let mut removed = 0;
+    for f in files_of_prefix(prefix) {
+        removed += usize::from(std::fs::remove_file(f).is_ok());
+    }
+    Ok(removed)
+}
+
+/// The files a pipeline with `prefix` has in /dev/shm and in iceoryx2's root directory (empty
+/// once it has stopped cleanly and [`cleanup_prefix`] ran).
+pub fn files_of_prefix(prefix: &str) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
     for dir in ["/dev/shm", "/tmp/iceoryx2", "/tmp/iceoryx2/nodes", "/tmp/iceoryx2/services"] {
         let Ok(entries) = std::fs::read_dir(dir) else { continue };
         for e in entries.flatten() {
             if e.file_name().to_string_lossy().starts_with(prefix) && e.path().is_file() {
-                removed += usize::from(std::fs::remove_file(e.path()).is_ok());
+                out.push(e.path());
             }
         }
     }
-    Ok(removed)
+    out
 }
 
 /// A node of a pipeline as iceoryx2 sees it (`dstcalib status`, the supervisor).
@@ -397,16 +404,7 @@ impl IpcNode {
         stream: Stream,
     ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError> {
         let q = stream.qos(1);
-        self.node
-            .service_builder(&self.service_name(stream, "")?)
-            .publish_subscribe::<T>()
-            .subscriber_max_buffer_size(q.buffer)
-            .subscriber_max_borrowed_samples(q.max_borrowed)
-            .history_size(q.history)
-            .max_publishers(q.max_publishers)
-            .max_subscribers(q.max_subscribers)
-            .max_nodes(q.max_nodes)
-            .enable_safe_overflow(q.safe_overflow)
+        with_qos(self.node.service_builder(&self.service_name(stream, "")?).publish_subscribe::<T>(), &q)
             .open_or_create()
             .map_err(|e| err(format!("opening {}", stream.name()), e))
     }

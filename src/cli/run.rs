@@ -101,42 +101,55 @@ fn deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
 /// Resident set per stage, sampled every second. Growth compares peaks, not single samples (a
 /// stage's RSS swings with the window it holds): the largest RSS in the first warm-up-long
 /// stretch after warm-up against the largest in the last one. A restarted stage starts over.
+/// Constant memory however long the run: the early peak, the last stretch, the maximum.
 #[derive(Default)]
 struct Memory {
-    /// stage -> (pid, [(seconds, KiB)])
-    stages: BTreeMap<String, (u64, Vec<(f64, u64)>)>,
+    stages: BTreeMap<String, StageMemory>,
     warmup: f64,
+}
+
+#[derive(Default)]
+struct StageMemory {
+    pid: u64,
+    first_s: f64,
+    early_peak: Option<u64>,
+    /// (seconds, KiB) of the last `warmup` seconds.
+    last: std::collections::VecDeque<(f64, u64)>,
+    max: u64,
 }
 
 impl Memory {
     fn sample(&mut self, stats: &serde_json::Value, t: f64) {
+        let w = self.warmup.max(1.0);
         for (name, v) in stats.as_object().into_iter().flatten() {
             let (Some(pid), Some(kb)) = (v["pid"].as_u64(), v["rss_kb"].as_u64()) else { continue };
-            let e = self.stages.entry(name.clone()).or_insert((pid, Vec::new()));
-            if e.0 != pid {
-                *e = (pid, Vec::new());
+            let e = self.stages.entry(name.clone()).or_default();
+            if e.pid != pid {
+                *e = StageMemory { pid, first_s: t, ..Default::default() };
             }
-            e.1.push((t, kb));
+            let age = t - e.first_s;
+            if (w..=2.0 * w).contains(&age) {
+                e.early_peak = Some(e.early_peak.map_or(kb, |p| p.max(kb)));
+            }
+            e.last.push_back((t, kb));
+            while e.last.front().is_some_and(|f| f.0 < t - w) {
+                e.last.pop_front();
+            }
+            e.max = e.max.max(kb);
         }
     }
 
-    /// (early peak, late peak, max) of one stage; early/late None when the run was too short.
-    fn peaks(&self, samples: &[(f64, u64)]) -> (Option<u64>, Option<u64>, u64) {
-        let max = samples.iter().map(|s| s.1).max().unwrap_or(0);
-        let end = samples.last().map_or(0.0, |s| s.0);
-        let w = self.warmup.max(1.0);
-        if end < 3.0 * w {
-            return (None, None, max);
-        }
-        let peak = |lo: f64, hi: f64| samples.iter().filter(|s| s.0 >= lo && s.0 <= hi).map(|s| s.1).max();
-        (peak(w, 2.0 * w), peak(end - w, end), max)
+    /// The late peak, once the stage has run three warm-ups (so that the stretches differ).
+    fn late_peak(&self, m: &StageMemory) -> Option<u64> {
+        let end = m.last.back()?.0;
+        (end - m.first_s >= 3.0 * self.warmup.max(1.0)).then(|| m.last.iter().map(|s| s.1).max()).flatten()
     }
 
     fn growth_pct(&self) -> Option<f64> {
         self.stages
             .values()
-            .filter_map(|(_, s)| match self.peaks(s) {
-                (Some(e), Some(l), _) => Some(100.0 * (l as f64 - e as f64) / e.max(1) as f64),
+            .filter_map(|m| match (m.early_peak, self.late_peak(m)) {
+                (Some(e), Some(l)) => Some(100.0 * (l as f64 - e as f64) / e.max(1) as f64),
                 _ => None,
             })
             .reduce(f64::max)
@@ -146,9 +159,9 @@ impl Memory {
         let m: serde_json::Map<String, serde_json::Value> = self
             .stages
             .iter()
-            .map(|(n, (_, s))| {
-                let (early, late, max) = self.peaks(s);
-                (n.clone(), serde_json::json!({"early_peak_kb": early, "late_peak_kb": late, "max_kb": max}))
+            .map(|(n, m)| {
+                let v = serde_json::json!({"early_peak_kb": m.early_peak, "late_peak_kb": self.late_peak(m), "max_kb": m.max});
+                (n.clone(), v)
             })
             .collect();
         serde_json::Value::Object(m)

@@ -56,7 +56,8 @@ pub const POLISH_MI_DEG: f64 = 2.0;
 /// ... then the edge score at most this far from MI's result.
 pub const POLISH_EDGE_DEG: f64 = 1.0;
 
-/// One window's collected frames, as it moves from the collecting to the solving thread.
+/// One window's collected frames: the stage's own window, and what moves from a collecting
+/// to a solving thread ([`AverageStage::take_window`]).
 pub struct Window {
     frames: Vec<(PeFrame, CheckFrame)>,
     qualities: Vec<f64>,
@@ -75,12 +76,7 @@ pub struct AverageStage {
     /// For the report: the source and the depth model.
     pub source: String,
     pub depth: String,
-    frames: Vec<(PeFrame, CheckFrame)>,
-    qualities: Vec<f64>,
-    in_view: Vec<f64>,
-    skipped: usize,
-    seen: usize,
-    started: std::time::Instant,
+    window: Window,
     /// A translation one window voted for, awaiting the next window's confirmation.
     translation_candidate: Option<nalgebra::Vector3<f64>>,
 }
@@ -93,6 +89,19 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+impl Window {
+    fn new() -> Self {
+        Self {
+            frames: Vec::new(),
+            qualities: Vec::new(),
+            in_view: Vec::new(),
+            skipped: 0,
+            seen: 0,
+            started: std::time::Instant::now(),
+        }
+    }
+}
+
 impl AverageStage {
     pub fn new(config: WindowConfig, init: Se3, source: String, depth: String) -> Self {
         Self {
@@ -101,50 +110,31 @@ impl AverageStage {
             reference: None,
             source,
             depth,
-            frames: Vec::new(),
-            qualities: Vec::new(),
-            in_view: Vec::new(),
-            skipped: 0,
-            seen: 0,
-            started: std::time::Instant::now(),
+            window: Window::new(),
             translation_candidate: None,
         }
     }
 
     /// Frames collected in the current window (usable or skipped).
     pub fn pending(&self) -> usize {
-        self.seen
+        self.window.seen
     }
 
     /// Hands the collected window over (to a solver on another thread) and starts a new one.
     pub fn take_window(&mut self) -> Window {
-        let w = Window {
-            frames: std::mem::take(&mut self.frames),
-            qualities: std::mem::take(&mut self.qualities),
-            in_view: std::mem::take(&mut self.in_view),
-            skipped: std::mem::take(&mut self.skipped),
-            seen: std::mem::take(&mut self.seen),
-            started: self.started,
-        };
-        self.started = std::time::Instant::now();
-        w
+        std::mem::replace(&mut self.window, Window::new())
     }
 
     /// Takes a window collected elsewhere ([`AverageStage::take_window`]) as this stage's
     /// current one, to [`AverageStage::solve`] it here.
     pub fn put_window(&mut self, w: Window) {
-        self.frames = w.frames;
-        self.qualities = w.qualities;
-        self.in_view = w.in_view;
-        self.skipped = w.skipped;
-        self.seen = w.seen;
-        self.started = w.started;
+        self.window = w;
     }
 
     /// Counts a frame that a stage rejected before it got here.
     pub fn skip(&mut self) {
-        self.seen += 1;
-        self.skipped += 1;
+        self.window.seen += 1;
+        self.window.skipped += 1;
     }
 
     /// Adds a frame to the window: the pose estimator's data (LiDAR subsample, Q with its
@@ -159,22 +149,22 @@ impl AverageStage {
                 f.camera.height
             )));
         }
-        self.seen += 1;
-        self.in_view.push(f.points_in_view as f64);
+        self.window.seen += 1;
+        self.window.in_view.push(f.points_in_view as f64);
         let cloud = f.cloud.map_err(str::to_string).and_then(|q| {
             CameraCloud::new(q.iter().map(|p| [p.x, p.y, p.z]).collect())
                 .ok_or_else(|| "empty camera depth cloud".to_string())
         });
         match cloud {
             Ok(cloud) => {
-                self.qualities.push(f.heldout_abs_rel);
+                self.window.qualities.push(f.heldout_abs_rel);
                 let lidar = f.points.iter().step_by(self.config.lidar_stride.max(1)).copied().collect();
                 let check = CheckFrame::new(f.points, &f.image, f.camera);
-                self.frames.push((PeFrame { lidar, cloud, camera: *f.camera }, check));
+                self.window.frames.push((PeFrame { lidar, cloud, camera: *f.camera }, check));
             }
             Err(why) => {
                 tracing::debug!(seq = f.seq, %why, "frame skipped");
-                self.skipped += 1;
+                self.window.skipped += 1;
             }
         }
         Ok(())
@@ -193,9 +183,10 @@ impl AverageStage {
     pub fn solve(&mut self) -> CalibrationReport {
         let init = self.current;
         let opts = self.config;
-        let frames = std::mem::take(&mut self.frames);
+        let mut collected = self.take_window();
+        let frames = std::mem::take(&mut collected.frames);
         let (pe_frames, checks): (Vec<PeFrame>, Vec<CheckFrame>) = frames.into_iter().unzip();
-        let depth_abs_rel = median(std::mem::take(&mut self.qualities));
+        let depth_abs_rel = median(std::mem::take(&mut collected.qualities));
         let depth_poor = depth_abs_rel.is_nan() || depth_abs_rel > opts.limits.max_depth_abs_rel;
         let checks_only = opts.polish && depth_poor && checks.len() >= 4;
         let polish = |frames: &[CheckFrame], from: &Se3| {
@@ -356,7 +347,7 @@ impl AverageStage {
             spread,
             // The checks-only pathway does not use the camera depth.
             depth_abs_rel: if checks_only { 0.0 } else { depth_abs_rel },
-            points_in_view: median(std::mem::take(&mut self.in_view)) as usize,
+            points_in_view: median(std::mem::take(&mut collected.in_view)) as usize,
             check_gain,
             translation_published: translation_updated,
         };
@@ -383,12 +374,11 @@ impl AverageStage {
         if !checks_only && frames_used == 0 && verdict == Verdict::Converged {
             (verdict, reason) = (Verdict::DegenerateScene, "no frame gave a usable camera depth cloud".into());
         }
-        let skipped = std::mem::take(&mut self.skipped);
-        self.seen = 0;
+        let skipped = collected.skipped;
         if verdict == Verdict::Converged {
             self.current = final_se3;
         }
-        let report = CalibrationReport {
+        CalibrationReport {
             source: self.source.clone(),
             depth: self.depth.clone(),
             camera_from_lidar: (&final_se3).into(),
@@ -408,12 +398,10 @@ impl AverageStage {
             pe_loss_final: window.map_or(f64::NAN, |w| w.loss_final),
             error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&final_se3, &r)),
             initial_error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&init, &r)),
-            seconds: self.started.elapsed().as_secs_f64(),
+            seconds: collected.started.elapsed().as_secs_f64(),
             translation_updated,
             final_se3,
-        };
-        self.started = std::time::Instant::now();
-        report
+        }
     }
 }
 
@@ -428,6 +416,6 @@ impl Stage for AverageStage {
     /// Adds the frame; when the window is full, solves it.
     fn process(&mut self, input: AverageInput<'_>) -> Result<Option<CalibrationReport>, Reject> {
         self.push(input)?;
-        Ok((self.seen >= self.config.frames.max(1)).then(|| self.solve()))
+        Ok((self.window.seen >= self.config.frames.max(1)).then(|| self.solve()))
     }
 }

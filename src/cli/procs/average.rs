@@ -33,7 +33,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     // while a solve takes tens of seconds.
     let mut collector = AverageStage::new(config, init, format!("ipc:{}", a.common.rig), "ipc".into());
     let (jobs, job_rx) = crossbeam_channel::bounded::<dstcalib::stages::Window>(1);
-    let (report_tx, reports) = crossbeam_channel::bounded::<(dstcalib::calibrate::CalibrationReport, f64)>(1);
+    let (report_tx, reports) = crossbeam_channel::bounded::<Solved>(1);
     let rig = a.common.rig.clone();
     let solver = std::thread::Builder::new().name("solve".into()).spawn(move || {
         let mut stage = AverageStage::new(config, init, format!("ipc:{rig}"), "ipc".into());
@@ -61,27 +61,10 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let mut pending_scans = Pending::<ScanHeader, PointXYZI>::new();
     let mut pending_images = Pending::<ImageHeader, u8>::new();
     let mut queue: heapless::Deque<Slice<CloudHeader, PointXYZI>, PENDING_FRAMES> = heapless::Deque::new();
-    let mut windows = 0u64;
-    let mut last_converged: Option<Se3> = None;
+    let mut results = Results { publisher: &publisher, out: a.out.as_deref(), init, windows: 0, last_converged: None };
     while wait(&ws)? {
-        receive_all(
-            &scans,
-            &mut status,
-            |h, n| h.validate(n),
-            |s| {
-                pending_scans.push(s);
-                false
-            },
-        )?;
-        receive_all(
-            &images,
-            &mut status,
-            |h, n| h.validate(n),
-            |s| {
-                pending_images.push(s);
-                false
-            },
-        )?;
+        receive_pending(&scans, &mut status, |h, n| h.validate(n), &mut pending_scans)?;
+        receive_pending(&images, &mut status, |h, n| h.validate(n), &mut pending_images)?;
         receive_all(&clouds, &mut status, |h, n| h.validate(n), |s| push_newest(&mut queue, s))?;
         status.beat(false);
         while let Some(c) = queue.pop_front() {
@@ -125,18 +108,9 @@ pub fn average(a: &AverageArgs) -> Result<()> {
             }
         }
         match reports.try_recv() {
-            Ok((report, secs)) => {
+            Ok(solved) => {
                 solving = false;
-                status.stats.busy_s += secs;
-                publish_report(
-                    report,
-                    &mut windows,
-                    &mut last_converged,
-                    init,
-                    &publisher,
-                    &mut status,
-                    a.out.as_deref(),
-                )?;
+                results.publish(solved, &mut status)?;
             }
             // The solver panicked: exit (non-zero) so that the supervisor restarts the stage,
             // instead of beating on without ever publishing again.
@@ -147,18 +121,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     // SIGTERM during a solve: the supervisor's grace period lets it finish and be published.
     if solving {
         match reports.recv_timeout(Duration::from_secs(25)) {
-            Ok((report, secs)) => {
-                status.stats.busy_s += secs;
-                publish_report(
-                    report,
-                    &mut windows,
-                    &mut last_converged,
-                    init,
-                    &publisher,
-                    &mut status,
-                    a.out.as_deref(),
-                )?;
-            }
+            Ok(solved) => results.publish(solved, &mut status)?,
             Err(_) => {
                 // Still solving: leave it (the process exit ends the thread).
                 tracing::warn!("stopping with a window solve unfinished; its result is dropped");
@@ -175,52 +138,59 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     Ok(())
 }
 
-/// Publishes a window's result on `calib/extrinsic` (the last converged estimate when this
-/// window did not converge) and writes the report file.
-fn publish_report(
-    report: dstcalib::calibrate::CalibrationReport,
-    windows: &mut u64,
-    last_converged: &mut Option<Se3>,
+/// Where window results go: `calib/extrinsic` (the last converged estimate when a window did
+/// not converge) and the report file.
+struct Results<'a> {
+    publisher: &'a dstcalib::transport::ipc::ValuePublisher<Extrinsic>,
+    out: Option<&'a std::path::Path>,
     init: Se3,
-    publisher: &dstcalib::transport::ipc::ValuePublisher<Extrinsic>,
-    status: &mut Status,
-    out: Option<&std::path::Path>,
-) -> Result<()> {
-    *windows += 1;
-    let converged = report.verdict == Verdict::Converged;
-    if converged {
-        *last_converged = Some(report.final_se3);
-    }
-    let published = if converged { report.final_se3 } else { last_converged.unwrap_or(init) };
-    let v = published.translation();
-    let s = &report.spread;
-    let mut e = Extrinsic {
-        state: match (converged, last_converged.is_some()) {
-            (true, _) => STATE_CONVERGED,
-            (false, true) => STATE_DEGRADED,
-            (false, false) => STATE_REFUSED,
-        },
-        seq: *windows,
-        stamp_ns: crate::cli::bench::monotonic_ns(),
-        quaternion_wxyz: published.quaternion_wxyz(),
-        translation_m: [v.x, v.y, v.z],
-        spread_rotation_deg: [s.roll_deg, s.pitch_deg, s.yaw_deg],
-        spread_translation_m: [s.x_m, s.y_m, s.z_m],
-        frames_used: report.frames_used as u32,
-        frames_skipped: report.frames_skipped as u32,
-        ..Default::default()
-    };
-    set_reason(&mut e.reason, &report.reason);
-    publisher.publish(e)?;
-    status.stats.sent += 1;
-    if let Some(path) = out {
-        let json = serde_json::json!({ "window": *windows, "report": report });
-        crate::cli::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    }
-    tracing::info!(window = *windows, verdict = ?report.verdict, "{}", report.reason);
-    status.beat(true);
-    Ok(())
+    windows: u64,
+    last_converged: Option<Se3>,
 }
+
+impl Results<'_> {
+    /// Publishes one solved window (`secs`: its solve time, counted as busy).
+    fn publish(&mut self, (report, secs): Solved, status: &mut Status) -> Result<()> {
+        status.stats.busy_s += secs;
+        self.windows += 1;
+        let converged = report.verdict == Verdict::Converged;
+        if converged {
+            self.last_converged = Some(report.final_se3);
+        }
+        let published = if converged { report.final_se3 } else { self.last_converged.unwrap_or(self.init) };
+        let v = published.translation();
+        let s = &report.spread;
+        let mut e = Extrinsic {
+            state: match (converged, self.last_converged.is_some()) {
+                (true, _) => STATE_CONVERGED,
+                (false, true) => STATE_DEGRADED,
+                (false, false) => STATE_REFUSED,
+            },
+            seq: self.windows,
+            stamp_ns: crate::cli::bench::monotonic_ns(),
+            quaternion_wxyz: published.quaternion_wxyz(),
+            translation_m: [v.x, v.y, v.z],
+            spread_rotation_deg: [s.roll_deg, s.pitch_deg, s.yaw_deg],
+            spread_translation_m: [s.x_m, s.y_m, s.z_m],
+            frames_used: report.frames_used as u32,
+            frames_skipped: report.frames_skipped as u32,
+            ..Default::default()
+        };
+        set_reason(&mut e.reason, &report.reason);
+        self.publisher.publish(e)?;
+        status.stats.sent += 1;
+        if let Some(path) = self.out {
+            let json = serde_json::json!({ "window": self.windows, "report": report });
+            crate::cli::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+        }
+        tracing::info!(window = self.windows, verdict = ?report.verdict, "{}", report.reason);
+        status.beat(true);
+        Ok(())
+    }
+}
+
+/// A solved window and its solve time in seconds.
+type Solved = (dstcalib::calibrate::CalibrationReport, f64);
 
 /// Adds a frame to the collecting window (timed; a reject is counted and logged); Some when
 /// the window is full.

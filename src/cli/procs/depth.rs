@@ -32,15 +32,7 @@ pub fn depth(a: &DepthStageArgs) -> Result<()> {
     let mut pending_truth = Pending::<DepthHeader, f32>::new();
     while wait(&ws)? {
         if let Some(t) = &truths {
-            receive_all(
-                t,
-                &mut status,
-                |h, n| h.validate(n, DEPTH_TRUTH),
-                |s| {
-                    pending_truth.push(s);
-                    false
-                },
-            )?;
+            receive_pending(t, &mut status, |h, n| h.validate(n, DEPTH_TRUTH), &mut pending_truth)?;
         }
         receive_all(&images, &mut status, |h, n| h.validate(n), |s| newest.replace(s).is_some())?;
         status.beat(false);

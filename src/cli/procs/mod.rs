@@ -281,6 +281,23 @@ where
     Ok(())
 }
 
+/// Receives everything queued on `sub` into `pending` (held back until its pair arrives).
+fn receive_pending<H, T>(
+    sub: &SliceSubscriber<H, T>,
+    status: &mut Status,
+    validate: impl Fn(&H, usize) -> Result<(), ipc_schemas::HeaderError>,
+    pending: &mut Pending<H, T>,
+) -> Result<()>
+where
+    H: std::fmt::Debug + ZeroCopySend + Default + Copy + HasSeq + 'static,
+    T: std::fmt::Debug + ZeroCopySend + Copy + 'static,
+{
+    receive_all(sub, status, validate, |s| {
+        pending.push(s);
+        false
+    })
+}
+
 /// Runs one input through `stage`, timing it; a reject is counted and logged (None).
 fn process<S: Stage>(stage: &mut S, status: &mut Status, input: S::In<'_>) -> Option<S::Out> {
     let t0 = Instant::now();

@@ -36,15 +36,7 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
                 extrinsic_seq = e.seq;
             }
         }
-        receive_all(
-            &scans,
-            &mut status,
-            |h, n| h.validate(n),
-            |s| {
-                pending_scans.push(s);
-                false
-            },
-        )?;
+        receive_pending(&scans, &mut status, |h, n| h.validate(n), &mut pending_scans)?;
         receive_all(&rels, &mut status, |h, n| h.validate(n, DEPTH_RELATIVE), |s| newest.replace(s).is_some())?;
         status.beat(false);
         let Some(rel) = newest.take() else { continue };

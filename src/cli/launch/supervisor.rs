@@ -1,222 +1,26 @@
-//! `dstcalib launch --deploy FILE`: the supervisor. Starts the stage processes of one deploy
-//! file (subscribers first), watches them — a child that exits, a heartbeat file that goes
-//! stale, a node iceoryx2 reports dead — removes the shared memory a dead stage left, restarts
-//! it with exponential backoff (a restarted `refine`/`average` resumes from the last converged
-//! extrinsic, not from the initial guess), stops everything in order on SIGINT/SIGTERM, and
-//! keeps `<run_dir>/result.json` current with atomic writes (a reader never sees a torn file).
-//! `dstcalib run` is this supervisor on an embedded deploy.
+//! The supervisor of one deploy: starts the stages, watches them, restarts what dies, keeps
+//! `result.json` current, stops everything in order.
 
-use super::calibrate::parse_init;
-use super::procs::read_init;
+use super::deploy::{Deploy, STAGES};
+use crate::cli::calibrate::parse_init;
+use crate::cli::procs::read_init;
 use anyhow::{bail, Context, Result};
-use clap::Args;
 use dstcalib::geometry::Se3;
 use dstcalib::metrics::extrinsic_error;
 use dstcalib::transport::ipc::{cleanup_prefix, remove_dead_nodes, IpcNode, ValueSubscriber};
 use ipc_schemas::{reason_text, Extrinsic, Stream, SCHEMA_VERSION, STATE_CONVERGED, STATE_DEGRADED};
-use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// The stages in start order: every subscriber exists before the stage that feeds it.
-pub const STAGES: [&str; 5] = ["average", "infer", "refine", "depth", "ingest"];
-
-/// Flags the supervisor sets itself; a deploy file that sets them in `args` is refused.
-const SUPERVISOR_FLAGS: [&str; 6] = ["--prefix", "--rig", "--status-dir", "--init", "--out", "--source"];
-
 /// How long a starting stage may take before its first heartbeat.
 const STARTUP_GRACE: Duration = Duration::from_secs(120);
 
-/// A deploy file (`deploy/*.toml`, format in deploy/README.md).
-#[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct Deploy {
-    pub pipeline: PipelineSection,
-    #[serde(default)]
-    pub supervisor: SupervisorSection,
-    #[serde(default)]
-    pub stages: BTreeMap<String, StageSection>,
-}
-
-#[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct PipelineSection {
-    /// `dstcalib/<rig>/<stream>` service names.
-    #[serde(default = "default_rig")]
-    pub rig: String,
-    /// iceoryx2 prefix (default `dstcalib_<rig>_`).
-    pub prefix: Option<String>,
-    /// result.json, average-report.json, init.txt, status/ (relative to the deploy file).
-    pub run_dir: PathBuf,
-    /// What `ingest` plays (any source spec); leave out when another stack publishes
-    /// `lidar/scan` and `camera/image` (then `ingest` does not run).
-    pub source: Option<String>,
-    pub camera: Option<String>,
-    /// The initial extrinsic: a file (4x4 or 3x4 rows, relative to the deploy file), or
-    /// `reference[+perturb:DEG,M]` against `source`'s reference.
-    pub init: String,
-    #[serde(default)]
-    pub seed: u64,
-}
-
-fn default_rig() -> String {
-    "default".into()
-}
-
-#[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SupervisorSection {
-    /// A stage whose heartbeat file is older than this is killed and restarted.
-    pub heartbeat_timeout_s: f64,
-    /// First restart delay; doubled after each failure up to `backoff_max_s`.
-    pub backoff_initial_s: f64,
-    pub backoff_max_s: f64,
-    /// A stage that ran this long without failing starts over at `backoff_initial_s`.
-    pub stable_after_s: f64,
-    /// The supervisor gives up (stops everything, exit 1) when one stage failed more than this
-    /// many times in a row without a stable run in between.
-    pub max_restarts: u32,
-    /// How long a stage gets to stop on SIGTERM before SIGKILL.
-    pub stop_grace_s: f64,
-}
-
-impl Default for SupervisorSection {
-    fn default() -> Self {
-        Self {
-            heartbeat_timeout_s: 15.0,
-            backoff_initial_s: 0.5,
-            backoff_max_s: 30.0,
-            stable_after_s: 60.0,
-            max_restarts: 10,
-            stop_grace_s: 30.0,
-        }
-    }
-}
-
-#[derive(Debug, Clone, Deserialize, Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct StageSection {
-    #[serde(default = "yes")]
-    pub enabled: bool,
-    /// The stage's own flags (`dstcalib <stage> --help`).
-    #[serde(default)]
-    pub args: Vec<String>,
-    /// CPUs the stage may run on (sched_setaffinity); empty = any.
-    #[serde(default)]
-    pub cpus: Vec<usize>,
-    /// Overrides `supervisor.heartbeat_timeout_s` for this stage.
-    pub heartbeat_timeout_s: Option<f64>,
-}
-
-fn yes() -> bool {
-    true
-}
-
-impl Deploy {
-    /// Reads and checks a deploy file. Relative paths in it (run_dir, init, source, args) are
-    /// taken from the working directory, as on a command line.
-    pub fn read(path: &Path) -> Result<Self> {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading the deploy file {}", path.display()))?;
-        let d: Deploy = toml::from_str(&text).with_context(|| format!("parsing the deploy file {}", path.display()))?;
-        d.check().with_context(|| format!("in the deploy file {}", path.display()))?;
-        Ok(d)
-    }
-
-    pub fn check(&self) -> Result<()> {
-        for (name, s) in &self.stages {
-            if !STAGES.contains(&name.as_str()) {
-                bail!("[stages.{name}]: no such stage (stages: {})", STAGES.join(", "));
-            }
-            if let Some(f) = s.args.iter().find(|a| SUPERVISOR_FLAGS.contains(&a.split('=').next().unwrap_or(""))) {
-                bail!("[stages.{name}] args: {f} is set by the supervisor (from [pipeline]); remove it");
-            }
-            if let Some(c) = s.cpus.iter().find(|&&c| c >= libc::CPU_SETSIZE as usize) {
-                bail!("[stages.{name}] cpus: {c} is not a CPU number");
-            }
-            if let Some(v) = s.heartbeat_timeout_s.filter(|v| !(v.is_finite() && *v > 0.0)) {
-                bail!("[stages.{name}] heartbeat_timeout_s = {v}: must be a positive number of seconds");
-            }
-        }
-        let sup = &self.supervisor;
-        for (what, v) in [
-            ("heartbeat_timeout_s", sup.heartbeat_timeout_s),
-            ("backoff_initial_s", sup.backoff_initial_s),
-            ("backoff_max_s", sup.backoff_max_s),
-            ("stop_grace_s", sup.stop_grace_s),
-            ("stable_after_s", sup.stable_after_s),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                bail!("[supervisor] {what} = {v}: must be a positive number of seconds");
-            }
-        }
-        if self.enabled("ingest") && self.pipeline.source.is_none() {
-            bail!("[stages.ingest] is enabled but [pipeline] has no source: give a source or set enabled = false");
-        }
-        if self.pipeline.init.starts_with("reference") && self.pipeline.source.is_none() {
-            bail!("[pipeline] init = {:?} needs a source with a reference extrinsic", self.pipeline.init);
-        }
-        // Each stage's flags as the stage will parse them: a typo fails here, not in a
-        // restart loop.
-        for name in STAGES.iter().filter(|n| self.enabled(n)) {
-            let mut argv = vec!["dstcalib".to_string(), name.to_string()];
-            let supervisor_set: &[&str] = match *name {
-                "ingest" => &["--source", "synth:kitti-left"],
-                "refine" => &["--init", "init.txt"],
-                "average" => &["--init", "init.txt", "--out", "result.json"],
-                _ => &[],
-            };
-            argv.extend(supervisor_set.iter().map(|s| s.to_string()));
-            argv.extend(self.stages.get(*name).map(|s| s.args.clone()).unwrap_or_default());
-            if let Err(e) = <super::Cli as clap::Parser>::try_parse_from(&argv) {
-                let msg = e.to_string();
-                let what: Vec<&str> = msg
-                    .lines()
-                    .take_while(|l| !l.starts_with("Usage:"))
-                    .map(str::trim)
-                    .filter(|l| !l.is_empty())
-                    .collect();
-                bail!("[stages.{name}] args: {}", what.join(" ").trim_start_matches("error: "));
-            }
-        }
-        Ok(())
-    }
-
-    pub fn enabled(&self, stage: &str) -> bool {
-        self.stages.get(stage).is_none_or(|s| s.enabled)
-    }
-
-    pub fn prefix(&self) -> String {
-        self.pipeline.prefix.clone().unwrap_or_else(|| format!("dstcalib_{}_", self.pipeline.rig))
-    }
-}
-
-#[derive(Debug, Args)]
-pub struct LaunchArgs {
-    /// The deploy file (see deploy/README.md; examples in deploy/).
-    #[arg(long)]
-    pub deploy: PathBuf,
-    /// Stop after this many seconds (default: until SIGINT/SIGTERM).
-    #[arg(long)]
-    pub duration: Option<f64>,
-    /// Overrides `[pipeline] run_dir`.
-    #[arg(long)]
-    pub run_dir: Option<PathBuf>,
-    /// Overrides `[pipeline] prefix` (one pipeline per prefix on a machine).
-    #[arg(long)]
-    pub prefix: Option<String>,
-    /// Check the deploy file and print the command line of every stage; start nothing.
-    #[arg(long)]
-    pub check: bool,
-}
-
 /// One supervised stage process.
-struct Supervised {
+pub(super) struct Supervised {
     name: &'static str,
-    args: Vec<String>,
     cpus: Vec<usize>,
     heartbeat_timeout: Duration,
     child: Option<Child>,
@@ -267,7 +71,7 @@ pub struct Supervisor {
     pub init: Se3,
     /// The source's reference, when it has one (errors are reported against it).
     pub truth: Option<Se3>,
-    stages: Vec<Supervised>,
+    pub(super) stages: Vec<Supervised>,
     /// The supervisor's node and its `calib/extrinsic` subscriber (None once dropped).
     ipc: Option<(ValueSubscriber<Extrinsic>, IpcNode)>,
     pub latest: Option<Extrinsic>,
@@ -300,7 +104,7 @@ impl Supervisor {
         let status_dir = run_dir.join("status");
         std::fs::create_dir_all(&status_dir).with_context(|| format!("creating {}", status_dir.display()))?;
         let init_path = run_dir.join("init.txt");
-        super::write_atomic(&init_path, init_text(&init).as_bytes())?;
+        crate::cli::write_atomic(&init_path, init_text(&init).as_bytes())?;
         let resume_path = run_dir.join("resume.txt");
         let _ = std::fs::remove_file(&resume_path);
         let prefix = deploy.prefix();
@@ -327,22 +131,8 @@ impl Supervisor {
                 continue;
             }
             let section = deploy.stages.get(name);
-            let mut args = vec!["--prefix".into(), prefix.clone(), "--rig".into(), p.rig.clone()];
-            args.extend(["--status-dir".into(), status_dir.display().to_string()]);
-            match name {
-                "average" => args.extend(["--out".into(), run_dir.join("average-report.json").display().to_string()]),
-                "ingest" => {
-                    args.extend(["--source".into(), p.source.clone().unwrap_or_default()]);
-                    if let Some(c) = &p.camera {
-                        args.extend(["--camera".into(), c.clone()]);
-                    }
-                }
-                _ => {}
-            }
-            args.extend(section.map(|s| s.args.clone()).unwrap_or_default());
             stages.push(Supervised {
                 name,
-                args,
                 cpus: section.map(|s| s.cpus.clone()).unwrap_or_default(),
                 heartbeat_timeout: Duration::from_secs_f64(
                     section.and_then(|s| s.heartbeat_timeout_s).unwrap_or(sup.heartbeat_timeout_s),
@@ -388,13 +178,10 @@ impl Supervisor {
     }
 
     fn spawn(&mut self, i: usize) -> Result<()> {
-        let resume = self.resume_path.exists();
+        // A restarted refine or average resumes from the last converged extrinsic.
+        let init = if self.resume_path.exists() { &self.resume_path } else { &self.init_path };
+        let args = self.deploy.stage_args(self.stages[i].name, &self.run_dir, init);
         let st = &mut self.stages[i];
-        let mut args = st.args.clone();
-        if matches!(st.name, "refine" | "average") {
-            let init = if resume { &self.resume_path } else { &self.init_path };
-            args.extend(["--init".into(), init.display().to_string()]);
-        }
         let log_path = self.status_dir.join(format!("{}.log", st.name));
         let log = std::fs::OpenOptions::new()
             .create(true)
@@ -573,7 +360,7 @@ impl Supervisor {
         self.latest = Some(e);
         if e.state == STATE_CONVERGED {
             self.converged = Some(e);
-            if let Err(err) = super::write_atomic(&self.resume_path, init_text(&extrinsic_se3(&e)).as_bytes()) {
+            if let Err(err) = crate::cli::write_atomic(&self.resume_path, init_text(&extrinsic_se3(&e)).as_bytes()) {
                 tracing::warn!("{err:#}");
             }
         }
@@ -614,7 +401,7 @@ impl Supervisor {
             "prefix": self.prefix,
             "rig": self.deploy.pipeline.rig,
         });
-        super::write_atomic(&self.result_path, serde_json::to_string_pretty(&v)?.as_bytes())
+        crate::cli::write_atomic(&self.result_path, serde_json::to_string_pretty(&v)?.as_bytes())
     }
 
     /// Stops every stage: SIGTERM in reverse start order (the source first), SIGKILL after
@@ -665,11 +452,6 @@ impl Drop for Supervisor {
     }
 }
 
-/// A deploy as TOML (what `run --print-deploy` shows: a starting point for a deploy file).
-pub fn deploy_toml(d: &Deploy) -> Result<String> {
-    Ok(toml::to_string_pretty(d)?)
-}
-
 fn window_json(e: &Extrinsic) -> serde_json::Value {
     serde_json::json!({
         "seq": e.seq,
@@ -702,7 +484,7 @@ fn heartbeat_age(dir: &Path, stage: &str, pid: u32) -> Option<Duration> {
         return None;
     }
     let beat = v["heartbeat_ns"].as_i64()?;
-    Some(Duration::from_nanos(super::bench::monotonic_ns().saturating_sub(beat).max(0) as u64))
+    Some(Duration::from_nanos(crate::cli::bench::monotonic_ns().saturating_sub(beat).max(0) as u64))
 }
 
 /// Every stage's status file (null where there is none).
@@ -716,85 +498,4 @@ pub fn stage_stats(dir: &Path) -> serde_json::Value {
         m.insert(s.to_string(), v);
     }
     serde_json::Value::Object(m)
-}
-
-/// Prints what happened; true when something worth a line happened.
-pub fn print_event(sup: &Supervisor, e: &Event, t0: Instant) {
-    let t = t0.elapsed().as_secs_f64();
-    match e {
-        Event::Failed { stage, why } => println!("  [{t:>6.1} s] {stage} {why}; restarting it"),
-        Event::Restarted { stage, restarts } => println!("  [{t:>6.1} s] {stage} restarted (restart {restarts})"),
-        Event::Finished { stage } => println!("  [{t:>6.1} s] {stage} reached the end of its recording"),
-        Event::CleanedUp { nodes } => {
-            println!("  [{t:>6.1} s] removed the shared memory of dead node(s): {}", nodes.join(", "))
-        }
-        Event::Estimate(e) => {
-            let state = match e.state {
-                STATE_CONVERGED => "converged",
-                STATE_DEGRADED => "degraded",
-                _ => "refused",
-            };
-            let err = sup.truth.map(|g| extrinsic_error(&extrinsic_se3(e), &g));
-            println!(
-                "  window {:>3} [{t:>6.1} s] {state:<9} frames {:>3}  {}  {}",
-                e.seq,
-                e.frames_used,
-                err.map_or(String::new(), |x| format!("e_r {:.3}°  e_t {:.3} m", x.e_r_deg, x.e_t_m)),
-                reason_text(&e.reason)
-            );
-        }
-    }
-}
-
-pub fn launch(a: &LaunchArgs) -> Result<()> {
-    let mut deploy = Deploy::read(&a.deploy)?;
-    if let Some(d) = &a.run_dir {
-        deploy.pipeline.run_dir = d.clone();
-    }
-    if let Some(p) = &a.prefix {
-        deploy.pipeline.prefix = Some(p.clone());
-    }
-    if a.check {
-        let p = &deploy.pipeline;
-        println!(
-            "{}: valid; prefix {}, rig {}, run dir {}",
-            a.deploy.display(),
-            deploy.prefix(),
-            p.rig,
-            p.run_dir.display()
-        );
-        for name in STAGES.iter().rev() {
-            let s = deploy.stages.get(*name);
-            match deploy.enabled(name) {
-                true => println!("  dstcalib {name} {}", s.map(|s| s.args.join(" ")).unwrap_or_default()),
-                false => println!("  {name}: not run (another process publishes its streams)"),
-            }
-        }
-        return Ok(());
-    }
-    let t0 = Instant::now();
-    let mut sup = Supervisor::start(deploy)?;
-    println!(
-        "dstcalib launch: {} stage(s) of {} (prefix {}); result: {}",
-        sup.stages.len(),
-        a.deploy.display(),
-        sup.prefix,
-        sup.result_path.display()
-    );
-    let deadline = a.duration.map(|d| t0 + Duration::from_secs_f64(d));
-    while deadline.is_none_or(|d| Instant::now() < d) {
-        if !sup.wait(Duration::from_millis(200)) {
-            println!("stopping (signal)");
-            break;
-        }
-        for e in sup.poll()? {
-            print_event(&sup, &e, t0);
-        }
-    }
-    sup.stop();
-    if let Some(e) = sup.stopped_with {
-        print_event(&sup, &Event::Estimate(Box::new(e)), t0);
-    }
-    println!("stopped; result: {}", sup.result_path.display());
-    Ok(())
 }
