@@ -4,7 +4,14 @@
 //! models and the command line live at the edges. See ARCHITECTURE.md and METHOD.md in
 //! the shared docs for the design and the conventions (`camera_from_lidar`, OpenCV axes).
 
+// The command line lives in the library (the binary is `main` only) so that the fuzz
+// targets (`fuzz/`) reach the deploy-file and wire-header entry points it owns.
+extern crate self as dstcalib;
+
 pub mod calibrate;
+pub mod checkpoint;
+#[doc(hidden)]
+pub mod cli;
 pub mod dar;
 pub mod dar_eval;
 pub mod depth;

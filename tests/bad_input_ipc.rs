@@ -155,3 +155,27 @@ fn depth_rejects_absurd_images_and_keeps_running() {
     assert!(stop(depth).success());
     let _ = dstcalib::transport::ipc::cleanup_prefix(&prefix);
 }
+
+/// SIGSTOP then SIGCONT (a debugger, a cgroup freeze, a soak's pause). Bug caught: epoll_wait
+/// returns EINTR after a stop, iceoryx2 reports that as `Interrupt`, and the stage took it for
+/// Ctrl-C and exited 0 (found by `dstcalib soak`).
+#[test]
+fn a_stage_paused_and_continued_keeps_running() {
+    let tmp = tempfile::tempdir().unwrap();
+    let prefix = format!("dstcalib_t_{}_pause_", std::process::id());
+    let status = tmp.path().join("status");
+    let mut depth = spawn(&["depth", "--depth", "simulated:good"], &prefix, &status);
+    wait_for(&status, "depth", |_| true);
+    let pid = depth.0.id() as i32;
+    for _ in 0..3 {
+        unsafe { kill(pid, 19) }; // SIGSTOP
+        std::thread::sleep(Duration::from_millis(300));
+        unsafe { kill(pid, 18) }; // SIGCONT
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    assert!(depth.0.try_wait().unwrap().is_none(), "the stage exited after SIGSTOP/SIGCONT");
+    // ... and it still stops on SIGTERM.
+    assert!(stop(depth).success());
+    let _ = dstcalib::transport::ipc::cleanup_prefix(&prefix);
+}

@@ -79,6 +79,7 @@ impl IpcNode {
             .signal_handling_mode(mode)
             .create::<ipc::Service>()
             .map_err(|e| err("creating the iceoryx2 node", e))?;
+        restrict_global_segment(prefix);
         Ok(Self { node, rig: rig.to_string() })
     }
 
@@ -310,6 +311,28 @@ pub fn cleanup_prefix(prefix: &str) -> Result<usize, IpcError> {
         removed += usize::from(std::fs::remove_file(f).is_ok());
     }
     Ok(removed)
+}
+
+/// iceoryx2 0.10 creates the prefix's global management segment (a node counter) readable and
+/// writable by every user (`enable_global_access`), whatever its `dev_permissions` feature; all
+/// its other segments are owner-only. A pipeline runs as one user, so the owner takes the other
+/// users' bits away (an open segment keeps working: only the mode changes). Best effort: a
+/// segment another user created is left as it is.
+fn restrict_global_segment(prefix: &str) {
+    use std::os::unix::fs::PermissionsExt;
+    let Ok(entries) = std::fs::read_dir("/dev/shm") else { return };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if !(name.starts_with(prefix) && name.ends_with(".global_mgmt")) {
+            continue;
+        }
+        if let Ok(m) = e.metadata() {
+            let mode = m.permissions().mode();
+            if mode & 0o077 != 0 {
+                let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(mode & 0o700));
+            }
+        }
+    }
 }
 
 /// The files a pipeline with `prefix` has in /dev/shm and in iceoryx2's root directory (empty

@@ -2,8 +2,9 @@
 //! sample from another stack (or a broken one) is rejected with a reason, never trusted.
 
 use crate::{
-    CloudHeader, DepthHeader, ImageHeader, ScanHeader, DEPTH_METRIC, DEPTH_RELATIVE, DEPTH_TRUTH, ENCODING_RGB8,
-    MAX_DEPTH_PIXELS, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, MAX_SCAN_POINTS, SCHEMA_VERSION, STATUS_OK, STATUS_UNUSABLE,
+    CloudHeader, DepthHeader, Extrinsic, ImageHeader, ScanHeader, DEPTH_METRIC, DEPTH_RELATIVE, DEPTH_TRUTH,
+    ENCODING_RGB8, MAX_DEPTH_PIXELS, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, MAX_SCAN_POINTS, SCHEMA_VERSION, STATE_CONVERGED,
+    STATE_DEGRADED, STATE_REFUSED, STATE_WARMING_UP, STATUS_OK, STATUS_UNUSABLE,
 };
 
 /// Why a sample was rejected.
@@ -166,6 +167,40 @@ impl CloudHeader {
     }
 }
 
+/// The largest LiDAR-to-camera offset an estimate may carry (a sensor rig, not a fleet).
+pub const MAX_EXTRINSIC_TRANSLATION_M: f64 = 100.0;
+
+impl Extrinsic {
+    /// Checks an estimate before it is used as the current extrinsic: known state, a finite
+    /// unit quaternion (|q| within 1e-3 of 1), a finite translation within 100 m. A NaN here
+    /// would poison every later projection of the stage that trusts it.
+    pub fn validate(&self) -> Result<(), HeaderError> {
+        version(self.schema_version)?;
+        if ![STATE_WARMING_UP, STATE_CONVERGED, STATE_DEGRADED, STATE_REFUSED].contains(&self.state) {
+            return Err(HeaderError::BadField {
+                what: "extrinsic state",
+                detail: format!("unknown state {}", self.state),
+            });
+        }
+        let q = self.quaternion_wxyz;
+        let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(norm.is_finite() && (norm - 1.0).abs() <= 1e-3) {
+            return Err(HeaderError::BadField {
+                what: "extrinsic quaternion",
+                detail: format!("{q:?} has norm {norm}: need a finite unit quaternion (w, x, y, z)"),
+            });
+        }
+        let t = self.translation_m;
+        if t.iter().any(|v| !v.is_finite() || v.abs() > MAX_EXTRINSIC_TRANSLATION_M) {
+            return Err(HeaderError::BadField {
+                what: "extrinsic translation",
+                detail: format!("{t:?} m: need finite values within {MAX_EXTRINSIC_TRANSLATION_M} m"),
+            });
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -221,5 +256,23 @@ mod tests {
         let unusable = DepthHeader { status: STATUS_UNUSABLE, ..h };
         assert_eq!(unusable.validate(0, DEPTH_METRIC), Ok(()));
         assert!(DepthHeader { status: 9, ..h }.validate(8, DEPTH_METRIC).is_err());
+    }
+
+    #[test]
+    fn extrinsics_with_nan_or_unnormalised_rotation_are_rejected() {
+        let good = Extrinsic { state: STATE_CONVERGED, ..Default::default() };
+        assert_eq!(good.validate(), Ok(()));
+        let nan = Extrinsic { quaternion_wxyz: [f64::NAN, 0.0, 0.0, 0.0], ..good };
+        assert!(nan.validate().unwrap_err().to_string().contains("unit quaternion"));
+        let zero = Extrinsic { quaternion_wxyz: [0.0; 4], ..good };
+        assert!(zero.validate().is_err());
+        let far = Extrinsic { translation_m: [0.0, 1e6, 0.0], ..good };
+        assert!(far.validate().unwrap_err().to_string().contains("within 100 m"));
+        let inf = Extrinsic { translation_m: [f64::INFINITY, 0.0, 0.0], ..good };
+        assert!(inf.validate().is_err());
+        let state = Extrinsic { state: 9, ..good };
+        assert!(state.validate().unwrap_err().to_string().contains("unknown state 9"));
+        let old = Extrinsic { schema_version: 7, ..good };
+        assert!(matches!(old.validate(), Err(HeaderError::SchemaVersion { found: 7 })));
     }
 }

@@ -4,10 +4,12 @@ mod bench;
 mod calibrate;
 mod dar_eval;
 mod eval;
+pub mod fuzz;
 mod launch;
 mod overlay;
 mod procs;
 mod run;
+mod soak;
 mod status;
 mod synth;
 
@@ -45,6 +47,16 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Benchmarks: `bench ipc` (iceoryx2 against a copying Unix socket).
     Bench(bench::BenchArgs),
+    /// The pipeline on a synthetic stream under injected faults (kill -9, SIGSTOP, dead
+    /// publishers and subscribers, a read-only run folder, a clock step, malformed samples),
+    /// with its invariants checked throughout; a table and --json at the end.
+    Soak(soak::SoakArgs),
+    /// Soak helper: holds a pipeline's shared memory until killed.
+    #[command(hide = true)]
+    SoakInject(soak::InjectArgs),
+    /// Write the fuzz targets' built-in seeds into DIR/<target>/ (used by fuzz/run.sh).
+    #[command(hide = true)]
+    FuzzSeeds(fuzz::SeedsArgs),
     /// The supervisor: starts, watches and restarts the stage processes of a deploy file.
     Launch(launch::LaunchArgs),
     /// The embedded default: the five stage processes over iceoryx2 on a synthetic stream,
@@ -77,6 +89,9 @@ pub fn main() -> ExitCode {
         Command::Calibrate(args) => calibrate::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::Soak(args) => soak::soak(&args),
+        Command::SoakInject(args) => soak::inject_process(&args),
+        Command::FuzzSeeds(args) => fuzz::write_seeds(&args),
         Command::Run(args) => run::run(&args),
         Command::Launch(args) => launch::launch(&args),
         Command::Status(args) => status::status(&args),

@@ -62,12 +62,26 @@ pub struct RunArgs {
     pub print_deploy: bool,
 }
 
+impl RunArgs {
+    /// `dstcalib run`'s defaults, with the run folder `out`.
+    pub fn defaults(out: PathBuf) -> Self {
+        #[derive(clap::Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            run: RunArgs,
+        }
+        let mut a = <Wrapper as clap::Parser>::parse_from(["run"]).run;
+        a.out = Some(out);
+        a
+    }
+}
+
 fn stage(args: Vec<String>) -> StageSection {
     StageSection { enabled: true, args, cpus: Vec::new(), heartbeat_timeout_s: None }
 }
 
 /// The deploy `run` stands for (`--print-deploy` shows it as TOML).
-fn deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
+pub(super) fn embedded_deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
     let mut stages = BTreeMap::new();
     stages.insert("average".to_string(), stage(vec!["--window".into(), a.window.to_string()]));
     stages.insert("infer".to_string(), stage(vec![]));
@@ -93,7 +107,8 @@ fn deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
             init: a.init.clone(),
             seed: a.seed,
         },
-        supervisor: SupervisorSection::default(),
+        // `run` always starts from its perturbed init (a reused --out folder is not resumed).
+        supervisor: SupervisorSection { resume: false, ..Default::default() },
         stages,
     }
 }
@@ -103,7 +118,7 @@ fn deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
 /// stretch after warm-up against the largest in the last one. A restarted stage starts over.
 /// Constant memory however long the run: the early peak, the last stretch, the maximum.
 #[derive(Default)]
-struct Memory {
+pub(super) struct Memory {
     stages: BTreeMap<String, StageMemory>,
     warmup: f64,
 }
@@ -119,7 +134,11 @@ struct StageMemory {
 }
 
 impl Memory {
-    fn sample(&mut self, stats: &serde_json::Value, t: f64) {
+    pub(super) fn new(warmup: f64) -> Self {
+        Self { warmup, ..Default::default() }
+    }
+
+    pub(super) fn sample(&mut self, stats: &serde_json::Value, t: f64) {
         let w = self.warmup.max(1.0);
         for (name, v) in stats.as_object().into_iter().flatten() {
             let (Some(pid), Some(kb)) = (v["pid"].as_u64(), v["rss_kb"].as_u64()) else { continue };
@@ -145,7 +164,7 @@ impl Memory {
         (end - m.first_s >= 3.0 * self.warmup.max(1.0)).then(|| m.last.iter().map(|s| s.1).max()).flatten()
     }
 
-    fn growth_pct(&self) -> Option<f64> {
+    pub(super) fn growth_pct(&self) -> Option<f64> {
         self.stages
             .values()
             .filter_map(|m| match (m.early_peak, self.late_peak(m)) {
@@ -155,7 +174,7 @@ impl Memory {
             .reduce(f64::max)
     }
 
-    fn json(&self) -> serde_json::Value {
+    pub(super) fn json(&self) -> serde_json::Value {
         let m: serde_json::Map<String, serde_json::Value> = self
             .stages
             .iter()
@@ -174,7 +193,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         Some(d) => d.clone(),
         None => std::env::temp_dir().join(format!("dstcalib-run-{}", std::process::id())),
     };
-    let deploy = deploy(a, dir);
+    let deploy = embedded_deploy(a, dir);
     if a.print_deploy {
         print!("{}", super::launch::deploy_toml(&deploy)?);
         return Ok(());

@@ -13,8 +13,18 @@ pub fn read_float_points(
     layout: &'static str,
 ) -> Result<(Vec<PointXYZI>, usize), SourceError> {
     let bytes = std::fs::read(path).map_err(|e| SourceError::io(path, &e))?;
+    parse_float_points(path, &bytes, floats_per_point, layout)
+}
+
+/// [`read_float_points`] on bytes already read (`path` names them in errors).
+pub fn parse_float_points(
+    path: &Path,
+    bytes: &[u8],
+    floats_per_point: usize,
+    layout: &'static str,
+) -> Result<(Vec<PointXYZI>, usize), SourceError> {
     let record = 4 * floats_per_point;
-    if bytes.len() % record != 0 {
+    if !bytes.len().is_multiple_of(record) {
         return Err(SourceError::Truncated { path: path.to_path_buf(), len: bytes.len(), record, layout });
     }
     let f = |b: &[u8]| f32::from_le_bytes([b[0], b[1], b[2], b[3]]);

@@ -203,13 +203,25 @@ impl Source for KittiObject {
         let (name, bin, png) =
             self.frames.get(index).ok_or(SourceError::FrameOutOfRange { index, len: self.frames.len() })?;
         let calib = CalibFile::read(&self.dir.join("calib").join(format!("{name}.txt")))?;
-        let p = calib.mat3x4(&format!("P{}", &self.camera_name[6..]))?;
-        let rect = calib.rotation("R0_rect")?;
-        let velo = calib.se3_3x4("Tr_velo_to_cam")?;
         let (w, h) = image::image_dimensions(png)
             .map_err(|e| SourceError::Image { path: png.clone(), detail: e.to_string() })?;
-        let cam = camera_from_p(&p, w, h);
-        cam.validate().map_err(|source| SourceError::Intrinsics { path: calib.path().to_path_buf(), source })?;
-        load_frame(index, name, bin, png, cam, rectified_reference(&p, &(rect * velo)))
+        let (cam, reference) = object_calib(&calib, &self.camera_name, w, h)?;
+        load_frame(index, name, bin, png, cam, reference)
     }
+}
+
+/// The camera (`w` x `h` pixels) and reference extrinsic of a KITTI object calib file for
+/// `camera_name` (`image_2` or `image_3`): `P2|P3`, `R0_rect`, `Tr_velo_to_cam`.
+pub fn object_calib(
+    calib: &CalibFile,
+    camera_name: &str,
+    w: u32,
+    h: u32,
+) -> Result<(PinholeCamera, Reference), SourceError> {
+    let p = calib.mat3x4(&format!("P{}", camera_name.get(6..).unwrap_or("2")))?;
+    let rect = calib.rotation("R0_rect")?;
+    let velo = calib.se3_3x4("Tr_velo_to_cam")?;
+    let cam = camera_from_p(&p, w, h);
+    cam.validate().map_err(|source| SourceError::Intrinsics { path: calib.path().to_path_buf(), source })?;
+    Ok((cam, rectified_reference(&p, &(rect * velo))))
 }

@@ -48,8 +48,24 @@ impl NuScenesSample {
     pub fn open(dir: &Path, camera: Option<&str>) -> Result<Self, SourceError> {
         let path = dir.join("calib.json");
         let text = std::fs::read_to_string(&path).map_err(|e| SourceError::io(&path, &e))?;
+        Self::parse(dir, &path, &text, camera, |image| {
+            image::image_dimensions(image)
+                .map_err(|e| SourceError::Image { path: image.to_path_buf(), detail: e.to_string() })
+        })
+    }
+
+    /// The sample described by `calib.json`'s `text` (read from `path` in `dir`); `dims` gives
+    /// an image's size (the file's header in [`NuScenesSample::open`]).
+    pub fn parse(
+        dir: &Path,
+        path: &Path,
+        text: &str,
+        camera: Option<&str>,
+        dims: impl Fn(&Path) -> Result<(u32, u32), SourceError>,
+    ) -> Result<Self, SourceError> {
+        let path = path.to_path_buf();
         let calib: CalibJson =
-            serde_json::from_str(&text).map_err(|e| SourceError::Json { path: path.clone(), detail: e.to_string() })?;
+            serde_json::from_str(text).map_err(|e| SourceError::Json { path: path.clone(), detail: e.to_string() })?;
         let camera_name = camera.unwrap_or("CAM_FRONT").to_string();
         let Some(cam) = calib.cameras.get(&camera_name) else {
             return Err(SourceError::UnknownCamera {
@@ -71,8 +87,7 @@ impl NuScenesSample {
             alternatives,
         };
         let image = dir.join(&cam.img_path);
-        let (w, h) = image::image_dimensions(&image)
-            .map_err(|e| SourceError::Image { path: image.clone(), detail: e.to_string() })?;
+        let (w, h) = dims(&image)?;
         let k = cam.cam2img;
         let camera = PinholeCamera::new(w, h, k[0][0], k[1][1], k[0][2], k[1][2]);
         camera.validate().map_err(|source| SourceError::Intrinsics { path: path.clone(), source })?;

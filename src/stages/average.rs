@@ -115,6 +115,17 @@ impl AverageStage {
         }
     }
 
+    /// The translation one window voted for, awaiting the next window's confirmation (kept
+    /// in the checkpoint).
+    pub fn translation_candidate(&self) -> Option<nalgebra::Vector3<f64>> {
+        self.translation_candidate
+    }
+
+    /// Restores a candidate from a checkpoint.
+    pub fn set_translation_candidate(&mut self, t: Option<nalgebra::Vector3<f64>>) {
+        self.translation_candidate = t;
+    }
+
     /// Frames collected in the current window (usable or skipped).
     pub fn pending(&self) -> usize {
         self.window.seen

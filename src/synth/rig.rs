@@ -85,8 +85,14 @@ impl Rig {
         let p = path.display().to_string();
         let text =
             std::fs::read_to_string(path).map_err(|e| RigError::Read { path: p.clone(), detail: e.to_string() })?;
-        let rig: Rig = toml::from_str(&text).map_err(|e| RigError::Parse { path: p.clone(), detail: e.to_string() })?;
-        rig.validate(&p)?;
+        Self::parse(&p, &text)
+    }
+
+    /// A rig file's `text` (`path` names it in errors), checked.
+    pub fn parse(path: &str, text: &str) -> Result<Self, RigError> {
+        let rig: Rig =
+            toml::from_str(text).map_err(|e| RigError::Parse { path: path.to_string(), detail: e.to_string() })?;
+        rig.validate(path)?;
         Ok(rig)
     }
 

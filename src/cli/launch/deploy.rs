@@ -10,7 +10,11 @@ use std::path::{Path, PathBuf};
 pub const STAGES: [&str; 5] = ["average", "infer", "refine", "depth", "ingest"];
 
 /// Flags the supervisor sets itself; a deploy file that sets them in `args` is refused.
-const SUPERVISOR_FLAGS: [&str; 6] = ["--prefix", "--rig", "--status-dir", "--init", "--out", "--source"];
+const SUPERVISOR_FLAGS: [&str; 7] =
+    ["--prefix", "--rig", "--status-dir", "--init", "--out", "--source", "--checkpoint"];
+
+/// The average stage's checkpoint, in the run folder.
+pub const CHECKPOINT_FILE: &str = "average.checkpoint.json";
 
 /// A deploy file (`deploy/*.toml`, format in deploy/README.md).
 #[derive(Debug, Clone, Deserialize, Serialize)]
@@ -63,6 +67,10 @@ pub struct SupervisorSection {
     pub max_restarts: u32,
     /// How long a stage gets to stop on SIGTERM before SIGKILL.
     pub stop_grace_s: f64,
+    /// On start, the average stage goes on from the checkpoint in `run_dir` if there is one
+    /// (a restarted pipeline resumes); false: the checkpoint is removed and the run starts from
+    /// `init`. A stage restarted mid-run always resumes.
+    pub resume: bool,
 }
 
 impl Default for SupervisorSection {
@@ -74,6 +82,7 @@ impl Default for SupervisorSection {
             stable_after_s: 60.0,
             max_restarts: 10,
             stop_grace_s: 30.0,
+            resume: true,
         }
     }
 }
@@ -103,7 +112,12 @@ impl Deploy {
     pub fn read(path: &Path) -> Result<Self> {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading the deploy file {}", path.display()))?;
-        let d: Deploy = toml::from_str(&text).with_context(|| format!("parsing the deploy file {}", path.display()))?;
+        Self::parse(path, &text)
+    }
+
+    /// A deploy file's `text` (`path` names it in errors), checked.
+    pub fn parse(path: &Path, text: &str) -> Result<Self> {
+        let d: Deploy = toml::from_str(text).with_context(|| format!("parsing the deploy file {}", path.display()))?;
         d.check().with_context(|| format!("in the deploy file {}", path.display()))?;
         Ok(d)
     }
@@ -178,6 +192,7 @@ impl Deploy {
             "average" => {
                 args.extend(["--init".into(), init.display().to_string()]);
                 args.extend(["--out".into(), run_dir.join("average-report.json").display().to_string()]);
+                args.extend(["--checkpoint".into(), run_dir.join(CHECKPOINT_FILE).display().to_string()]);
             }
             _ => {}
         }

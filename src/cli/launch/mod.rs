@@ -9,7 +9,7 @@
 mod deploy;
 mod supervisor;
 
-pub use deploy::{deploy_toml, Deploy, PipelineSection, StageSection, SupervisorSection, STAGES};
+pub use deploy::{deploy_toml, Deploy, PipelineSection, StageSection, SupervisorSection, CHECKPOINT_FILE, STAGES};
 pub use supervisor::{extrinsic_se3, Event, Supervisor};
 
 use anyhow::Result;

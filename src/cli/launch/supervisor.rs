@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use dstcalib::geometry::Se3;
 use dstcalib::metrics::extrinsic_error;
 use dstcalib::transport::ipc::{cleanup_prefix, remove_dead_nodes, IpcNode, ValueSubscriber};
-use ipc_schemas::{reason_text, Extrinsic, Stream, SCHEMA_VERSION, STATE_CONVERGED, STATE_DEGRADED};
+use ipc_schemas::{reason_text, Extrinsic, Stream, STATE_CONVERGED, STATE_DEGRADED};
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -107,6 +107,9 @@ impl Supervisor {
         crate::cli::write_atomic(&init_path, init_text(&init).as_bytes())?;
         let resume_path = run_dir.join("resume.txt");
         let _ = std::fs::remove_file(&resume_path);
+        if !deploy.supervisor.resume {
+            let _ = std::fs::remove_file(run_dir.join(super::deploy::CHECKPOINT_FILE));
+        }
         let prefix = deploy.prefix();
         let alive: Vec<String> = dstcalib::transport::ipc::nodes(&prefix)?
             .into_iter()
@@ -355,7 +358,15 @@ impl Supervisor {
             },
             None => None,
         };
-        let e = latest.filter(|e| e.schema_version == SCHEMA_VERSION)?;
+        let e = latest?;
+        if let Err(err) = e.validate() {
+            tracing::warn!("calib/extrinsic sample ignored: {err}");
+            return None;
+        }
+        // A restarted average stage publishes its checkpointed estimate again: not a new window.
+        if self.latest.is_some_and(|l| l.seq == e.seq && l.stamp_ns == e.stamp_ns) {
+            return None;
+        }
         self.windows += 1;
         self.latest = Some(e);
         if e.state == STATE_CONVERGED {

@@ -1,6 +1,7 @@
 //! `dstcalib average`: depth/cloud + lidar/scan + camera/image -> calib/extrinsic.
 
 use super::*;
+use dstcalib::checkpoint::AverageCheckpoint;
 
 #[derive(Debug, Args)]
 pub struct AverageArgs {
@@ -21,27 +22,51 @@ pub struct AverageArgs {
     /// waiting for the next window to confirm it.
     #[arg(long)]
     pub single_window_translation: bool,
+    /// The checkpoint (JSON, replaced atomically after every window): read at start, so that a
+    /// restarted stage (or pipeline) goes on from its last window instead of --init. One that
+    /// is corrupt, from another rig or another release is set aside and reported.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
 }
 
 pub fn average(a: &AverageArgs) -> Result<()> {
     let init = read_init(&a.init)?;
+    let resumed = match &a.checkpoint {
+        Some(path) => match AverageCheckpoint::load(path, &a.common.rig) {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::error!("{e}");
+                None
+            }
+        },
+        None => None,
+    };
+    let current = resumed.as_ref().map_or(init, |c| c.current.se3());
+    let candidate = resumed.as_ref().and_then(|c| c.translation_candidate).map(nalgebra::Vector3::from);
     let opts = CalibrateOptions { coarse_search: a.coarse_search, ..Default::default() };
     let config = WindowConfig { confirm_translation: !a.single_window_translation, ..opts.window_config(a.window) };
     // Frames are collected here (the stage's `push`: the zero-copy samples are read in place
     // and only the estimator's subsample and the check data are kept); a full window is
     // solved on its own thread, so this loop keeps beating, counting and answering SIGTERM
     // while a solve takes tens of seconds.
-    let mut collector = AverageStage::new(config, init, format!("ipc:{}", a.common.rig), "ipc".into());
+    let mut collector = AverageStage::new(config, current, format!("ipc:{}", a.common.rig), "ipc".into());
     let (jobs, job_rx) = crossbeam_channel::bounded::<dstcalib::stages::Window>(1);
     let (report_tx, reports) = crossbeam_channel::bounded::<Solved>(1);
     let rig = a.common.rig.clone();
     let solver = std::thread::Builder::new().name("solve".into()).spawn(move || {
-        let mut stage = AverageStage::new(config, init, format!("ipc:{rig}"), "ipc".into());
+        let mut stage = AverageStage::new(config, current, format!("ipc:{rig}"), "ipc".into());
+        stage.set_translation_candidate(candidate);
         for w in job_rx {
             let t0 = Instant::now();
             stage.put_window(w);
             let report = stage.solve();
-            if report_tx.send((report, t0.elapsed().as_secs_f64())).is_err() {
+            let solved = Solved {
+                report,
+                secs: t0.elapsed().as_secs_f64(),
+                current: stage.current,
+                candidate: stage.translation_candidate(),
+            };
+            if report_tx.send(solved).is_err() {
                 break;
             }
         }
@@ -61,7 +86,18 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let mut pending_scans = Pending::<ScanHeader, PointXYZI>::new();
     let mut pending_images = Pending::<ImageHeader, u8>::new();
     let mut queue: heapless::Deque<Slice<CloudHeader, PointXYZI>, PENDING_FRAMES> = heapless::Deque::new();
-    let mut results = Results { publisher: &publisher, out: a.out.as_deref(), init, windows: 0, last_converged: None };
+    let mut results = Results {
+        publisher: &publisher,
+        out: a.out.as_deref(),
+        checkpoint: a.checkpoint.as_deref(),
+        rig: &a.common.rig,
+        init,
+        windows: 0,
+        last_converged: None,
+    };
+    if let Some(c) = &resumed {
+        results.resume(c, &mut status)?;
+    }
     while wait(&ws)? {
         receive_pending(&scans, &mut status, |h, n| h.validate(n), &mut pending_scans)?;
         receive_pending(&images, &mut status, |h, n| h.validate(n), &mut pending_images)?;
@@ -143,14 +179,41 @@ pub fn average(a: &AverageArgs) -> Result<()> {
 struct Results<'a> {
     publisher: &'a dstcalib::transport::ipc::ValuePublisher<Extrinsic>,
     out: Option<&'a std::path::Path>,
+    checkpoint: Option<&'a std::path::Path>,
+    rig: &'a str,
     init: Se3,
     windows: u64,
     last_converged: Option<Se3>,
 }
 
 impl Results<'_> {
-    /// Publishes one solved window (`secs`: its solve time, counted as busy).
-    fn publish(&mut self, (report, secs): Solved, status: &mut Status) -> Result<()> {
+    /// Goes on from a checkpoint: its window count and last converged estimate, which is
+    /// published again (same seq and stamp: the supervisor knows it) so that refine, infer and
+    /// a restarted supervisor start from it.
+    fn resume(&mut self, c: &AverageCheckpoint, status: &mut Status) -> Result<()> {
+        self.windows = c.windows;
+        self.last_converged = c.last_converged.map(|p| p.se3());
+        // At warn: the operator reading this log must see that --init was not used.
+        tracing::warn!("resumed from the checkpoint after window {} (--init not used)", c.windows);
+        let Some(t) = self.last_converged else { return Ok(()) };
+        let v = t.translation();
+        let mut e = Extrinsic {
+            state: STATE_CONVERGED,
+            seq: c.windows,
+            stamp_ns: c.published_stamp_ns,
+            quaternion_wxyz: t.quaternion_wxyz(),
+            translation_m: [v.x, v.y, v.z],
+            ..Default::default()
+        };
+        set_reason(&mut e.reason, &format!("resumed from the checkpoint after window {}", c.windows));
+        self.publisher.publish(e)?;
+        status.stats.sent += 1;
+        Ok(())
+    }
+
+    /// Publishes one solved window (its solve time counted as busy), then checkpoints.
+    fn publish(&mut self, solved: Solved, status: &mut Status) -> Result<()> {
+        let Solved { report, secs, current, candidate } = solved;
         status.stats.busy_s += secs;
         self.windows += 1;
         let converged = report.verdict == Verdict::Converged;
@@ -179,9 +242,21 @@ impl Results<'_> {
         set_reason(&mut e.reason, &report.reason);
         self.publisher.publish(e)?;
         status.stats.sent += 1;
+        if let Some(path) = self.checkpoint {
+            let mut c =
+                AverageCheckpoint::new(self.rig, self.windows, &current, self.last_converged.as_ref(), e.stamp_ns);
+            c.translation_candidate = candidate.map(|t| [t.x, t.y, t.z]);
+            // A full disk or a read-only folder: logged, the stage goes on (the next window
+            // tries again); the old checkpoint stays whole.
+            if let Err(err) = c.save(path) {
+                tracing::warn!("{err}");
+            }
+        }
         if let Some(path) = self.out {
             let json = serde_json::json!({ "window": self.windows, "report": report });
-            crate::cli::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes())?;
+            if let Err(err) = crate::cli::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes()) {
+                tracing::warn!("the window report was not written: {err:#}");
+            }
         }
         tracing::info!(window = self.windows, verdict = ?report.verdict, "{}", report.reason);
         status.beat(true);
@@ -189,8 +264,13 @@ impl Results<'_> {
     }
 }
 
-/// A solved window and its solve time in seconds.
-type Solved = (dstcalib::calibrate::CalibrationReport, f64);
+/// A solved window: the report, its solve time in seconds, and the solver's state after it.
+struct Solved {
+    report: dstcalib::calibrate::CalibrationReport,
+    secs: f64,
+    current: Se3,
+    candidate: Option<nalgebra::Vector3<f64>>,
+}
 
 /// Adds a frame to the collecting window (timed; a reject is counted and logged); Some when
 /// the window is full.

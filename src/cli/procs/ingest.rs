@@ -23,6 +23,11 @@ pub struct IngestArgs {
     /// Also publish the exact depth (`sim/depth`) for the simulated monocular depth.
     #[arg(long)]
     pub truth: bool,
+    /// Fault injection (`dstcalib soak`): when this file appears it is removed and the
+    /// stream's clock steps back 5 s and its seq starts over at 0, as when a sensor driver
+    /// restarts or its clock is corrected.
+    #[arg(long, hide = true)]
+    pub clock_step_file: Option<PathBuf>,
 }
 
 pub fn ingest(a: &IngestArgs) -> Result<()> {
@@ -43,6 +48,7 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
     let period = Duration::from_secs_f64(1.0 / a.rate_hz.max(0.01));
     let mut next = Instant::now();
     let mut seq = 0u64;
+    let mut clock_back_ns = 0i64;
     'play: loop {
         for i in 0..n {
             // The reader decodes (or the world renders) into its own buffers; each is copied
@@ -54,7 +60,12 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
                     continue;
                 }
             };
-            let stamp = crate::cli::bench::monotonic_ns();
+            if a.clock_step_file.as_ref().is_some_and(|p| std::fs::remove_file(p).is_ok()) {
+                clock_back_ns += 5_000_000_000;
+                seq = 0;
+                tracing::warn!("clock stepped back 5 s and seq restarted (injected fault)");
+            }
+            let stamp = crate::cli::bench::monotonic_ns() - clock_back_ns;
             let cam = f.camera;
             if f.points.len() > scans.max_slice_len || (cam.width as usize, cam.height as usize) != (w, h) {
                 status.reject(&Reject::BadInput(format!(

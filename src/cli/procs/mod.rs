@@ -82,6 +82,9 @@ struct Status {
     /// Age of the last inputs at arrival per stream (ms since ingest stamped them), for
     /// `status`.
     ages_ms: Vec<(Stream, heapless::HistoryBuffer<f32, 256>)>,
+    /// Samples whose header failed validation, per input stream (a soak's accounting of the
+    /// bad samples it sent).
+    header_rejects: std::collections::BTreeMap<&'static str, u64>,
 }
 
 impl Status {
@@ -101,6 +104,7 @@ impl Status {
             last: now - Duration::from_secs(10),
             started: now,
             ages_ms: Vec::new(),
+            header_rejects: std::collections::BTreeMap::new(),
         };
         s.beat(true);
         Ok(s)
@@ -166,6 +170,7 @@ impl Status {
                 "uptime_s": self.started.elapsed().as_secs_f64(),
                 "heartbeat_ns": crate::cli::bench::monotonic_ns(),
                 "input_age_ms": self.age_percentiles(),
+                "header_rejects": self.header_rejects,
                 "rss_kb": rss_kb(),
             });
             if let Err(e) = crate::cli::write_atomic(p, v.to_string().as_bytes()) {
@@ -189,9 +194,15 @@ fn waitset() -> Result<WaitSet<ipc::Service>> {
 }
 
 /// Sleeps until a listener fires or a second passes; false on SIGINT/SIGTERM.
+///
+/// iceoryx2 0.10 reports any EINTR of its reactor as `Interrupt` (documented as SIGINT), and
+/// epoll_wait returns EINTR after a SIGSTOP/SIGCONT even without a handler: a stage that was
+/// only paused (a debugger, a soak's SIGSTOP, a cgroup freeze) took it for Ctrl-C and exited.
+/// A real SIGINT or SIGTERM is seen by the WaitSet's own check on the next call.
 fn wait(ws: &WaitSet<ipc::Service>) -> Result<bool> {
     match ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1)) {
-        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => Ok(false),
+        Ok(WaitSetRunResult::TerminationRequest) => Ok(false),
+        Ok(WaitSetRunResult::Interrupt) => Ok(true),
         Ok(_) => Ok(true),
         Err(e) => bail!("WaitSet: {e:?}"),
     }
@@ -275,7 +286,10 @@ where
                     status.stats.skipped += 1;
                 }
             }
-            Err(e) => status.reject(&Reject::BadInput(format!("{}: {e}", sub.stream.name()))),
+            Err(e) => {
+                *status.header_rejects.entry(sub.stream.name()).or_default() += 1;
+                status.reject(&Reject::BadInput(format!("{}: {e}", sub.stream.name())));
+            }
         }
     }
     Ok(())
@@ -328,7 +342,7 @@ fn depth_header(seq: u64, stamp_ns: i64, cam: &PinholeCamera, kind: u32) -> Dept
     }
 }
 
-fn camera_of_image(h: &ImageHeader) -> Result<PinholeCamera, Reject> {
+pub(crate) fn camera_of_image(h: &ImageHeader) -> Result<PinholeCamera, Reject> {
     if h.distortion.iter().any(|&d| d != 0.0) {
         return Err(Reject::BadInput(
             "camera/image carries distortion: publish undistorted images (distortion all zero)".into(),
@@ -342,13 +356,13 @@ fn camera_of_image(h: &ImageHeader) -> Result<PinholeCamera, Reject> {
     Ok(cam)
 }
 
-fn camera_of_depth(h: &DepthHeader) -> Result<PinholeCamera, Reject> {
+pub(crate) fn camera_of_depth(h: &DepthHeader) -> Result<PinholeCamera, Reject> {
     let cam = PinholeCamera::new(h.width, h.height, h.fx, h.fy, h.cx, h.cy);
     cam.validate().map_err(|e| Reject::BadInput(format!("depth intrinsics: {e}")))?;
     Ok(cam)
 }
 
-fn image_view<'a>(h: &ImageHeader, payload: &'a [u8]) -> RgbView<'a> {
+pub(crate) fn image_view<'a>(h: &ImageHeader, payload: &'a [u8]) -> RgbView<'a> {
     RgbView::from_raw(h.width, h.height, payload).expect("validated: stride * height bytes with stride = 3 * width")
 }
 
@@ -356,6 +370,6 @@ pub fn read_init(path: &std::path::Path) -> Result<Se3> {
     dstcalib::extrinsic_file::read_extrinsic(path).context("--init")
 }
 
-fn extrinsic_se3(e: &Extrinsic) -> Se3 {
+pub(crate) fn extrinsic_se3(e: &Extrinsic) -> Se3 {
     Se3::from_quaternion_wxyz(e.quaternion_wxyz, nalgebra::Vector3::from(e.translation_m))
 }

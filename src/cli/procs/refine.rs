@@ -31,9 +31,13 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
     let mut newest: Option<Slice<DepthHeader, f32>> = None;
     while wait(&ws)? {
         if let Some(e) = estimates.latest()? {
-            if e.schema_version == SCHEMA_VERSION && (e.state == STATE_CONVERGED || e.state == STATE_DEGRADED) {
-                current = extrinsic_se3(&e);
-                extrinsic_seq = e.seq;
+            match e.validate() {
+                Ok(()) if e.state == STATE_CONVERGED || e.state == STATE_DEGRADED => {
+                    current = extrinsic_se3(&e);
+                    extrinsic_seq = e.seq;
+                }
+                Ok(()) => {}
+                Err(err) => status.reject(&Reject::BadInput(format!("calib/extrinsic: {err}"))),
             }
         }
         receive_pending(&scans, &mut status, |h, n| h.validate(n), &mut pending_scans)?;
