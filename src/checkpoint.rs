@@ -54,6 +54,9 @@ pub struct AverageCheckpoint {
     /// The estimate the next window starts from.
     pub current: StoredPose,
     pub last_converged: Option<StoredPose>,
+    /// The converged windows the published estimate is the mean of (newest last).
+    #[serde(default)]
+    pub recent_converged: Vec<StoredPose>,
     /// The last published estimate's stamp (monotonic ns), so a republished one is known.
     pub published_stamp_ns: i64,
     pub translation_candidate: Option<[f64; 3]>,
@@ -83,6 +86,7 @@ impl AverageCheckpoint {
             windows,
             current: StoredPose::of(current),
             last_converged: last_converged.map(StoredPose::of),
+            recent_converged: Vec::new(),
             published_stamp_ns: stamp_ns,
             translation_candidate: None,
             checksum: String::new(),
@@ -125,6 +129,9 @@ impl AverageCheckpoint {
         c.current.check("current")?;
         if let Some(p) = &c.last_converged {
             p.check("last_converged")?;
+        }
+        for p in &c.recent_converged {
+            p.check("recent_converged")?;
         }
         if c.translation_candidate.is_some_and(|t| t.iter().any(|v| !v.is_finite())) {
             return Err("translation_candidate is not finite".into());

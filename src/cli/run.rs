@@ -52,7 +52,7 @@ pub struct RunArgs {
     /// iceoryx2 prefix (default: unique per run).
     #[arg(long)]
     pub prefix: Option<String>,
-    /// Memory growth (the `memory` block of --json): the peak resident set of each stage in
+    /// Memory growth (the `memory` block of --json): the peak private resident set of each stage in
     /// the first this-many seconds after this many seconds, against the peak in the last
     /// this-many seconds (runs shorter than three times this report no growth).
     #[arg(long, default_value_t = 60.0)]
@@ -141,7 +141,10 @@ impl Memory {
     pub(super) fn sample(&mut self, stats: &serde_json::Value, t: f64) {
         let w = self.warmup.max(1.0);
         for (name, v) in stats.as_object().into_iter().flatten() {
-            let (Some(pid), Some(kb)) = (v["pid"].as_u64(), v["rss_kb"].as_u64()) else { continue };
+            // The private resident set (see `procs::rss_anon_kb`); the total where it is missing.
+            let (Some(pid), Some(kb)) = (v["pid"].as_u64(), v["rss_anon_kb"].as_u64().or(v["rss_kb"].as_u64())) else {
+                continue;
+            };
             let e = self.stages.entry(name.clone()).or_default();
             if e.pid != pid {
                 *e = StageMemory { pid, first_s: t, ..Default::default() };

@@ -14,7 +14,7 @@ mod depth;
 mod infer;
 mod refine;
 
-pub use average::{AverageInput, AverageStage, Window, WindowConfig};
+pub use average::{AverageInput, AverageStage, ConvergedWindows, Window, WindowConfig};
 pub use depth::{DepthInput, DepthStage};
 pub use infer::{FrameCloud, InferConfig, InferInput, InferStage};
 pub use refine::{MetricDepth, RefineInput, RefineStage};

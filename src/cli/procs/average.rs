@@ -1,7 +1,8 @@
 //! `dstcalib average`: depth/cloud + lidar/scan + camera/image -> calib/extrinsic.
 
 use super::*;
-use dstcalib::checkpoint::AverageCheckpoint;
+use dstcalib::checkpoint::{AverageCheckpoint, StoredPose};
+use dstcalib::stages::ConvergedWindows;
 
 #[derive(Debug, Args)]
 pub struct AverageArgs {
@@ -94,6 +95,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
         init,
         windows: 0,
         last_converged: None,
+        recent: ConvergedWindows::default(),
     };
     if let Some(c) = &resumed {
         results.resume(c, &mut status)?;
@@ -183,7 +185,9 @@ struct Results<'a> {
     rig: &'a str,
     init: Se3,
     windows: u64,
+    /// The published estimate: the mean of the last converged windows.
     last_converged: Option<Se3>,
+    recent: ConvergedWindows,
 }
 
 impl Results<'_> {
@@ -193,6 +197,7 @@ impl Results<'_> {
     fn resume(&mut self, c: &AverageCheckpoint, status: &mut Status) -> Result<()> {
         self.windows = c.windows;
         self.last_converged = c.last_converged.map(|p| p.se3());
+        self.recent = ConvergedWindows::from_windows(c.recent_converged.iter().map(|p| p.se3()).collect());
         // At warn: the operator reading this log must see that --init was not used.
         tracing::warn!("resumed from the checkpoint after window {} (--init not used)", c.windows);
         let Some(t) = self.last_converged else { return Ok(()) };
@@ -217,10 +222,18 @@ impl Results<'_> {
         status.stats.busy_s += secs;
         self.windows += 1;
         let converged = report.verdict == Verdict::Converged;
+        let mut reason = report.reason.clone();
         if converged {
-            self.last_converged = Some(report.final_se3);
+            let jump = self.recent.push(report.final_se3);
+            self.last_converged = self.recent.mean().or(Some(report.final_se3));
+            let n = self.recent.windows().len();
+            if jump {
+                reason = format!("a change, mean reset; {reason}");
+            } else if n > 1 {
+                reason = format!("mean of {n} windows; {reason}");
+            }
         }
-        let published = if converged { report.final_se3 } else { self.last_converged.unwrap_or(self.init) };
+        let published = self.last_converged.unwrap_or(self.init);
         let v = published.translation();
         let s = &report.spread;
         let mut e = Extrinsic {
@@ -239,13 +252,14 @@ impl Results<'_> {
             frames_skipped: report.frames_skipped as u32,
             ..Default::default()
         };
-        set_reason(&mut e.reason, &report.reason);
+        set_reason(&mut e.reason, &reason);
         self.publisher.publish(e)?;
         status.stats.sent += 1;
         if let Some(path) = self.checkpoint {
             let mut c =
                 AverageCheckpoint::new(self.rig, self.windows, &current, self.last_converged.as_ref(), e.stamp_ns);
             c.translation_candidate = candidate.map(|t| [t.x, t.y, t.z]);
+            c.recent_converged = self.recent.windows().iter().map(StoredPose::of).collect();
             // A full disk or a read-only folder: logged, the stage goes on (the next window
             // tries again); the old checkpoint stays whole.
             if let Err(err) = c.save(path) {

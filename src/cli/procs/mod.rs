@@ -172,6 +172,7 @@ impl Status {
                 "input_age_ms": self.age_percentiles(),
                 "header_rejects": self.header_rejects,
                 "rss_kb": rss_kb(),
+                "rss_anon_kb": rss_anon_kb(),
             });
             if let Err(e) = crate::cli::write_atomic(p, v.to_string().as_bytes()) {
                 tracing::warn!("status file {}: {e:#}", p.display());
@@ -187,6 +188,17 @@ pub fn rss_kb() -> Option<u64> {
     // SAFETY: sysconf has no preconditions.
     let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
     Some(pages * page.max(1) as u64 / 1024)
+}
+
+/// The private (anonymous) part of the resident set, KiB (`RssAnon` of /proc/self/status):
+/// the heap and stacks, what a leak grows. The total also counts the shared-memory pages the
+/// process has touched (`RssShmem`), which rise as a subscriber reads samples from slots of
+/// the publishers' preallocated pools it had not read before (after a backlog, say) and are
+/// bounded by those pools: not a leak, and not this process's to free.
+pub fn rss_anon_kb() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("RssAnon:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }
 
 fn waitset() -> Result<WaitSet<ipc::Service>> {
