@@ -11,7 +11,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 SECONDS_PER_TARGET="${1:-600}"
 shift || true
-ALL=(kitti_calib kitti_bin pcd lzf nuscenes_json rig_toml deploy_toml model_card ipc_headers)
+ALL=(kitti_calib kitti_bin pcd lzf nuscenes_json rig_toml deploy_toml model_card ipc_headers init_file)
 TARGETS=("${@:-${ALL[@]}}")
 [ ${#TARGETS[@]} -gt 0 ] || TARGETS=("${ALL[@]}")
 DATA="${DSTCALIB_DATA:-$(cd ../.. && pwd)/shared/data}"

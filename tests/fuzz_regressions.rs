@@ -77,6 +77,9 @@ fn the_other_seeds_parse() {
     for rig in seeds("rig_toml") {
         dstcalib::synth::Rig::parse("rig.toml", std::str::from_utf8(&rig).unwrap()).expect("rig seed");
     }
+    for init in seeds("init_file") {
+        dstcalib::extrinsic_file::parse_extrinsic("init.txt", std::str::from_utf8(&init).unwrap()).expect("init seed");
+    }
     let card = String::from_utf8(one("model_card")).unwrap();
     dstcalib::depth::ModelCard::parse(Path::new("m"), &card).expect("card seed");
 }

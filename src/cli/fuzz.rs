@@ -26,6 +26,7 @@ pub const TARGETS: &[(&str, Target)] = &[
     ("deploy_toml", deploy_toml),
     ("model_card", model_card),
     ("ipc_headers", ipc_headers),
+    ("init_file", init_file),
 ];
 
 /// Runs the target called `name` on `data`; false if there is no such target.
@@ -99,6 +100,14 @@ pub fn deploy_toml(data: &[u8]) {
             let _ = d.stage_args(stage, Path::new("run"), Path::new("init.txt"));
         }
         let _ = super::launch::deploy_toml(&d);
+    }
+}
+
+/// An extrinsic file (`--init`, a deploy's `init`): 4x4 or 3x4 rows; a valid one must give a
+/// finite transform.
+pub fn init_file(data: &[u8]) {
+    if let Ok(t) = dstcalib::extrinsic_file::parse_extrinsic("init.txt", &text(data)) {
+        assert!(t.to_rows().iter().flatten().all(|v| v.is_finite()), "an accepted extrinsic file is not finite");
     }
 }
 
@@ -241,6 +250,11 @@ pub fn seeds(name: &str) -> Vec<Vec<u8>> {
             s(include_str!("../../deploy/external-stack.toml")),
         ],
         "model_card" => vec![s(include_str!("../../tests/fixtures/pydnet_card.toml"))],
+        "init_file" => vec![
+            s("0 -1 0 0.06\n0 0 -1 -0.08\n1 0 0 -0.27\n0 0 0 1\n"),
+            s("0, -1, 0, 0.06, 0, 0, -1, -0.08, 1, 0, 0, -0.27\n"),
+            s(r#"{"camera_from_lidar": {"matrix": [[0,-1,0,0.06],[0,0,-1,-0.08],[1,0,0,-0.27],[0,0,0,1]]}}"#),
+        ],
         "ipc_headers" => {
             let scan = ScanHeader { schema_version: SCHEMA_VERSION, point_count: 100, ..Default::default() };
             let image = ImageHeader {
