@@ -35,8 +35,9 @@ impl StoredPose {
         if !(n.is_finite() && (n - 1.0).abs() <= 1e-6) {
             return Err(format!("{what}: quaternion {q:?} is not a finite unit quaternion"));
         }
-        if self.translation_m.iter().any(|v| !v.is_finite() || v.abs() > 100.0) {
-            return Err(format!("{what}: translation {:?} m is not finite or beyond 100 m", self.translation_m));
+        let max = ipc_schemas::MAX_EXTRINSIC_TRANSLATION_M;
+        if self.translation_m.iter().any(|v| !v.is_finite() || v.abs() > max) {
+            return Err(format!("{what}: translation {:?} m is not finite or beyond {max} m", self.translation_m));
         }
         Ok(())
     }

@@ -16,7 +16,7 @@ mod qos;
 mod validate;
 
 pub use qos::{Qos, Stream, PENDING_FRAMES, STREAMS};
-pub use validate::HeaderError;
+pub use validate::{HeaderError, MAX_EXTRINSIC_TRANSLATION_M};
 
 /// Version of the wire contract. Checked when a service is opened (type names end in `/v1`)
 /// and on every sample.
