@@ -19,6 +19,7 @@ pub mod diffmap;
 pub mod extrinsic_file;
 pub mod geometry;
 pub mod metrics;
+pub mod nn;
 pub mod overlay;
 pub mod pipeline;
 pub mod pose;

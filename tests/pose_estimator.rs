@@ -33,9 +33,21 @@ fn pose_estimator_converges_with_true_depth() {
         // PE_BETA / PE_TRUNC let a developer measure other variants (issue 4 note).
         let beta: f64 = std::env::var("PE_BETA").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
         let trunc: f32 = std::env::var("PE_TRUNC").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
-        let cfg = PeConfig { truncate_m: Some(trunc), translation_prior: 0.0, beta, ..Default::default() };
+        // PE_BUDGET / PE_TOL: the correspondence budget and the step tolerance (issue 8).
+        let budget: usize = std::env::var("PE_BUDGET").ok().and_then(|v| v.parse().ok()).unwrap_or(4096);
+        let tol: f64 = std::env::var("PE_TOL").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-5);
+        let cfg = PeConfig {
+            truncate_m: Some(trunc),
+            translation_prior: 0.0,
+            beta,
+            max_correspondences: budget,
+            step_tolerance: tol,
+            ..Default::default()
+        };
         eprintln!("loss at GT {:.4}", dstcalib::pose::window_loss(&frames, &gt, &gt.translation(), &cfg));
+        let t0 = std::time::Instant::now();
         let r = estimate(&frames, &init, &cfg);
+        eprintln!("estimate: {:.0} ms", t0.elapsed().as_secs_f64() * 1e3);
         let before = extrinsic_error(&init, &gt);
         let after = extrinsic_error(&r.camera_from_lidar, &gt);
         eprintln!(

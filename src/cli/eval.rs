@@ -47,6 +47,12 @@ pub struct EvalArgs {
     /// wrong initial translation and bends the rotation to fit it).
     #[arg(long, default_value_t = 0.0)]
     pub translation_prior: f64,
+    /// The pose estimator's correspondences per direction and frame (0: all; issue 8).
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().max_correspondences)]
+    pub pe_correspondences: usize,
+    /// The pose estimator stops once a step is below this (radians and metres).
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().step_tolerance)]
+    pub pe_tolerance: f64,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -109,6 +115,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let frames: Vec<usize> = (0..source.len().min(args.window)).collect();
     let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
     opts.pe.translation_prior = args.translation_prior;
+    opts.pe.max_correspondences = args.pe_correspondences;
+    opts.pe.step_tolerance = args.pe_tolerance;
     let bar = ProgressBar::new(args.trials as u64);
     bar.set_style(
         ProgressStyle::with_template("eval {bar:30} {pos}/{len} trials, {elapsed} ({eta} left) {msg}")

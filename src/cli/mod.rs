@@ -45,7 +45,8 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Write a synthetic recording (KITTI raw layout) from a rig preset.
     Synth(synth::SynthArgs),
-    /// Benchmarks: `bench ipc` (iceoryx2 against a copying Unix socket).
+    /// Benchmarks: the per-frame budget (networks on tract against onnxruntime, every stage,
+    /// the pipeline end to end, the iceoryx2 hop); `bench ipc` runs only the hop.
     Bench(bench::BenchArgs),
     /// The pipeline on a synthetic stream under injected faults (kill -9, SIGSTOP, dead
     /// publishers and subscribers, a read-only run folder, a clock step, malformed samples),

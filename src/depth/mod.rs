@@ -6,5 +6,7 @@ mod runner;
 mod source;
 
 pub use card::{ColourOrder, InputContract, Layout, ModelCard, ModelCardError, OutputContract, OutputKind, Resize};
-pub use runner::{normalise_relative, upsample_bilinear, DepthModel, DepthModelError, RelativeDepth};
+pub use runner::{
+    clear_upper_vector_state, normalise_relative, upsample_bilinear, DepthModel, DepthModelError, RelativeDepth,
+};
 pub use source::{DepthSource, DepthSourceError};

@@ -26,6 +26,13 @@ impl CameraCloud {
         self.tree.query(p).nearest_one::<SquaredEuclidean<f32>>().execute().item as usize
     }
 
+    /// Index of the nearest point of Q to `p` and its squared distance.
+    #[inline]
+    pub fn nearest_one(&self, p: &[f32; 3]) -> (usize, f32) {
+        let nn = self.tree.query(p).nearest_one::<SquaredEuclidean<f32>>().execute();
+        (nn.item as usize, nn.distance)
+    }
+
     /// Squared distance from `p` to its nearest neighbour in Q.
     pub fn nearest_sq(&self, p: &[f32; 3]) -> f32 {
         self.tree.query(p).nearest_one::<SquaredEuclidean<f32>>().execute().distance

@@ -29,11 +29,36 @@ pub struct PeConfig {
     pub max_iterations: usize,
     /// LiDAR points farther than this are not used, metres.
     pub max_depth_m: f32,
+    /// At most this many correspondences per direction and frame (an even stride over P̂ and
+    /// over Q; 0: all). The backward queries still search all of P̂. Both terms are means, so
+    /// a stride estimates the same loss with a fraction of the queries (~8k P̂, ~29k Q points
+    /// on a KITTI-like frame). `eval --source synth:kitti-left,seed=1 --depth simulated:good
+    /// --init-range 3,0.1 --trials 8 --window 10 --seed 10`, mean e_r / e_t: all 0.244° /
+    /// 0.180 m at 0.69 s per frame; 8192: 0.233° / 0.181 m, 0.42 s; 4096: 0.278° / 0.127 m,
+    /// 0.27 s (BENCHMARKS.md, issue 8). Default 0: with 8192 the CI soak (tests/soak.rs)
+    /// confirmed translations that moved e_t from 0.016 m to 0.037 m in the stream, which all
+    /// correspondences never did there; the translation confirmation is too weak a guard for a
+    /// noisier estimator (issue 4).
+    pub max_correspondences: usize,
+    /// Stop once a step turns by less than this (radians) and moves by less than this (metres).
+    pub step_tolerance: f64,
+    /// Threads over the window's frames (1: the calling thread only).
+    pub threads: usize,
 }
 
 impl Default for PeConfig {
     fn default() -> Self {
-        Self { alpha: 0.5, beta: 0.5, truncate_m: None, translation_prior: 1.0, max_iterations: 30, max_depth_m: 60.0 }
+        Self {
+            alpha: 0.5,
+            beta: 0.5,
+            truncate_m: None,
+            translation_prior: 1.0,
+            max_iterations: 30,
+            max_depth_m: 60.0,
+            max_correspondences: 0,
+            step_tolerance: 1e-5,
+            threads: 1,
+        }
     }
 }
 
@@ -74,65 +99,165 @@ pub fn window_loss(frames: &[PeFrame], t: &Se3, t_init: &Vector3<f64>, cfg: &PeC
     total / used as f64 + cfg.translation_prior * (t.translation() - t_init).norm_squared()
 }
 
-/// Minimises the window loss from `init`.
+/// Sums of one side's correspondences (p, q) with weights w, e = p - q, from which the
+/// Gauss-Newton system of `Σ w |exp(ξ) p - q|²` follows in closed form: with
+/// J = [I | -[p]x], JᵀJ = [[I, -[p]x], [[p]x, |p|²I - ppᵀ]] and Jᵀe = [e; p x e]. Thirty
+/// multiply-adds per correspondence instead of the 3x6 matrix products.
+#[derive(Debug, Clone, Copy, Default)]
+struct NormalSums {
+    w: f64,
+    p: Vector3<f64>,
+    ppt: Matrix3<f64>,
+    pp: f64,
+    e: Vector3<f64>,
+    pxe: Vector3<f64>,
+}
+
+impl NormalSums {
+    #[inline]
+    fn add(&mut self, p: &[f32; 3], q: &[f32; 3], w: f64) {
+        let p = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let e = p - Vector3::new(f64::from(q[0]), f64::from(q[1]), f64::from(q[2]));
+        self.w += w;
+        self.p += w * p;
+        self.ppt += w * p * p.transpose();
+        self.pp += w * p.norm_squared();
+        self.e += w * e;
+        self.pxe += w * p.cross(&e);
+    }
+
+    /// Adds this side's system, scaled by `s`, to (h, g).
+    fn add_to(&self, s: f64, h: &mut Matrix6<f64>, g: &mut Vector6<f64>) {
+        let px = skew(&self.p);
+        let mut blk = Matrix6::<f64>::zeros();
+        blk.fixed_view_mut::<3, 3>(0, 0).copy_from(&(Matrix3::identity() * self.w));
+        blk.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-px));
+        blk.fixed_view_mut::<3, 3>(3, 0).copy_from(&px);
+        blk.fixed_view_mut::<3, 3>(3, 3).copy_from(&(Matrix3::identity() * self.pp - self.ppt));
+        *h += s * blk;
+        g.fixed_rows_mut::<3>(0).axpy(s, &self.e, 1.0);
+        g.fixed_rows_mut::<3>(3).axpy(s, &self.pxe, 1.0);
+    }
+}
+
+struct Linearised {
+    loss: f64,
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+    used: usize,
+}
+
+/// Chamfer sums of a run of frames: (loss total, h, g, frames used).
+fn frames_terms(
+    frames: &[PeFrame],
+    t: &Se3,
+    cfg: &PeConfig,
+    buf: &mut Vec<[f32; 3]>,
+) -> (f64, Matrix6<f64>, Vector6<f64>, usize) {
+    let cap32 = cfg.truncate_m.map_or(f32::INFINITY, |v| v * v);
+    let mut h = Matrix6::<f64>::zeros();
+    let mut g = Vector6::<f64>::zeros();
+    let mut total = 0.0;
+    let mut used = 0usize;
+    for f in frames {
+        points_in_view(&f.lidar, t, &f.camera, cfg.max_depth_m, buf);
+        if buf.is_empty() {
+            continue;
+        }
+        let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(buf) else { continue };
+        used += 1;
+        // Forward: each p in P̂ to its nearest q; backward: each q to its nearest p (strided
+        // down to the correspondence budget).
+        let stride =
+            |n: usize| if cfg.max_correspondences == 0 { 1 } else { n.div_ceil(cfg.max_correspondences).max(1) };
+        let (fs, bs) = (stride(buf.len()), stride(f.cloud.points.len()));
+        let (nf, nb) = (buf.len().div_ceil(fs), f.cloud.points.len().div_ceil(bs));
+        let (mut fwd, mut bwd) = (NormalSums::default(), NormalSums::default());
+        let mut fwd_loss = 0.0f64;
+        for p in buf.iter().step_by(fs) {
+            let nn = f.cloud.nearest_one(p);
+            fwd_loss += f64::from(nn.1.min(cap32));
+            if nn.1 <= cap32 {
+                fwd.add(p, &f.cloud.points[nn.0], 1.0);
+            }
+        }
+        let mut bwd_loss = 0.0f64;
+        for q in f.cloud.points.iter().step_by(bs) {
+            let nn = tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
+            bwd_loss += f64::from(nn.distance.min(cap32));
+            if nn.distance <= cap32 {
+                bwd.add(&buf[nn.item as usize], q, 1.0);
+            }
+        }
+        let (wf, wb) = (cfg.alpha / nf as f64, cfg.beta / nb as f64);
+        total += wf * fwd_loss + wb * bwd_loss;
+        fwd.add_to(wf, &mut h, &mut g);
+        bwd.add_to(wb, &mut h, &mut g);
+    }
+    (total, h, g, used)
+}
+
+/// The window at pose `t`: its loss (as [`window_loss`]) and the Gauss-Newton system of the
+/// Chamfer terms, from one set of nearest-neighbour queries per frame.
+fn linearise(
+    frames: &[PeFrame],
+    t: &Se3,
+    t_init: &Vector3<f64>,
+    cfg: &PeConfig,
+    buf: &mut Vec<[f32; 3]>,
+) -> Linearised {
+    let threads = cfg.threads.clamp(1, frames.len().max(1));
+    let (total, mut h, mut g, used) = if threads == 1 {
+        frames_terms(frames, t, cfg, buf)
+    } else {
+        // Frames are independent: contiguous runs on scoped threads, summed in order.
+        let chunk = frames.len().div_ceil(threads);
+        std::thread::scope(|s| {
+            let handles: Vec<_> =
+                frames.chunks(chunk).map(|run| s.spawn(move || frames_terms(run, t, cfg, &mut Vec::new()))).collect();
+            handles
+                .into_iter()
+                .map(|j| j.join().expect("a pose-estimator thread panicked"))
+                .fold((0.0, Matrix6::zeros(), Vector6::zeros(), 0), |acc, x| {
+                    (acc.0 + x.0, acc.1 + x.1, acc.2 + x.2, acc.3 + x.3)
+                })
+        })
+    };
+    if used == 0 {
+        return Linearised { loss: f64::INFINITY, h, g, used };
+    }
+    let n = used as f64;
+    h /= n;
+    g /= n;
+    // Translation prior λ|t - t0|²: t' = t + v + ω x t, so J = [I | -[t]x].
+    let tt = t.translation();
+    let mut jp = nalgebra::Matrix3x6::<f64>::zeros();
+    jp.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
+    jp.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&tt)));
+    h += cfg.translation_prior * jp.transpose() * jp;
+    g += cfg.translation_prior * jp.transpose() * (tt - t_init);
+    let loss = total / n + cfg.translation_prior * (tt - t_init).norm_squared();
+    Linearised { loss, h, g, used }
+}
+
+/// Minimises the window loss from `init` by Levenberg-Marquardt. One pass over the window's
+/// correspondences per tried step: the pass that scores a candidate also linearises there, so
+/// an accepted step needs no second pass. The losses in the result are on the estimator's
+/// correspondence sample ([`PeConfig::max_correspondences`]); [`window_loss`] uses all.
 pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
     let t_init = init.translation();
     let mut t = *init;
-    let loss_initial = window_loss(frames, &t, &t_init, cfg);
-    let mut loss = loss_initial;
-    let mut mu = 1e-3;
     let mut buf = Vec::new();
+    let mut at = linearise(frames, &t, &t_init, cfg, &mut buf);
+    let loss_initial = at.loss;
+    let mut mu = 1e-3;
     let mut iterations = 0;
-    let cap = cfg.truncate_m.map_or(f64::INFINITY, |v| f64::from(v * v));
     for _ in 0..cfg.max_iterations {
         iterations += 1;
-        let mut h = Matrix6::<f64>::zeros();
-        let mut g = Vector6::<f64>::zeros();
-        let mut used = 0usize;
-        for f in frames {
-            points_in_view(&f.lidar, &t, &f.camera, cfg.max_depth_m, &mut buf);
-            if buf.is_empty() {
-                continue;
-            }
-            used += 1;
-            let mut add = |p: &[f32; 3], q: &[f32; 3], w: f64| {
-                let p = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-                let e = p - Vector3::new(f64::from(q[0]), f64::from(q[1]), f64::from(q[2]));
-                if e.norm_squared() > cap {
-                    return;
-                }
-                // d(exp(ξ) p)/dξ at 0 = [I | -[p]x].
-                let mut j = nalgebra::Matrix3x6::<f64>::zeros();
-                j.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
-                j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&p)));
-                h += w * j.transpose() * j;
-                g += w * j.transpose() * e;
-            };
-            let wf = cfg.alpha / buf.len() as f64;
-            for p in &buf {
-                let nn = f.cloud.nearest(p);
-                add(p, &f.cloud.points[nn], wf);
-            }
-            let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&buf) else { continue };
-            let wb = cfg.beta / f.cloud.points.len() as f64;
-            for q in &f.cloud.points {
-                let nn = tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute().item as usize;
-                add(&buf[nn], q, wb);
-            }
-        }
-        if used == 0 {
+        if at.used == 0 {
             break;
         }
-        let n = used as f64;
-        h /= n;
-        g /= n;
-        // Translation prior λ|t - t0|²: t' = t + v + ω x t, so J = [I | -[t]x].
-        let tt = t.translation();
-        let mut jp = nalgebra::Matrix3x6::<f64>::zeros();
-        jp.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
-        jp.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&tt)));
-        h += cfg.translation_prior * jp.transpose() * jp;
-        g += cfg.translation_prior * jp.transpose() * (tt - t_init);
+        let (h, g) = (at.h, at.g);
         // Levenberg-Marquardt: damp, accept only a decrease.
         let mut accepted = false;
         for _ in 0..8 {
@@ -142,15 +267,26 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
             }
             let Some(xi) = damped.lu().solve(&(-g)) else { break };
             let candidate = apply_left(&xi, &t);
-            let l = window_loss(frames, &candidate, &t_init, cfg);
-            if l < loss {
-                let small = xi.norm() < 1e-7;
+            let next = linearise(frames, &candidate, &t_init, cfg, &mut buf);
+            tracing::trace!(
+                iterations,
+                mu,
+                step_rad = xi.fixed_rows::<3>(3).norm(),
+                step_m = xi.fixed_rows::<3>(0).norm(),
+                loss = at.loss,
+                candidate = next.loss,
+                "pose estimator step"
+            );
+            if next.loss < at.loss {
+                let small = (xi.norm() < 1e-7)
+                    || (xi.fixed_rows::<3>(0).norm() < cfg.step_tolerance
+                        && xi.fixed_rows::<3>(3).norm() < cfg.step_tolerance);
                 t = candidate;
-                loss = l;
+                at = next;
                 mu = (mu * 0.3).max(1e-7);
                 accepted = true;
                 if small {
-                    return PeResult { camera_from_lidar: t, loss_initial, loss_final: loss, iterations };
+                    return PeResult { camera_from_lidar: t, loss_initial, loss_final: at.loss, iterations };
                 }
                 break;
             }
@@ -160,7 +296,7 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
             break;
         }
     }
-    PeResult { camera_from_lidar: t, loss_initial, loss_final: loss, iterations }
+    PeResult { camera_from_lidar: t, loss_initial, loss_final: at.loss, iterations }
 }
 
 /// Coarse rotation search: evaluates rotations of `init` on a grid of yaw, pitch and roll
@@ -191,4 +327,171 @@ pub fn coarse_rotation_search(
         }
     }
     best.1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Perturbation;
+    use rand::{Rng, SeedableRng};
+
+    // The estimator as it was before the one-pass linearisation (issue 8): a Gauss-Newton
+    // system from 3x6 Jacobians at the iterate, then a separate loss pass per candidate.
+    fn estimate_two_pass(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
+        let t_init = init.translation();
+        let mut t = *init;
+        let loss_initial = window_loss(frames, &t, &t_init, cfg);
+        let mut loss = loss_initial;
+        let mut mu = 1e-3;
+        let mut buf = Vec::new();
+        let mut iterations = 0;
+        let cap = cfg.truncate_m.map_or(f64::INFINITY, |v| f64::from(v * v));
+        for _ in 0..cfg.max_iterations {
+            iterations += 1;
+            let mut h = Matrix6::<f64>::zeros();
+            let mut g = Vector6::<f64>::zeros();
+            let mut used = 0usize;
+            for f in frames {
+                points_in_view(&f.lidar, &t, &f.camera, cfg.max_depth_m, &mut buf);
+                if buf.is_empty() {
+                    continue;
+                }
+                used += 1;
+                let mut add = |p: &[f32; 3], q: &[f32; 3], w: f64| {
+                    let p = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+                    let e = p - Vector3::new(f64::from(q[0]), f64::from(q[1]), f64::from(q[2]));
+                    if e.norm_squared() > cap {
+                        return;
+                    }
+                    // d(exp(ξ) p)/dξ at 0 = [I | -[p]x].
+                    let mut j = nalgebra::Matrix3x6::<f64>::zeros();
+                    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
+                    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&p)));
+                    h += w * j.transpose() * j;
+                    g += w * j.transpose() * e;
+                };
+                let wf = cfg.alpha / buf.len() as f64;
+                for p in &buf {
+                    let nn = f.cloud.nearest(p);
+                    add(p, &f.cloud.points[nn], wf);
+                }
+                let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&buf) else { continue };
+                let wb = cfg.beta / f.cloud.points.len() as f64;
+                for q in &f.cloud.points {
+                    let nn = tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute().item as usize;
+                    add(&buf[nn], q, wb);
+                }
+            }
+            if used == 0 {
+                break;
+            }
+            let n = used as f64;
+            h /= n;
+            g /= n;
+            // Translation prior λ|t - t0|²: t' = t + v + ω x t, so J = [I | -[t]x].
+            let tt = t.translation();
+            let mut jp = nalgebra::Matrix3x6::<f64>::zeros();
+            jp.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
+            jp.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&tt)));
+            h += cfg.translation_prior * jp.transpose() * jp;
+            g += cfg.translation_prior * jp.transpose() * (tt - t_init);
+            // Levenberg-Marquardt: damp, accept only a decrease.
+            let mut accepted = false;
+            for _ in 0..8 {
+                let mut damped = h;
+                for k in 0..6 {
+                    damped[(k, k)] += mu * h[(k, k)].max(1e-9);
+                }
+                let Some(xi) = damped.lu().solve(&(-g)) else { break };
+                let candidate = apply_left(&xi, &t);
+                let l = window_loss(frames, &candidate, &t_init, cfg);
+                if l < loss {
+                    let small = xi.norm() < 1e-7;
+                    t = candidate;
+                    loss = l;
+                    mu = (mu * 0.3).max(1e-7);
+                    accepted = true;
+                    if small {
+                        return PeResult { camera_from_lidar: t, loss_initial, loss_final: loss, iterations };
+                    }
+                    break;
+                }
+                mu *= 10.0;
+            }
+            if !accepted {
+                break;
+            }
+        }
+        PeResult { camera_from_lidar: t, loss_initial, loss_final: loss, iterations }
+    }
+
+    /// Three frames of a box-shaped scene: LiDAR points on the walls and floor, Q the same
+    /// surfaces sampled elsewhere (in the camera frame at the truth).
+    fn frames(truth: &Se3, seed: u64) -> Vec<PeFrame> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let camera = PinholeCamera::new(640, 240, 300.0, 300.0, 320.0, 120.0);
+        (0..3)
+            .map(|k| {
+                let mut surface = |n: usize| -> Vec<[f32; 3]> {
+                    (0..n)
+                        .map(|i| {
+                            let (a, b): (f32, f32) = (rng.gen_range(-1.0..1.0), rng.gen_range(0.0..1.0));
+                            match i % 3 {
+                                0 => [-4.0 - k as f32, 2.0 * a, 5.0 + 20.0 * b],
+                                1 => [4.0 * a, 1.6, 5.0 + 20.0 * b],
+                                _ => [6.0 * a, -2.0 + 3.0 * b, 25.0 + 0.5 * k as f32],
+                            }
+                        })
+                        .collect()
+                };
+                let q = surface(3000);
+                let inv = truth.inverse();
+                let lidar = surface(4000)
+                    .into_iter()
+                    .map(|p| {
+                        let v = inv.transform_point(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])));
+                        PointXYZI::new(v.x as f32, v.y as f32, v.z as f32, 0.0)
+                    })
+                    .collect();
+                PeFrame { lidar, cloud: CameraCloud::new(q).unwrap(), camera }
+            })
+            .collect()
+    }
+
+    /// Differential: the one-pass estimator takes the same steps as the two-pass one (catches
+    /// a sign or block error in the closed-form normal equations, or a loss that differs from
+    /// [`window_loss`]).
+    #[test]
+    fn one_pass_estimator_matches_the_two_pass_reference() {
+        let truth =
+            Perturbation { yaw_deg: 1.0, pitch_deg: -2.0, roll_deg: 0.5, translation_m: [0.1, -0.2, 0.05] }.to_se3();
+        for (seed, prior) in [(1u64, 0.0), (2, 1.0)] {
+            let fr = frames(&truth, seed);
+            let init = Perturbation { yaw_deg: 2.0, pitch_deg: 1.0, roll_deg: -1.0, translation_m: [0.2, 0.1, -0.1] }
+                .to_se3()
+                * truth;
+            // All correspondences and the old stopping rule: the two must take the same steps.
+            let cfg = PeConfig {
+                truncate_m: Some(1.0),
+                translation_prior: prior,
+                max_iterations: 12,
+                max_correspondences: 0,
+                step_tolerance: 0.0,
+                ..Default::default()
+            };
+            let a = estimate(&fr, &init, &cfg);
+            let b = estimate_two_pass(&fr, &init, &cfg);
+            assert_eq!(a.iterations, b.iterations, "seed {seed}");
+            assert!((a.loss_initial - b.loss_initial).abs() < 1e-9 * b.loss_initial.max(1.0), "seed {seed}");
+            assert!((a.loss_final - b.loss_final).abs() < 1e-7 * b.loss_final.max(1.0), "seed {seed}: {a:?} {b:?}");
+            let d = a.camera_from_lidar.inverse() * b.camera_from_lidar;
+            assert!(d.translation().norm() < 1e-6 && d.rotation().angle() < 1e-7, "seed {seed}: {a:?} vs {b:?}");
+            assert!(a.loss_final < a.loss_initial);
+            // Frames on two threads: the same steps (sums in another order).
+            let c = estimate(&fr, &init, &PeConfig { threads: 2, ..cfg });
+            assert_eq!(a.iterations, c.iterations, "seed {seed}");
+            let d = a.camera_from_lidar.inverse() * c.camera_from_lidar;
+            assert!(d.translation().norm() < 1e-9 && d.rotation().angle() < 1e-9, "seed {seed}: {a:?} vs {c:?}");
+        }
+    }
 }

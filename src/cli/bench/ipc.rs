@@ -2,8 +2,9 @@
 //! iceoryx2 (event-driven: the subscriber sleeps on a WaitSet), against a Unix-domain socket
 //! that copies the same bytes. One invocation; the subscriber is this binary started again.
 
+use super::monotonic_ns;
 use anyhow::{bail, Context};
-use clap::{Args, Subcommand, ValueEnum};
+use clap::{Args, ValueEnum};
 use dstcalib::transport::ipc::IpcNode;
 use iceoryx2::prelude::*;
 use ipc_schemas::{ImageHeader, Stream};
@@ -11,21 +12,6 @@ use std::io::{BufRead, BufReader, Read, Write};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Duration;
-
-#[derive(Debug, Args)]
-pub struct BenchArgs {
-    #[command(subcommand)]
-    pub what: BenchWhat,
-}
-
-#[derive(Debug, Subcommand)]
-pub enum BenchWhat {
-    /// iceoryx2 hop against a copying Unix socket, 8 KB / 1 MB / 8 MB payloads.
-    Ipc(IpcArgs),
-    /// (internal) the subscribing process of `bench ipc`.
-    #[command(hide = true)]
-    IpcPeer(PeerArgs),
-}
 
 #[derive(Debug, Args)]
 pub struct IpcArgs {
@@ -61,21 +47,6 @@ pub struct PeerArgs {
 
 const WARMUP: usize = 20;
 const SIZES: [(&str, usize); 3] = [("8KB", 8 * 1024), ("1MB", 1024 * 1024), ("8MB", 8 * 1024 * 1024)];
-
-/// CLOCK_MONOTONIC in nanoseconds: the same clock in every process of the machine.
-pub fn monotonic_ns() -> i64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: clock_gettime writes into the timespec we own.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec * 1_000_000_000 + ts.tv_nsec
-}
-
-pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
-    match &args.what {
-        BenchWhat::Ipc(a) => run_ipc(a),
-        BenchWhat::IpcPeer(a) => run_peer(a),
-    }
-}
 
 #[derive(Debug, Clone, Copy, serde::Serialize)]
 struct Percentiles {
@@ -140,7 +111,8 @@ fn collect(
     Ok(v.into_iter().skip(WARMUP).collect())
 }
 
-fn run_ipc(args: &IpcArgs) -> anyhow::Result<()> {
+/// Runs the comparison, prints the table, writes `--json`; returns the JSON block.
+pub(super) fn run_ipc(args: &IpcArgs) -> anyhow::Result<serde_json::Value> {
     let count = args.samples + WARMUP;
     let pid = std::process::id();
     let interval = Duration::from_micros(args.interval_us);
@@ -210,12 +182,11 @@ fn run_ipc(args: &IpcArgs) -> anyhow::Result<()> {
     }
     let ratio = rows[2].1.p50_us / rows[0].1.p50_us;
     println!("iceoryx2 8MB/8KB p50 ratio: {ratio:.2} (flat in size: nothing is copied)");
+    let v = serde_json::json!({ "ipc": ipc, "socket": socket, "ipc_8mb_over_8kb_p50": ratio, "samples": args.samples });
     if let Some(path) = &args.json {
-        let v =
-            serde_json::json!({ "ipc": ipc, "socket": socket, "ipc_8mb_over_8kb_p50": ratio, "samples": args.samples });
         crate::cli::write_atomic(path, serde_json::to_string_pretty(&v)?.as_bytes())?;
     }
-    Ok(())
+    Ok(v)
 }
 
 fn tempfile_dir() -> anyhow::Result<PathBuf> {
@@ -224,7 +195,7 @@ fn tempfile_dir() -> anyhow::Result<PathBuf> {
     Ok(dir)
 }
 
-fn run_peer(a: &PeerArgs) -> anyhow::Result<()> {
+pub(super) fn run_peer(a: &PeerArgs) -> anyhow::Result<()> {
     let mut lat = Vec::with_capacity(a.count);
     let mut stdout = std::io::stdout();
     match a.transport {

@@ -1,0 +1,159 @@
+//! Every stage's per-frame work on the synthetic stream (the embedded default: `synth:kitti-left`,
+//! simulated `good` depth), run the way the pipeline runs it, on one thread: depth, robust DAR
+//! (refine), the camera depth cloud Q (infer), the difference map in the virtual camera, the
+//! average stage's per-frame intake; then over the window: the pose estimator, the per-frame
+//! refinements and averaging, and the whole window solve.
+
+use super::median_p90;
+use dstcalib::calibrate::{CalibrateOptions, SensorFrame};
+use dstcalib::dar::DarConfig;
+use dstcalib::depth::DepthSource;
+use dstcalib::diffmap::{difference_map, DiffMapConfig};
+use dstcalib::geometry::{project_zbuffer, Perturbation, PinholeCamera, Se3, ZBuffer};
+use dstcalib::pose::{
+    average, chamfer, estimate, points_in_view, CameraCloud, FrameEstimate, PeConfig, PeFrame, Weighting,
+};
+use dstcalib::stages::{
+    rgb_view, AverageStage, DepthInput, DepthStage, InferInput, InferStage, RefineInput, RefineStage, Stage,
+};
+use ipc_schemas::PointXYZI;
+use serde_json::{json, Map, Value};
+use std::time::Instant;
+
+/// A fixed initial error of the size the issue budgets for (2° / 1.5° / 1° about the three
+/// axes, 10 / 5 / 10 cm).
+fn init_of(reference: &Se3) -> Se3 {
+    let p = Perturbation { yaw_deg: 2.0, pitch_deg: 1.5, roll_deg: -1.0, translation_m: [0.1, -0.05, 0.1] };
+    p.to_se3() * *reference
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, Value>> {
+    let source = dstcalib::sources::open_source(&format!("synth:kitti-left,frames={frames}"), None)?;
+    let mut opts = CalibrateOptions::default();
+    opts.pe.threads = threads;
+    let mut depth = DepthStage::new(DepthSource::simulated("simulated:good", 0)?);
+    let mut refine = RefineStage::new(DarConfig::default());
+    let mut infer = InferStage::new(opts.infer_config());
+    let vc = PinholeCamera::virtual_camera();
+    let (mut ldp, mut cdp) = (ZBuffer::for_camera(&vc), ZBuffer::for_camera(&vc));
+    let mut diff = vec![0.0f32; 3 * (vc.width * vc.height) as usize];
+    let dcfg = DiffMapConfig::default();
+    let mut t_depth = Vec::new();
+    let mut t_dar = Vec::new();
+    let mut t_cloud = Vec::new();
+    let mut t_diff = Vec::new();
+    let mut t_push = Vec::new();
+    let mut pe_frames = Vec::new();
+    let mut avg: Option<AverageStage> = None;
+    let mut init = Se3::identity();
+    let bar = indicatif::ProgressBar::new(frames as u64).with_message("stages on synthetic frames");
+    for i in 0..frames {
+        let f = SensorFrame::load(source.as_ref(), i)?;
+        if i == 0 {
+            let reference = f.reference.ok_or_else(|| anyhow::anyhow!("the synthetic stream has no reference"))?;
+            init = init_of(&reference);
+            avg = Some(AverageStage::new(opts.window_config(frames), init, source.describe(), "simulated:good".into()));
+        }
+        let fail = |what: &str, e: dstcalib::stages::Reject| anyhow::anyhow!("frame {i}, {what}: {e}");
+        let t = Instant::now();
+        let rel = depth
+            .process(DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() })
+            .map_err(|e| fail("depth", e))?
+            .ok_or_else(|| anyhow::anyhow!("frame {i}: no depth"))?;
+        t_depth.push(ms(t));
+        let t = Instant::now();
+        let metric = refine
+            .process(RefineInput {
+                seq: f.seq,
+                points: &f.points,
+                camera: &f.camera,
+                relative: &rel.values,
+                camera_from_lidar: init,
+            })
+            .map_err(|e| fail("refine", e))?
+            .ok_or_else(|| anyhow::anyhow!("frame {i}: no metric depth"))?;
+        t_dar.push(ms(t));
+        let t = Instant::now();
+        let cloud = infer
+            .process(InferInput::of(&metric, &f.camera))
+            .map_err(|e| fail("infer", e))?
+            .ok_or_else(|| anyhow::anyhow!("frame {i}: no cloud"))?;
+        t_cloud.push(ms(t));
+        let q: &[PointXYZI] = cloud.cloud.as_deref().map_err(|e| anyhow::anyhow!("frame {i}: {e}"))?;
+        // The single-branch network's input: LDP = P at T_init and CDP = Q at identity, both
+        // in the virtual camera, then D.
+        let t = Instant::now();
+        project_zbuffer(&f.points, &init, &vc, &mut ldp);
+        project_zbuffer(q, &Se3::identity(), &vc, &mut cdp);
+        difference_map(&ldp.depth_m, &cdp.depth_m, &dcfg, &mut diff);
+        t_diff.push(ms(t));
+        std::hint::black_box(&diff);
+        let avg = avg.as_mut().expect("set at frame 0");
+        let t = Instant::now();
+        avg.push(f.average_input(&cloud)).map_err(|e| fail("average", e))?;
+        t_push.push(ms(t));
+        let camera_cloud = CameraCloud::new(q.iter().map(|p| [p.x, p.y, p.z]).collect())
+            .ok_or_else(|| anyhow::anyhow!("frame {i}: empty Q"))?;
+        pe_frames.push(PeFrame {
+            lidar: f.points.iter().step_by(opts.lidar_stride).copied().collect(),
+            cloud: camera_cloud,
+            camera: f.camera,
+        });
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let mut out = Map::new();
+    for (key, v) in [
+        ("depth_default_ms", &mut t_depth),
+        ("dar_ms", &mut t_dar),
+        ("cloud_ms", &mut t_cloud),
+        ("diffmap_ms", &mut t_diff),
+        ("window_push_ms", &mut t_push),
+    ] {
+        let (m, p90) = median_p90(v);
+        out.insert(key.into(), json!(m));
+        out.insert(key.replace("_ms", "_p90_ms"), json!(p90));
+    }
+    out.insert("depth_default".into(), json!("simulated:good"));
+
+    // The window: the pose estimator over all frames, then per-frame refinements from its
+    // result (what the average stage does), then the top-x average.
+    eprintln!("bench: pose estimator over {frames} frames ...");
+    let pe: PeConfig = opts.pe;
+    let t = Instant::now();
+    let window = estimate(&pe_frames, &init, &pe);
+    let pe_window = ms(t);
+    let t = Instant::now();
+    let per_frame = PeConfig { max_iterations: 8, ..pe };
+    let mut estimates = Vec::new();
+    let mut buf = Vec::new();
+    for f in &pe_frames {
+        let r = estimate(std::slice::from_ref(f), &window.camera_from_lidar, &per_frame);
+        points_in_view(&f.lidar, &r.camera_from_lidar, &f.camera, pe.max_depth_m, &mut buf);
+        if let Some(c) = chamfer(&buf, &f.cloud, pe.alpha, pe.beta, pe.truncate_m) {
+            estimates.push(FrameEstimate { camera_from_lidar: r.camera_from_lidar, score: (-c).exp() });
+        }
+    }
+    let pe_per_frame = ms(t);
+    let t = Instant::now();
+    let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
+    let averaging = ms(t);
+    std::hint::black_box(averaged);
+    out.insert("pe_update_ms".into(), json!(pe_window + pe_per_frame));
+    out.insert("pe_window_ms".into(), json!(pe_window));
+    out.insert("pe_window_iterations".into(), json!(window.iterations));
+    out.insert("pe_per_frame_refinements_ms".into(), json!(pe_per_frame));
+    out.insert("averaging_ms".into(), json!(averaging));
+    out.insert("pe_frames".into(), json!(frames));
+    eprintln!("bench: the whole window solve (estimator, averaging, rotation polish, checks, verdict) ...");
+    let mut avg = avg.expect("at least one frame");
+    let t = Instant::now();
+    let report = avg.solve();
+    out.insert("window_solve_ms".into(), json!(ms(t)));
+    out.insert("window_solve_verdict".into(), json!(format!("{:?}", report.verdict)));
+    Ok(out)
+}

@@ -1,0 +1,88 @@
+//! Any ONNX network on tract with one fixed input shape: the plan is typed, optimised and made
+//! runnable once at load (the single-branch network of issue 5 and the benchmarks use it; the
+//! depth networks have [`crate::depth::DepthModel`], which adds their pre/post-processing).
+
+use std::path::{Path, PathBuf};
+use tract_onnx::prelude::*;
+
+/// Why a network could not be loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum NetworkError {
+    #[error("loading {}: {detail}", path.display())]
+    Load { path: PathBuf, detail: String },
+    #[error("input has shape {found:?} ({len} values); the network was loaded for {expected:?}")]
+    InputShape { found: Vec<usize>, len: usize, expected: Vec<usize> },
+    #[error("running the network: {0}")]
+    Run(String),
+}
+
+/// One output of a run: its shape and values (f32, row-major).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Output {
+    pub shape: Vec<usize>,
+    pub values: Vec<f32>,
+}
+
+pub struct Network {
+    pub path: PathBuf,
+    input_shape: Vec<usize>,
+    plan: std::sync::Arc<TypedRunnableModel>,
+}
+
+impl Network {
+    /// Loads `path` with its first input fixed to `input_shape` (f32) and optimises the plan.
+    pub fn load(path: &Path, input_shape: &[usize]) -> Result<Self, NetworkError> {
+        let err = |e: TractError| NetworkError::Load { path: path.to_path_buf(), detail: format!("{e:#}") };
+        if !path.is_file() {
+            return Err(NetworkError::Load { path: path.to_path_buf(), detail: "no such file".into() });
+        }
+        let plan = tract_onnx::onnx()
+            .model_for_path(path)
+            .map_err(err)?
+            .with_input_fact(0, f32::fact(input_shape).into())
+            .map_err(err)?
+            .into_optimized()
+            .map_err(err)?
+            .into_runnable()
+            .map_err(err)?;
+        Ok(Self { path: path.to_path_buf(), input_shape: input_shape.to_vec(), plan })
+    }
+
+    pub fn input_shape(&self) -> &[usize] {
+        &self.input_shape
+    }
+
+    /// Runs the network on `data` of `shape`; another shape is refused, never reshaped.
+    pub fn run(&self, shape: &[usize], data: &[f32]) -> Result<Vec<Output>, NetworkError> {
+        if shape != self.input_shape.as_slice() || data.len() != shape.iter().product::<usize>() {
+            return Err(NetworkError::InputShape {
+                found: shape.to_vec(),
+                len: data.len(),
+                expected: self.input_shape.clone(),
+            });
+        }
+        let t = Tensor::from_shape(shape, data).map_err(|e| NetworkError::Run(format!("{e:#}")))?;
+        let out = self.plan.run(tvec!(t.into()));
+        crate::depth::clear_upper_vector_state();
+        let out = out.map_err(|e| NetworkError::Run(format!("{e:#}")))?;
+        out.iter()
+            .map(|o| {
+                let view = o.to_plain_array_view::<f32>().map_err(|e| NetworkError::Run(format!("{e:#}")))?;
+                Ok(Output { shape: o.shape().to_vec(), values: view.iter().copied().collect() })
+            })
+            .collect()
+    }
+}
+
+/// Matrix products of every tract plan in this process on `threads` threads (1: on the calling
+/// thread, tract's default). Call once, before loading.
+pub fn set_threads(threads: usize) {
+    use tract_linalg::multithread::{set_default_executor, Executor};
+    set_default_executor(if threads <= 1 { Executor::SingleThread } else { Executor::multithread(threads) });
+}
+
+/// The input every benchmark and peer feeds (tools/ort_bench.py computes the same):
+/// `x[i] = ((i * 7919) % 1000) / 1000 - 0.5`.
+pub fn deterministic_input(len: usize) -> Vec<f32> {
+    (0..len).map(|i| ((i as u64 * 7919) % 1000) as f32 / 1000.0 - 0.5).collect()
+}
