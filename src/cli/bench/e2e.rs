@@ -22,6 +22,8 @@ pub(super) fn run(seconds: f64) -> anyhow::Result<Map<String, Value>> {
     let mut converged_after: Option<f64> = None;
     let mut converged_error = None;
     let mut failures = Vec::new();
+    // (seconds, frames ingested) once the stages are up: the intake rate is measured from it.
+    let mut after_start: Option<(f64, u64)> = None;
     let bar = indicatif::ProgressBar::new(seconds.ceil() as u64).with_message("pipeline end to end");
     while start.elapsed().as_secs_f64() < seconds {
         if !sup.wait(Duration::from_millis(200)) {
@@ -38,6 +40,10 @@ pub(super) fn run(seconds: f64) -> anyhow::Result<Map<String, Value>> {
             }
         }
         bar.set_position(start.elapsed().as_secs());
+        if after_start.is_none() && start.elapsed().as_secs_f64() >= (seconds / 4.0).min(10.0) {
+            let n = sup.stage_stats()["ingest"]["stage"]["sent"].as_u64().unwrap_or(0);
+            after_start = Some((start.elapsed().as_secs_f64(), n));
+        }
     }
     bar.finish_and_clear();
     let elapsed = start.elapsed().as_secs_f64();
@@ -60,8 +66,12 @@ pub(super) fn run(seconds: f64) -> anyhow::Result<Map<String, Value>> {
         }),
     );
     let sent = |s: &str| stats[s]["stage"]["sent"].as_u64().unwrap_or(0);
-    // Ingest renders the first frame before its first send: count the rate from the run's time.
-    out.insert("e2e_ingest_hz".into(), json!(sent("ingest") as f64 / elapsed));
+    // Steady intake: frames from a quarter of the run (at most 10 s: the stages have started)
+    // to its end.
+    let hz = after_start
+        .filter(|(t, _)| elapsed > *t + 1.0)
+        .map(|(t, n)| sent("ingest").saturating_sub(n) as f64 / (elapsed - t));
+    out.insert("e2e_ingest_hz".into(), json!(hz));
     let mut lost = Map::new();
     let mut busy = Map::new();
     for s in ["depth", "refine", "infer", "average"] {

@@ -108,6 +108,7 @@ fn run_all(a: &AllArgs) -> anyhow::Result<()> {
     let mut notes: Vec<String> = Vec::new();
     out.insert("threads".into(), json!(a.threads));
     out.insert("machine".into(), json!(machine()));
+    out.insert("tract_cpu_isa".into(), json!(dstcalib::nn::tract_cpu_isa()));
 
     eprintln!("bench: networks (tract{}) ...", if a.no_ort { "" } else { " and onnxruntime" });
     let nets = nets::run(a, &mut notes)?;
