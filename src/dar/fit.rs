@@ -372,11 +372,12 @@ pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
     let mut valid = [true; 5];
     let mut train = Vec::with_capacity(anchors.len());
     let mut held = Vec::with_capacity(anchors.len() / k as usize + 1);
+    let folds: Vec<u32> = anchors.iter().map(|a| splitmix(a.pixel) % k).collect();
     for fold in 0..k {
         train.clear();
         held.clear();
-        for a in anchors {
-            if splitmix(a.pixel) % k == fold {
+        for (a, &f) in anchors.iter().zip(&folds) {
+            if f == fold {
                 held.push(*a);
             } else {
                 train.push(*a);
@@ -387,13 +388,32 @@ pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
         }
         let chain = fit_dar(&train, config).mapping;
         let lsq = fit_disparity_lsq(&train).ok();
+        // Each held anchor's depth under the chain and under least squares once; a blend's is
+        // their weighted mean (exactly `DepthMapping::Blend::eval`), so the five candidates
+        // cost two map evaluations per anchor, not eight.
+        let mut sums = [0.0f64; 5];
+        for a in &held {
+            let c = chain.as_ref().map_or(f32::NAN, |m| m.eval(a.x));
+            let l = lsq.as_ref().map_or(f32::NAN, |m| m.eval(a.x));
+            for (sum, &w) in sums.iter_mut().zip(&ROBUST_CHAIN_WEIGHTS) {
+                let v = if w >= 1.0 {
+                    c
+                } else if w <= 0.0 {
+                    l
+                } else {
+                    w * c + (1.0 - w) * l
+                };
+                *sum += f64::from((v - a.y).abs() / a.y);
+            }
+        }
         for (c, &w) in ROBUST_CHAIN_WEIGHTS.iter().enumerate() {
-            match blend_of(chain.clone(), lsq.clone(), w) {
-                Some(m) => {
-                    err_sum[c] += m.abs_rel_on(&held) * held.len() as f64;
-                    err_n[c] += held.len();
-                }
-                None => valid[c] = false,
+            let available = (w <= 0.0 || chain.is_some()) && (w >= 1.0 || lsq.is_some());
+            if available {
+                // As `abs_rel_on(held) * held.len()`, the mean weighted by the fold's size.
+                err_sum[c] += sums[c] / held.len() as f64 * held.len() as f64;
+                err_n[c] += held.len();
+            } else {
+                valid[c] = false;
             }
         }
     }
@@ -515,6 +535,51 @@ mod tests {
         let affine = synthetic(4000, |x| 1.0 / (0.4 * (1.0 - x) + 0.02));
         let r = fit_robust(&affine, &DarConfig::default());
         assert!(r.heldout_abs_rel < 0.01);
+    }
+
+    /// Differential: the robust mode's cross-validated scores equal those of the blend maps
+    /// built and scored one by one (`blend_of` + `abs_rel_on`, how they were computed before
+    /// issue 8) on convex, affine and noisy anchors (catches a blend weight applied the wrong
+    /// way round, or a candidate scored on the wrong fold).
+    #[test]
+    fn robust_scores_equal_the_blend_maps_scored_one_by_one() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let noisy: Vec<Anchor> = (0..3000)
+            .map(|i| {
+                let x: f32 = rng.gen_range(0.0..1.0);
+                Anchor { x, y: (3.0 + 40.0 * x * x) * rng.gen_range(0.8..1.25), pixel: i * 7 }
+            })
+            .collect();
+        let cfg = DarConfig::default();
+        for anchors in
+            [synthetic(4000, |x| 2.0 + 60.0 * x.powi(4)), synthetic(4000, |x| 1.0 / (0.4 * (1.0 - x) + 0.02)), noisy]
+        {
+            let k = cfg.holdout_every.max(2);
+            let (mut sum, mut n) = ([0.0f64; 5], [0usize; 5]);
+            for fold in 0..k {
+                let (held, train): (Vec<Anchor>, Vec<Anchor>) =
+                    anchors.iter().partition(|a| splitmix(a.pixel) % k == fold);
+                if held.is_empty() {
+                    continue;
+                }
+                let chain = fit_dar(&train, &cfg).mapping;
+                let lsq = fit_disparity_lsq(&train).ok();
+                for (c, &w) in ROBUST_CHAIN_WEIGHTS.iter().enumerate() {
+                    let m = blend_of(chain.clone(), lsq.clone(), w).unwrap();
+                    sum[c] += m.abs_rel_on(&held) * held.len() as f64;
+                    n[c] += held.len();
+                }
+            }
+            let r = fit_robust(&anchors, &cfg);
+            for c in 0..5 {
+                let expected = sum[c] / n[c] as f64;
+                assert!(
+                    (r.candidates_abs_rel[c] - expected).abs() <= 1e-12 * expected.max(1e-3),
+                    "{c}: {r:?} vs {expected}"
+                );
+            }
+        }
     }
 
     /// The table-driven `apply` agrees with `eval` on every kind of map.
