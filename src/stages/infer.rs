@@ -78,7 +78,11 @@ impl Stage for InferStage {
         let cloud = match input.metres {
             Err(why) => Err(why.to_string()),
             Ok(metres) => {
-                let mut q = Vec::new();
+                // One allocation per frame: the cloud is this frame's output (sized for every
+                // sampled pixel; tests/alloc.rs counts it).
+                let stride = self.config.q_stride.max(1);
+                let sampled = (cam.width as usize).div_ceil(stride) * (cam.height as usize).div_ceil(stride);
+                let mut q = Vec::with_capacity(sampled);
                 backproject_depth(metres, cam, self.config.q_stride, &mut q);
                 let max = self.config.max_depth_m;
                 q.retain(|p| p.z < max);

@@ -1,0 +1,134 @@
+//! Issue 8, item 3 (in part): heap allocations on the steady-state per-frame path, counted by a
+//! global allocator on this thread only (so parallel tests never mix their counts).
+//! The single-branch network's input path (projection of P and Q into the virtual camera, then
+//! the difference map) must not allocate once warm. The stages that still return owned buffers
+//! (refine, infer) are held to the counts they have today, so a change that adds allocations
+//! per frame fails here and says how many.
+
+use dstcalib::calibrate::{CalibrateOptions, SensorFrame};
+use dstcalib::dar::DarConfig;
+use dstcalib::depth::DepthSource;
+use dstcalib::diffmap::{difference_map, DiffMapConfig};
+use dstcalib::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
+use dstcalib::stages::{rgb_view, DepthInput, DepthStage, InferInput, InferStage, RefineInput, RefineStage, Stage};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+struct Counting;
+
+thread_local! {
+    static ALLOCS: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: forwards to the system allocator; the counter is a const-initialised thread-local
+// Cell (no allocation to reach it).
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations<R>(f: impl FnOnce() -> R) -> (R, usize) {
+    let before = ALLOCS.with(Cell::get);
+    let r = f();
+    (r, ALLOCS.with(Cell::get) - before)
+}
+
+struct Prepared {
+    frames: Vec<SensorFrame>,
+    relative: Vec<Vec<f32>>,
+}
+
+fn prepared(n: usize) -> Prepared {
+    let src = dstcalib::sources::open_source(&format!("synth:kitti-left,frames={n}"), None).unwrap();
+    let mut depth = DepthStage::new(DepthSource::simulated("simulated:good", 0).unwrap());
+    let frames: Vec<SensorFrame> = (0..n).map(|i| SensorFrame::load(src.as_ref(), i).unwrap()).collect();
+    let relative = frames
+        .iter()
+        .map(|f| {
+            depth
+                .process(DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() })
+                .unwrap()
+                .unwrap()
+                .values
+        })
+        .collect();
+    Prepared { frames, relative }
+}
+
+/// Catches: a z-buffer or difference-map buffer allocated per frame.
+#[test]
+fn the_difference_map_path_does_not_allocate_once_warm() {
+    let p = prepared(3);
+    let vc = PinholeCamera::virtual_camera();
+    let (mut ldp, mut cdp) = (ZBuffer::for_camera(&vc), ZBuffer::for_camera(&vc));
+    let mut out = vec![0.0f32; 3 * (vc.width * vc.height) as usize];
+    let cfg = DiffMapConfig::default();
+    let mut q = Vec::new();
+    let run = |f: &SensorFrame, q: &[ipc_schemas::PointXYZI], ldp: &mut ZBuffer, cdp: &mut ZBuffer, out: &mut [f32]| {
+        project_zbuffer(&f.points, &f.reference.unwrap(), &vc, ldp);
+        project_zbuffer(q, &Se3::identity(), &vc, cdp);
+        difference_map(&ldp.depth_m, &cdp.depth_m, &cfg, out);
+    };
+    // Warm: the first call may size the buffers.
+    dstcalib::geometry::backproject_depth(&p.frames[0].truth.as_ref().unwrap().depth_m, &p.frames[0].camera, 4, &mut q);
+    run(&p.frames[0], &q, &mut ldp, &mut cdp, &mut out);
+    for f in &p.frames {
+        let truth = f.truth.as_ref().unwrap();
+        dstcalib::geometry::backproject_depth(&truth.depth_m, &f.camera, 4, &mut q);
+        let ((), n) = allocations(|| run(f, &q, &mut ldp, &mut cdp, &mut out));
+        assert_eq!(n, 0, "frame {}: the difference-map path allocated {n} times", f.index);
+    }
+}
+
+/// Catches: new per-frame allocations in refine (robust DAR) or infer. Today: refine's folds,
+/// maps and its owned metric-depth output; infer's owned cloud.
+#[test]
+fn refine_and_infer_allocate_no_more_than_today_per_frame() {
+    let p = prepared(3);
+    let opts = CalibrateOptions::default();
+    let mut refine = RefineStage::new(DarConfig::default());
+    let mut infer = InferStage::new(opts.infer_config());
+    let mut worst = (0usize, 0usize);
+    for round in 0..2 {
+        for (f, rel) in p.frames.iter().zip(&p.relative) {
+            let input = RefineInput {
+                seq: f.seq,
+                points: &f.points,
+                camera: &f.camera,
+                relative: rel,
+                camera_from_lidar: f.reference.unwrap(),
+            };
+            let (metric, n_refine) = allocations(|| refine.process(input).unwrap().unwrap());
+            let (cloud, n_infer) = allocations(|| infer.process(InferInput::of(&metric, &f.camera)).unwrap().unwrap());
+            assert!(cloud.cloud.is_ok());
+            if round == 1 {
+                worst = (worst.0.max(n_refine), worst.1.max(n_infer));
+            }
+        }
+    }
+    eprintln!("allocations per frame, steady state: refine {}, infer {}", worst.0, worst.1);
+    assert!(worst.0 <= REFINE_ALLOCS, "refine allocated {} times in a frame (limit {REFINE_ALLOCS})", worst.0);
+    assert!(worst.1 <= INFER_ALLOCS, "infer allocated {} times in a frame (limit {INFER_ALLOCS})", worst.1);
+}
+
+/// Measured on these frames (2026-12-14): robust DAR's five folds and their maps, the refit,
+/// and the metric-depth output.
+const REFINE_ALLOCS: usize = 62;
+/// The cloud (the stage's owned output), allocated once at its full size.
+const INFER_ALLOCS: usize = 1;
