@@ -1,7 +1,7 @@
 //! Where one frame's DAR time goes (a profiling aid; the numbers that count are the criterion
 //! benches). `DSTCALIB_DATA=../shared/data cargo run --release --example dar_timing [-- --with-model]`;
 //! `--with-model` runs the depth network on the same thread first (see
-//! `depth::runner::clear_upper_vector_state`).
+//! `nn::clear_upper_vector_state`).
 use dstcalib::dar::{collect_anchors, fit_dar, fit_disparity_lsq, DarConfig};
 use dstcalib::geometry::{project_zbuffer, ZBuffer};
 use dstcalib::sources::open_source;

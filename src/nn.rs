@@ -63,7 +63,7 @@ impl Network {
         }
         let t = Tensor::from_shape(shape, data).map_err(|e| NetworkError::Run(format!("{e:#}")))?;
         let out = self.plan.run(tvec!(t.into()));
-        crate::depth::clear_upper_vector_state();
+        clear_upper_vector_state();
         let out = out.map_err(|e| NetworkError::Run(format!("{e:#}")))?;
         out.iter()
             .map(|o| {
@@ -119,4 +119,24 @@ pub fn set_threads(threads: usize) {
 /// `x[i] = ((i * 7919) % 1000) / 1000 - 0.5`.
 pub fn deterministic_input(len: usize) -> Vec<f32> {
     (0..len).map(|i| ((i as u64 * 7919) % 1000) as f32 / 1000.0 - 0.5).collect()
+}
+
+/// tract's AVX/AVX-512 kernels return with the upper halves of the vector registers dirty.
+/// On this machine (AMD EPYC, AVX-512) every SSE instruction on the same thread then runs
+/// ~4x slower until a `vzeroupper`: measured with `examples/dar_timing --with-model`, the
+/// map application went from 1.3 ms to 5.3 ms per KITTI frame and the least-squares fit
+/// from 0.04 to 0.14 ms. Clearing the state after each inference restores the speed.
+pub fn clear_upper_vector_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx") {
+            #[target_feature(enable = "avx")]
+            unsafe fn zeroupper() {
+                std::arch::x86_64::_mm256_zeroupper();
+            }
+            // SAFETY: AVX is present (checked above). vzeroupper only zeroes the upper halves
+            // of the vector registers, which the ABI treats as clobbered across this call.
+            unsafe { zeroupper() }
+        }
+    }
 }

@@ -2,10 +2,8 @@
 //! relative depth d^C in [0, 1] that grows with distance (METHOD §2).
 
 use super::card::{ColourOrder, Layout, ModelCard, OutputKind, Resize};
+use crate::nn::{Network, NetworkError};
 use std::path::{Path, PathBuf};
-use tract_onnx::prelude::*;
-
-type Plan = std::sync::Arc<TypedRunnableModel>;
 
 /// Why a model could not be loaded or run.
 #[derive(Debug, thiserror::Error)]
@@ -26,6 +24,16 @@ pub enum DepthModelError {
     NonFinite(usize),
 }
 
+impl From<NetworkError> for DepthModelError {
+    fn from(e: NetworkError) -> Self {
+        match e {
+            NetworkError::Load { path, detail } => Self::Load { path, detail },
+            NetworkError::InputShape { found, expected, .. } => Self::InputShape { found, expected },
+            NetworkError::Run(detail) => Self::Run(detail),
+        }
+    }
+}
+
 /// A dense relative depth map d^C in [0, 1] (0 near, 1 far) at image resolution, and the
 /// network's raw disparity at its own resolution.
 #[derive(Debug, Clone, Default)]
@@ -39,8 +47,7 @@ pub struct RelativeDepth {
 pub struct DepthModel {
     pub card: ModelCard,
     pub onnx_path: PathBuf,
-    plan: Plan,
-    input_shape: Vec<usize>,
+    net: Network,
     input: Vec<f32>,
     lowres: Vec<f32>,
     scratch: Vec<f32>,
@@ -54,25 +61,12 @@ impl DepthModel {
             Layout::Nchw => vec![1, 3, h, w],
             Layout::Nhwc => vec![1, h, w, 3],
         };
-        let err = |e: TractError| DepthModelError::Load { path: onnx.to_path_buf(), detail: format!("{e:#}") };
-        if !onnx.is_file() {
-            return Err(DepthModelError::Load { path: onnx.to_path_buf(), detail: "no such file".into() });
-        }
-        let plan = tract_onnx::onnx()
-            .model_for_path(onnx)
-            .map_err(err)?
-            .with_input_fact(0, f32::fact(&input_shape).into())
-            .map_err(err)?
-            .into_optimized()
-            .map_err(err)?
-            .into_runnable()
-            .map_err(err)?;
+        let net = Network::load(onnx, &input_shape).map_err(DepthModelError::from)?;
         let n = input_shape.iter().product();
         Ok(Self {
             card,
             onnx_path: onnx.to_path_buf(),
-            plan,
-            input_shape,
+            net,
             input: vec![0.0; n],
             lowres: Vec::new(),
             scratch: Vec::new(),
@@ -80,23 +74,15 @@ impl DepthModel {
     }
 
     pub fn input_shape(&self) -> &[usize] {
-        &self.input_shape
+        self.net.input_shape()
     }
 
     /// Runs the network on a prepared input tensor. A tensor of another shape is refused,
     /// never resized.
     pub fn run_tensor(&self, shape: &[usize], data: &[f32]) -> Result<(Vec<usize>, Vec<f32>), DepthModelError> {
-        if shape != self.input_shape.as_slice() || data.len() != shape.iter().product::<usize>() {
-            return Err(DepthModelError::InputShape { found: shape.to_vec(), expected: self.input_shape.clone() });
-        }
-        let t = Tensor::from_shape(shape, data).map_err(|e| DepthModelError::Run(format!("{e:#}")))?;
-        let out = self.plan.run(tvec!(t.into()));
-        clear_upper_vector_state();
-        let out = out.map_err(|e| DepthModelError::Run(format!("{e:#}")))?;
-        let first = out.first().ok_or_else(|| DepthModelError::Run("the model returned no output".into()))?;
-        let oshape = first.shape().to_vec();
-        let view = first.to_plain_array_view::<f32>().map_err(|e| DepthModelError::Run(format!("{e:#}")))?;
-        Ok((oshape, view.iter().copied().collect()))
+        let first = self.net.run(shape, data)?.into_iter().next();
+        let first = first.ok_or_else(|| DepthModelError::Run("the model returned no output".into()))?;
+        Ok((first.shape, first.values))
     }
 
     /// Image -> relative depth d^C at the image's resolution.
@@ -116,7 +102,7 @@ impl DepthModel {
         }
         let mut input = std::mem::take(&mut self.input);
         fill_input(image, &self.card, &mut input);
-        let result = self.run_tensor(&self.input_shape.clone(), &input);
+        let result = self.run_tensor(self.net.input_shape(), &input);
         self.input = input;
         let (oshape, raw) = result?;
         let (oh, ow) = match oshape.as_slice() {
@@ -135,26 +121,6 @@ impl DepthModel {
         out.values.resize((image.width() * image.height()) as usize, 0.0);
         upsample_bilinear(&self.lowres, ow, oh, &mut out.values, image.width() as usize, image.height() as usize);
         Ok(())
-    }
-}
-
-/// tract's AVX/AVX-512 kernels return with the upper halves of the vector registers dirty.
-/// On this machine (AMD EPYC, AVX-512) every SSE instruction on the same thread then runs
-/// ~4x slower until a `vzeroupper`: measured with `examples/dar_timing --with-model`, the
-/// map application went from 1.3 ms to 5.3 ms per KITTI frame and the least-squares fit
-/// from 0.04 to 0.14 ms. Clearing the state after each inference restores the speed.
-pub fn clear_upper_vector_state() {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx") {
-            #[target_feature(enable = "avx")]
-            unsafe fn zeroupper() {
-                std::arch::x86_64::_mm256_zeroupper();
-            }
-            // SAFETY: AVX is present (checked above). vzeroupper only zeroes the upper halves
-            // of the vector registers, which the ABI treats as clobbered across this call.
-            unsafe { zeroupper() }
-        }
     }
 }
 
