@@ -4,7 +4,7 @@
 
 use dstcalib::geometry::{backproject_depth, sample_perturbation, PerturbRange};
 use dstcalib::metrics::extrinsic_error;
-use dstcalib::pose::{estimate, CameraCloud, PeConfig, PeFrame};
+use dstcalib::pose::{estimate, PeConfig, PeFrame};
 use dstcalib::sources::{Source, SynthSource};
 use rand::SeedableRng;
 
@@ -16,8 +16,8 @@ fn window(src: &SynthSource, frames: &[usize]) -> Vec<PeFrame> {
             let truth = f.synthetic.unwrap();
             let mut q = Vec::new();
             backproject_depth(&truth.depth_m, &f.camera, 4, &mut q);
-            let cloud = CameraCloud::new(q.iter().filter(|p| p.z < 60.0).map(|p| [p.x, p.y, p.z]).collect()).unwrap();
-            PeFrame { lidar: f.points.iter().step_by(3).copied().collect(), cloud, camera: f.camera }
+            q.retain(|p| p.z < 60.0);
+            PeFrame::new(&f.points, &q, f.camera, 3).unwrap()
         })
         .collect()
 }

@@ -17,6 +17,15 @@ pub struct PeFrame {
     pub camera: PinholeCamera,
 }
 
+impl PeFrame {
+    /// A window frame from a scan (every `lidar_stride`-th point goes in) and the camera depth
+    /// cloud Q (its k-d tree built here, once). None when Q is empty.
+    pub fn new(points: &[PointXYZI], q: &[PointXYZI], camera: PinholeCamera, lidar_stride: usize) -> Option<Self> {
+        let cloud = CameraCloud::new(q.iter().map(|p| [p.x, p.y, p.z]).collect())?;
+        Some(Self { lidar: points.iter().step_by(lidar_stride.max(1)).copied().collect(), cloud, camera })
+    }
+}
+
 /// Parameters of the estimator.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PeConfig {
@@ -297,6 +306,26 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
         }
     }
     PeResult { camera_from_lidar: t, loss_initial, loss_final: at.loss, iterations }
+}
+
+/// One estimate per frame, each refined alone from `from` (at most 8 iterations), scored by
+/// exp(-L_CD) at its result: what the top-x averaging of METHOD §8 takes. A frame whose
+/// refined pose sees no LiDAR point gives none.
+pub fn per_frame_estimates(frames: &[PeFrame], from: &Se3, cfg: &PeConfig) -> Vec<super::FrameEstimate> {
+    let per_frame = PeConfig { max_iterations: 8, ..*cfg };
+    let mut buf = Vec::new();
+    frames
+        .iter()
+        .filter_map(|f| {
+            let r = estimate(std::slice::from_ref(f), from, &per_frame);
+            points_in_view(&f.lidar, &r.camera_from_lidar, &f.camera, cfg.max_depth_m, &mut buf);
+            let c = chamfer(&buf, &f.cloud, cfg.alpha, cfg.beta, cfg.truncate_m)?;
+            Some(super::FrameEstimate {
+                camera_from_lidar: r.camera_from_lidar,
+                score: super::self_supervised_score(c),
+            })
+        })
+        .collect()
 }
 
 /// Coarse rotation search: evaluates rotations of `init` on a grid of yaw, pitch and roll

@@ -9,9 +9,8 @@ use crate::geometry::PinholeCamera;
 use crate::geometry::Se3;
 use crate::pose::Spread;
 use crate::pose::{
-    average, chamfer, coarse_rotation_search, decide, edge_score, estimate, mutual_information, points_in_view,
-    refine_rotation_bounded, self_supervised_score, CameraCloud, CheckFrame, FrameEstimate, PeConfig, PeFrame, Verdict,
-    VerdictInputs, VerdictLimits, Weighting,
+    average, coarse_rotation_search, decide, edge_score, estimate, mutual_information, per_frame_estimates,
+    refine_rotation_bounded, CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
 };
 use ipc_schemas::PointXYZI;
 
@@ -162,16 +161,15 @@ impl AverageStage {
         }
         self.window.seen += 1;
         self.window.in_view.push(f.points_in_view as f64);
-        let cloud = f.cloud.map_err(str::to_string).and_then(|q| {
-            CameraCloud::new(q.iter().map(|p| [p.x, p.y, p.z]).collect())
+        let frame = f.cloud.map_err(str::to_string).and_then(|q| {
+            PeFrame::new(f.points, q, *f.camera, self.config.lidar_stride)
                 .ok_or_else(|| "empty camera depth cloud".to_string())
         });
-        match cloud {
-            Ok(cloud) => {
+        match frame {
+            Ok(frame) => {
                 self.window.qualities.push(f.heldout_abs_rel);
-                let lidar = f.points.iter().step_by(self.config.lidar_stride.max(1)).copied().collect();
                 let check = CheckFrame::new(f.points, &f.image, f.camera);
-                self.window.frames.push((PeFrame { lidar, cloud, camera: *f.camera }, check));
+                self.window.frames.push((frame, check));
             }
             Err(why) => {
                 tracing::debug!(seq = f.seq, %why, "frame skipped");
@@ -269,21 +267,9 @@ impl AverageStage {
             };
             window = if pe_frames.is_empty() { None } else { Some(estimate(&pe_frames, &start_pose, &opts.pe)) };
             // Per-frame refinements from the window's result, scored by exp(-L_CD).
-            let mut estimates = Vec::new();
-            let mut buf = Vec::new();
-            if let Some(w) = &window {
-                let per_frame = PeConfig { max_iterations: 8, ..opts.pe };
-                for f in &pe_frames {
-                    let r = estimate(std::slice::from_ref(f), &w.camera_from_lidar, &per_frame);
-                    points_in_view(&f.lidar, &r.camera_from_lidar, &f.camera, opts.pe.max_depth_m, &mut buf);
-                    if let Some(c) = chamfer(&buf, &f.cloud, opts.pe.alpha, opts.pe.beta, opts.pe.truncate_m) {
-                        estimates.push(FrameEstimate {
-                            camera_from_lidar: r.camera_from_lidar,
-                            score: self_supervised_score(c),
-                        });
-                    }
-                }
-            }
+            let estimates = window
+                .as_ref()
+                .map_or_else(Vec::new, |w| per_frame_estimates(&pe_frames, &w.camera_from_lidar, &opts.pe));
             frames_used = estimates.len();
             let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
             let estimated = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);

@@ -10,9 +10,7 @@ use dstcalib::dar::DarConfig;
 use dstcalib::depth::DepthSource;
 use dstcalib::diffmap::{difference_map, DiffMapConfig};
 use dstcalib::geometry::{project_zbuffer, Perturbation, PinholeCamera, Se3, ZBuffer};
-use dstcalib::pose::{
-    average, chamfer, estimate, points_in_view, CameraCloud, FrameEstimate, PeConfig, PeFrame, Weighting,
-};
+use dstcalib::pose::{average, estimate, per_frame_estimates, PeConfig, PeFrame, Weighting};
 use dstcalib::stages::{
     rgb_view, AverageStage, DepthInput, DepthStage, InferInput, InferStage, RefineInput, RefineStage, Stage,
 };
@@ -96,13 +94,10 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
         let t = Instant::now();
         avg.push(f.average_input(&cloud)).map_err(|e| fail("average", e))?;
         t_push.push(ms(t));
-        let camera_cloud = CameraCloud::new(q.iter().map(|p| [p.x, p.y, p.z]).collect())
-            .ok_or_else(|| anyhow::anyhow!("frame {i}: empty Q"))?;
-        pe_frames.push(PeFrame {
-            lidar: f.points.iter().step_by(opts.lidar_stride).copied().collect(),
-            cloud: camera_cloud,
-            camera: f.camera,
-        });
+        pe_frames.push(
+            PeFrame::new(&f.points, q, f.camera, opts.lidar_stride)
+                .ok_or_else(|| anyhow::anyhow!("frame {i}: empty Q"))?,
+        );
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -128,16 +123,7 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     let window = estimate(&pe_frames, &init, &pe);
     let pe_window = ms(t);
     let t = Instant::now();
-    let per_frame = PeConfig { max_iterations: 8, ..pe };
-    let mut estimates = Vec::new();
-    let mut buf = Vec::new();
-    for f in &pe_frames {
-        let r = estimate(std::slice::from_ref(f), &window.camera_from_lidar, &per_frame);
-        points_in_view(&f.lidar, &r.camera_from_lidar, &f.camera, pe.max_depth_m, &mut buf);
-        if let Some(c) = chamfer(&buf, &f.cloud, pe.alpha, pe.beta, pe.truncate_m) {
-            estimates.push(FrameEstimate { camera_from_lidar: r.camera_from_lidar, score: (-c).exp() });
-        }
-    }
+    let estimates = per_frame_estimates(&pe_frames, &window.camera_from_lidar, &pe);
     let pe_per_frame = ms(t);
     let t = Instant::now();
     let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
