@@ -5,12 +5,14 @@
 
 mod chain;
 mod fit;
+mod robust;
 
 pub use chain::{is_convex_chain, longest_convex_chain, longest_convex_chain_brute, paper_convex_chain, ChainScratch};
 pub use fit::{
-    collect_anchors, fit_dar, fit_disparity_lsq, fit_median_scale, fit_robust, thin_stage1, DarConfig, DarDiagnostics,
-    DarFit, DegenerateReason, DepthMapping, RobustChoice, RobustFit, ROBUST_CHAIN_WEIGHTS,
+    collect_anchors, fit_dar, fit_disparity_lsq, fit_median_scale, thin_stage1, DarConfig, DarDiagnostics, DarFit,
+    DegenerateReason, DepthMapping,
 };
+pub use robust::{fit_robust, RobustChoice, RobustFit, ROBUST_CHAIN_WEIGHTS};
 
 /// A raw anchor: camera relative depth `x` = d^C in [0, 1], LiDAR depth `y` in metres, and
 /// the pixel (row-major index) it came from.
