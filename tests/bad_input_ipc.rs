@@ -5,8 +5,7 @@
 
 use dstcalib::transport::ipc::IpcNode;
 use ipc_schemas::{
-    DepthHeader, ImageHeader, PointXYZI, ScanHeader, Stream, DEPTH_RELATIVE, ENCODING_RGB8, MAX_SCAN_POINTS,
-    SCHEMA_VERSION,
+    DepthHeader, ImageHeader, PointXYZI, ScanHeader, Stream, DEPTH_RELATIVE, MAX_SCAN_POINTS, SCHEMA_VERSION,
 };
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -128,18 +127,7 @@ fn depth_rejects_absurd_images_and_keeps_running() {
     let node = IpcNode::new(&prefix, "external", "bad").unwrap();
     let images = node.publisher::<ImageHeader, u8>(Stream::Image, 3 * 64 * 32).unwrap();
     std::thread::sleep(Duration::from_millis(300));
-    let h = ImageHeader {
-        schema_version: SCHEMA_VERSION,
-        width: 64,
-        height: 32,
-        stride: 192,
-        encoding: ENCODING_RGB8,
-        fx: 50.0,
-        fy: 50.0,
-        cx: 32.0,
-        cy: 16.0,
-        ..Default::default()
-    };
+    let h = ImageHeader::rgb8(64, 32, 50.0, 50.0, 32.0, 16.0);
     let px = vec![128u8; 3 * 64 * 32];
     images.publish_copy(ImageHeader { fx: 0.0, ..h }, &px).unwrap();
     std::thread::sleep(Duration::from_millis(100));

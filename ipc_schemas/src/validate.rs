@@ -66,6 +66,24 @@ impl ScanHeader {
 }
 
 impl ImageHeader {
+    /// The header of an undistorted RGB8 image of `width` x `height` (rows packed, stride
+    /// 3 * width) with pinhole intrinsics, at the current schema version; seq, stamp and sensor
+    /// id 0 (set them with struct update syntax).
+    pub fn rgb8(width: u32, height: u32, fx: f64, fy: f64, cx: f64, cy: f64) -> Self {
+        Self {
+            schema_version: SCHEMA_VERSION,
+            width,
+            height,
+            stride: 3 * width,
+            encoding: ENCODING_RGB8,
+            fx,
+            fy,
+            cx,
+            cy,
+            ..Default::default()
+        }
+    }
+
     /// Checks the header (size, encoding, intrinsics) against a payload of `payload_len` bytes.
     pub fn validate(&self, payload_len: usize) -> Result<(), HeaderError> {
         version(self.schema_version)?;
@@ -206,18 +224,7 @@ mod tests {
     use super::*;
 
     fn image(w: u32, h: u32) -> ImageHeader {
-        ImageHeader {
-            schema_version: SCHEMA_VERSION,
-            width: w,
-            height: h,
-            stride: 3 * w,
-            encoding: ENCODING_RGB8,
-            fx: 700.0,
-            fy: 700.0,
-            cx: w as f64 / 2.0,
-            cy: h as f64 / 2.0,
-            ..Default::default()
-        }
+        ImageHeader::rgb8(w, h, 700.0, 700.0, w as f64 / 2.0, h as f64 / 2.0)
     }
 
     #[test]

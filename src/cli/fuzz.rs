@@ -193,7 +193,7 @@ fn ipc_seed(kind: u8, len: u32, header: Vec<u8>) -> Vec<u8> {
 /// Built-in seeds per target, each a valid input (`fuzz/run.sh` adds real files from
 /// `../shared/data` to the corpora): mutation starts from inputs that reach deep.
 pub fn seeds(name: &str) -> Vec<Vec<u8>> {
-    use ipc_schemas::{ENCODING_RGB8, SCHEMA_VERSION, STATE_CONVERGED};
+    use ipc_schemas::{SCHEMA_VERSION, STATE_CONVERGED};
     let s = |t: &str| t.as_bytes().to_vec();
     match name {
         "kitti_calib" => vec![s(concat!(
@@ -257,18 +257,7 @@ pub fn seeds(name: &str) -> Vec<Vec<u8>> {
         ],
         "ipc_headers" => {
             let scan = ScanHeader { schema_version: SCHEMA_VERSION, point_count: 100, ..Default::default() };
-            let image = ImageHeader {
-                schema_version: SCHEMA_VERSION,
-                width: 64,
-                height: 32,
-                stride: 192,
-                encoding: ENCODING_RGB8,
-                fx: 60.0,
-                fy: 60.0,
-                cx: 32.0,
-                cy: 16.0,
-                ..Default::default()
-            };
+            let image = ImageHeader::rgb8(64, 32, 60.0, 60.0, 32.0, 16.0);
             let depth = DepthHeader {
                 schema_version: SCHEMA_VERSION,
                 width: 64,

@@ -99,19 +99,9 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
             })?;
             images.publish(3 * w * h, |hd, out| {
                 *hd = ImageHeader {
-                    schema_version: SCHEMA_VERSION,
                     seq,
                     stamp_ns: stamp,
-                    width: cam.width,
-                    height: cam.height,
-                    stride: 3 * cam.width,
-                    encoding: ENCODING_RGB8,
-                    fx: cam.fx,
-                    fy: cam.fy,
-                    cx: cam.cx,
-                    cy: cam.cy,
-                    distortion: [0.0; 5],
-                    ..Default::default()
+                    ..ImageHeader::rgb8(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
                 };
                 write_slice(out, f.image.as_raw());
             })?;

@@ -23,8 +23,8 @@ use iceoryx2::sample::Sample;
 use iceoryx2::waitset::WaitSetRunResult;
 use ipc_schemas::{
     reason_text, set_reason, CloudHeader, DepthHeader, Extrinsic, ImageHeader, PointXYZI, ScanHeader, Stream,
-    DEPTH_METRIC, DEPTH_RELATIVE, DEPTH_TRUTH, ENCODING_RGB8, PENDING_FRAMES, SCHEMA_VERSION, STATE_CONVERGED,
-    STATE_DEGRADED, STATE_REFUSED, STATUS_OK, STATUS_UNUSABLE,
+    DEPTH_METRIC, DEPTH_RELATIVE, DEPTH_TRUTH, PENDING_FRAMES, SCHEMA_VERSION, STATE_CONVERGED, STATE_DEGRADED,
+    STATE_REFUSED, STATUS_OK, STATUS_UNUSABLE,
 };
 use std::path::PathBuf;
 use std::time::{Duration, Instant};

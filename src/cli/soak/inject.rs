@@ -5,7 +5,7 @@ use super::super::launch::Supervisor;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::transport::ipc::IpcNode;
-use ipc_schemas::{ImageHeader, PointXYZI, ScanHeader, Stream, ENCODING_RGB8, MAX_SCAN_POINTS, SCHEMA_VERSION};
+use ipc_schemas::{ImageHeader, PointXYZI, ScanHeader, Stream, MAX_SCAN_POINTS, SCHEMA_VERSION};
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -90,19 +90,7 @@ pub(super) fn send_malformed(sup: &Supervisor) -> Result<(u64, u64)> {
         point_count: 1000,
         ..Default::default()
     };
-    let good_image = ImageHeader {
-        schema_version: SCHEMA_VERSION,
-        seq: 1_000_000,
-        width: 64,
-        height: 32,
-        stride: 192,
-        encoding: ENCODING_RGB8,
-        fx: 60.0,
-        fy: 60.0,
-        cx: 32.0,
-        cy: 16.0,
-        ..Default::default()
-    };
+    let good_image = ImageHeader { seq: 1_000_000, ..ImageHeader::rgb8(64, 32, 60.0, 60.0, 32.0, 16.0) };
     let px = vec![128u8; 3 * 64 * 32];
     let (mut n_scan, mut n_image) = (0, 0);
     for k in 0..10u64 {
