@@ -160,10 +160,25 @@ pub fn front_stages(
     refine: &mut RefineStage,
     infer: &mut InferStage,
 ) -> Result<FrameCloud, Reject> {
+    front_stages_timed(f, current, depth, refine, infer, &mut [std::time::Duration::ZERO; 3])
+}
+
+/// [`front_stages`], writing each stage's time into `times` (depth, refine, infer).
+pub fn front_stages_timed(
+    f: &SensorFrame,
+    current: &Se3,
+    depth: &mut DepthStage<impl std::borrow::BorrowMut<DepthSource>>,
+    refine: &mut RefineStage,
+    infer: &mut InferStage,
+    times: &mut [std::time::Duration; 3],
+) -> Result<FrameCloud, Reject> {
     let none = || Reject::Failed("stage produced no output".into());
+    let t = std::time::Instant::now();
     let rel = depth
         .process(DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() })?
         .ok_or_else(none)?;
+    times[0] = t.elapsed();
+    let t = std::time::Instant::now();
     let metric = refine
         .process(RefineInput {
             seq: f.seq,
@@ -173,7 +188,11 @@ pub fn front_stages(
             camera_from_lidar: *current,
         })?
         .ok_or_else(none)?;
-    infer.process(InferInput::of(&metric, &f.camera))?.ok_or_else(none)
+    times[1] = t.elapsed();
+    let t = std::time::Instant::now();
+    let cloud = infer.process(InferInput::of(&metric, &f.camera))?.ok_or_else(none);
+    times[2] = t.elapsed();
+    cloud
 }
 
 impl SensorFrame {

@@ -5,15 +5,13 @@
 //! refinements and averaging, and the whole window solve.
 
 use super::median_p90;
-use dstcalib::calibrate::{CalibrateOptions, SensorFrame};
+use dstcalib::calibrate::{front_stages_timed, CalibrateOptions, SensorFrame};
 use dstcalib::dar::DarConfig;
 use dstcalib::depth::DepthSource;
 use dstcalib::diffmap::{difference_map, DiffMapConfig};
 use dstcalib::geometry::{project_zbuffer, Perturbation, PinholeCamera, Se3, ZBuffer};
 use dstcalib::pose::{average, estimate, per_frame_estimates, PeConfig, PeFrame, Weighting};
-use dstcalib::stages::{
-    rgb_view, AverageStage, DepthInput, DepthStage, InferInput, InferStage, RefineInput, RefineStage, Stage,
-};
+use dstcalib::stages::{AverageStage, DepthStage, InferStage, RefineStage};
 use ipc_schemas::PointXYZI;
 use serde_json::{json, Map, Value};
 use std::time::Instant;
@@ -56,31 +54,12 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
             init = init_of(&reference);
             avg = Some(AverageStage::new(opts.window_config(frames), init, source.describe(), "simulated:good".into()));
         }
-        let fail = |what: &str, e: dstcalib::stages::Reject| anyhow::anyhow!("frame {i}, {what}: {e}");
-        let t = Instant::now();
-        let rel = depth
-            .process(DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() })
-            .map_err(|e| fail("depth", e))?
-            .ok_or_else(|| anyhow::anyhow!("frame {i}: no depth"))?;
-        t_depth.push(ms(t));
-        let t = Instant::now();
-        let metric = refine
-            .process(RefineInput {
-                seq: f.seq,
-                points: &f.points,
-                camera: &f.camera,
-                relative: &rel.values,
-                camera_from_lidar: init,
-            })
-            .map_err(|e| fail("refine", e))?
-            .ok_or_else(|| anyhow::anyhow!("frame {i}: no metric depth"))?;
-        t_dar.push(ms(t));
-        let t = Instant::now();
-        let cloud = infer
-            .process(InferInput::of(&metric, &f.camera))
-            .map_err(|e| fail("infer", e))?
-            .ok_or_else(|| anyhow::anyhow!("frame {i}: no cloud"))?;
-        t_cloud.push(ms(t));
+        let mut times = [std::time::Duration::ZERO; 3];
+        let cloud = front_stages_timed(&f, &init, &mut depth, &mut refine, &mut infer, &mut times)
+            .map_err(|e| anyhow::anyhow!("frame {i}: {e}"))?;
+        for (v, t) in [&mut t_depth, &mut t_dar, &mut t_cloud].into_iter().zip(times) {
+            v.push(t.as_secs_f64() * 1e3);
+        }
         let q: &[PointXYZI] = cloud.cloud.as_deref().map_err(|e| anyhow::anyhow!("frame {i}: {e}"))?;
         // The single-branch network's input: LDP = P at T_init and CDP = Q at identity, both
         // in the virtual camera, then D.
@@ -92,7 +71,7 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
         std::hint::black_box(&diff);
         let avg = avg.as_mut().expect("set at frame 0");
         let t = Instant::now();
-        avg.push(f.average_input(&cloud)).map_err(|e| fail("average", e))?;
+        avg.push(f.average_input(&cloud)).map_err(|e| anyhow::anyhow!("frame {i}, average: {e}"))?;
         t_push.push(ms(t));
         pe_frames.push(
             PeFrame::new(&f.points, q, f.camera, opts.lidar_stride)
