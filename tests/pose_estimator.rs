@@ -1,6 +1,8 @@
 //! The Chamfer pose estimator converges with true depth (METHOD §7 measured 0.08° / 8 mm on
 //! the real frames with true LiDAR depth in place of the network's). Here: synthetic
-//! kitti-left, exact camera depth back-projected every 4th pixel, every 3rd LiDAR point.
+//! kitti-left, exact camera depth back-projected every 4th pixel, every 3rd LiDAR point, the
+//! default estimator (point-to-plane residuals along Q's normals, extrapolated steps, 2048
+//! correspondences per direction and frame).
 
 use dstcalib::geometry::{backproject_depth, sample_perturbation, PerturbRange};
 use dstcalib::metrics::extrinsic_error;
@@ -34,14 +36,22 @@ fn pose_estimator_converges_with_true_depth() {
         let beta: f64 = std::env::var("PE_BETA").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
         let trunc: f32 = std::env::var("PE_TRUNC").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
         // PE_BUDGET / PE_TOL: the correspondence budget and the step tolerance (issue 8).
-        let budget: usize = std::env::var("PE_BUDGET").ok().and_then(|v| v.parse().ok()).unwrap_or(4096);
-        let tol: f64 = std::env::var("PE_TOL").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-5);
+        let budget: usize = std::env::var("PE_BUDGET")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(PeConfig::default().max_correspondences);
+        let tol: f64 =
+            std::env::var("PE_TOL").ok().and_then(|v| v.parse().ok()).unwrap_or(PeConfig::default().step_tolerance);
+        // PE_P2P=1: the plain point-to-point estimator (stalls at ~0.15° / 5 cm here, crawling).
+        let p2p = std::env::var("PE_P2P").is_ok_and(|v| v == "1");
         let cfg = PeConfig {
             truncate_m: Some(trunc),
             translation_prior: 0.0,
             beta,
             max_correspondences: budget,
             step_tolerance: tol,
+            point_to_plane: !p2p,
+            extrapolate: !p2p,
             ..Default::default()
         };
         eprintln!("loss at GT {:.4}", dstcalib::pose::window_loss(&frames, &gt, &gt.translation(), &cfg));
@@ -54,9 +64,14 @@ fn pose_estimator_converges_with_true_depth() {
             "seed {seed}: {:.3}° / {:.3} m -> {:.3}° / {:.3} m in {} iterations (loss {:.4} -> {:.4})",
             before.e_r_deg, before.e_t_m, after.e_r_deg, after.e_t_m, r.iterations, r.loss_initial, r.loss_final
         );
-        // Rotation converges to ~0.15°; translation stalls at ~5 cm (mostly along the optical
-        // axis): the point-to-point loss's minimum sits there with Q sampled every 4 px.
-        assert!(after.e_r_deg < 0.25 && after.e_t_m < 0.07, "seed {seed}: {after:?}");
+        // Measured 0.022-0.031° / 3-5 mm in 3-6 iterations. Point-to-point (PE_P2P=1) ends at
+        // ~0.15° / 5 cm after 30: each step stops short at the nearest neighbours it was
+        // linearised at (a sign error in the point-to-plane Jacobian or in the normals fails
+        // this too).
+        if !p2p {
+            assert!(after.e_r_deg < 0.08 && after.e_t_m < 0.015, "seed {seed}: {after:?}");
+            assert!(r.iterations <= 12, "seed {seed}: {} iterations", r.iterations);
+        }
         assert!(after.e_r_deg < before.e_r_deg && after.e_t_m < before.e_t_m);
         assert!(r.loss_final < r.loss_initial);
     }

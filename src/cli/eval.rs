@@ -53,6 +53,19 @@ pub struct EvalArgs {
     /// The pose estimator stops once a step is below this (radians and metres).
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().step_tolerance)]
     pub pe_tolerance: f64,
+    /// The pose estimator's Chamfer residuals along Q's normals (point-to-plane) instead of
+    /// full distances (issue 8).
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().point_to_plane, action = clap::ArgAction::Set, value_name = "BOOL")]
+    pub pe_point_to_plane: bool,
+    /// The pose estimator tries agreeing steps extrapolated x2..x16 first (issue 8).
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().extrapolate, action = clap::ArgAction::Set, value_name = "BOOL")]
+    pub pe_extrapolate: bool,
+    /// The pose estimator stops once a step lowers its loss by less than this fraction.
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().loss_tolerance)]
+    pub pe_loss_tolerance: f64,
+    /// Iterations of each frame's own refinement before the top-x averaging.
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().frame_iterations)]
+    pub pe_frame_iterations: usize,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -116,6 +129,10 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
     opts.pe.translation_prior = args.translation_prior;
     opts.pe.max_correspondences = args.pe_correspondences;
+    opts.pe.point_to_plane = args.pe_point_to_plane;
+    opts.pe.extrapolate = args.pe_extrapolate;
+    opts.pe.loss_tolerance = args.pe_loss_tolerance;
+    opts.pe.frame_iterations = args.pe_frame_iterations;
     opts.pe.step_tolerance = args.pe_tolerance;
     let bar = ProgressBar::new(args.trials as u64);
     bar.set_style(

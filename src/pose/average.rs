@@ -193,6 +193,15 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
             ),
         );
     }
+    // Before the spread: on a scene with nothing to verify against (a blank wall), the
+    // estimates wander along the unconstrained directions, and "drive on to structure" is
+    // what the user can act on, not "wait for the spread".
+    if !inputs.check_gain.is_finite() {
+        return (
+            Verdict::DegenerateScene,
+            "the depth-free check found no LiDAR range discontinuities landing on image edges (a blank wall, an empty road, a textureless view): nothing to verify a result against; drive on to a scene with structure".into(),
+        );
+    }
     let s = &inputs.spread;
     let translation_spread = if inputs.translation_published { s.max_translation_m() } else { 0.0 };
     if s.max_rotation_deg() > limits.max_spread_deg || translation_spread > limits.max_spread_m {
@@ -205,12 +214,6 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
                 limits.max_spread_deg,
                 limits.max_spread_m
             ),
-        );
-    }
-    if !inputs.check_gain.is_finite() {
-        return (
-            Verdict::DegenerateScene,
-            "the depth-free check found no LiDAR range discontinuities landing on image edges (a blank wall, an empty road, a textureless view): nothing to verify a result against; drive on to a scene with structure".into(),
         );
     }
     if inputs.check_gain < 0.0 {

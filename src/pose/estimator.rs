@@ -15,15 +15,101 @@ pub struct PeFrame {
     pub lidar: Vec<PointXYZI>,
     pub cloud: CameraCloud,
     pub camera: PinholeCamera,
+    /// Unit surface normal of each point of Q (camera frame, facing the camera), or zero where
+    /// none could be estimated ([`grid_normals`]).
+    pub normals: Vec<[f32; 3]>,
 }
 
 impl PeFrame {
     /// A window frame from a scan (every `lidar_stride`-th point goes in) and the camera depth
-    /// cloud Q (its k-d tree built here, once). None when Q is empty.
+    /// cloud Q (its k-d tree and its normals built here, once). None when Q is empty.
     pub fn new(points: &[PointXYZI], q: &[PointXYZI], camera: PinholeCamera, lidar_stride: usize) -> Option<Self> {
         let cloud = CameraCloud::new(q.iter().map(|p| [p.x, p.y, p.z]).collect())?;
-        Some(Self { lidar: points.iter().step_by(lidar_stride.max(1)).copied().collect(), cloud, camera })
+        let normals = grid_normals(&cloud.points, &camera);
+        Some(Self { lidar: points.iter().step_by(lidar_stride.max(1)).copied().collect(), cloud, camera, normals })
     }
+}
+
+/// Surface normals of a camera depth cloud from its pixel grid: Q is a back-projected depth
+/// image (every k-th pixel), so each point's image neighbours are found by projecting it
+/// again; the normal is the cross product of the horizontal and vertical differences, each
+/// taken towards the neighbour with the smaller depth step (so a depth edge does not bend
+/// it). The grid step k is read off the points (the smallest column step within a row). Zero
+/// where a point has no neighbour within two grid steps on either axis, or where both
+/// neighbours on an axis jump by more than 30 % of the depth (an edge, not a surface). O(|Q|);
+/// no k-d tree queries.
+pub fn grid_normals(q: &[[f32; 3]], camera: &PinholeCamera) -> Vec<[f32; 3]> {
+    const REACH: i64 = 2;
+    const MAX_JUMP: f32 = 0.3;
+    let (w, h) = (i64::from(camera.width), i64::from(camera.height));
+    let (fx, fy, cx, cy) = (camera.fx as f32, camera.fy as f32, camera.cx as f32, camera.cy as f32);
+    let pixel = |p: &[f32; 3]| -> Option<(i64, i64)> {
+        if p[2] <= 0.0 {
+            return None;
+        }
+        let u = (fx * p[0] / p[2] + cx).round() as i64;
+        let v = (fy * p[1] / p[2] + cy).round() as i64;
+        (u >= 0 && v >= 0 && u < w && v < h).then_some((u, v))
+    };
+    let pixels: Vec<Option<(i64, i64)>> = q.iter().map(pixel).collect();
+    let step = pixels
+        .windows(2)
+        .filter_map(|x| match (x[0], x[1]) {
+            (Some(a), Some(b)) if a.1 == b.1 && b.0 > a.0 => Some(b.0 - a.0),
+            _ => None,
+        })
+        .min()
+        .unwrap_or(1);
+    let mut grid = vec![u32::MAX; (w * h).max(0) as usize];
+    for (i, px) in pixels.iter().enumerate() {
+        if let Some((u, v)) = px {
+            grid[(v * w + u) as usize] = i as u32;
+        }
+    }
+    let at = |u: i64, v: i64| -> Option<usize> {
+        (u >= 0 && v >= 0 && u < w && v < h)
+            .then(|| grid[(v * w + u) as usize])
+            .filter(|&k| k != u32::MAX)
+            .map(|k| k as usize)
+    };
+    let sub = |a: &[f32; 3], b: &[f32; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let neg = |d: [f32; 3]| [-d[0], -d[1], -d[2]];
+    // The difference along one image axis (du, dv), towards the calmer side.
+    let tangent = |i: usize, u: i64, v: i64, du: i64, dv: i64| -> Option<[f32; 3]> {
+        let p = &q[i];
+        let side =
+            |s: i64| (1..=REACH).find_map(|k| at(u + s * k * step * du, v + s * k * step * dv)).map(|j| sub(&q[j], p));
+        let jump = |d: &[f32; 3]| d[2].abs() / p[2];
+        let best = match (side(1), side(-1)) {
+            (Some(a), Some(b)) => {
+                if jump(&a) <= jump(&b) {
+                    a
+                } else {
+                    neg(b)
+                }
+            }
+            (Some(a), None) => a,
+            (None, Some(b)) => neg(b),
+            (None, None) => return None,
+        };
+        (jump(&best) <= MAX_JUMP).then_some(best)
+    };
+    q.iter()
+        .zip(&pixels)
+        .enumerate()
+        .map(|(i, (p, px))| {
+            let Some((u, v)) = *px else { return [0.0; 3] };
+            let (Some(a), Some(b)) = (tangent(i, u, v, 1, 0), tangent(i, u, v, 0, 1)) else { return [0.0; 3] };
+            let n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            if !(len > 0.0 && len.is_finite()) {
+                return [0.0; 3];
+            }
+            // Facing the camera: n . p < 0.
+            let s = if n[0] * p[0] + n[1] * p[1] + n[2] * p[2] > 0.0 { -1.0 / len } else { 1.0 / len };
+            [n[0] * s, n[1] * s, n[2] * s]
+        })
+        .collect()
 }
 
 /// Parameters of the estimator.
@@ -41,18 +127,27 @@ pub struct PeConfig {
     /// At most this many correspondences per direction and frame (an even stride over P̂ and
     /// over Q; 0: all). The backward queries still search all of P̂. Both terms are means, so
     /// a stride estimates the same loss with a fraction of the queries (~8k P̂, ~29k Q points
-    /// on a KITTI-like frame). `eval --source synth:kitti-left,seed=1 --depth simulated:good
-    /// --init-range 3,0.1 --trials 8 --window 10 --seed 10`, mean e_r / e_t: all 0.244° /
-    /// 0.180 m at 0.69 s per frame; 8192: 0.233° / 0.181 m, 0.42 s; 4096: 0.278° / 0.127 m,
-    /// 0.27 s (BENCHMARKS.md, issue 8). Default 0: with 8192 the CI soak (tests/soak.rs)
-    /// confirmed translations that moved e_t from 0.016 m to 0.037 m in the stream, which all
-    /// correspondences never did there; the translation confirmation is too weak a guard for a
-    /// noisier estimator (issue 4).
+    /// on a KITTI-like frame). Default 2048 with the point-to-plane loss: `eval --source
+    /// synth:kitti-left,seed=1 --depth simulated:good --init-range 5,0.5 --double --trials 8
+    /// --window 10 --seed 10` mean e_r 0.680° at 2048 (0.692° with all correspondences), and the
+    /// CI soak keeps its 0.3° / 3 cm recovery bounds (with the point-to-point loss, 8192 had let
+    /// the soak confirm a translation 3.7 cm off; BENCHMARKS.md, issue 8).
     pub max_correspondences: usize,
     /// Stop once a step turns by less than this (radians) and moves by less than this (metres).
     pub step_tolerance: f64,
     /// Threads over the window's frames (1: the calling thread only).
     pub threads: usize,
+    /// Point-to-plane Chamfer: each correspondence (nearest neighbours as before, both
+    /// directions, the same truncation) counts its residual along the normal of its point of Q
+    /// ([`PeFrame::normals`]) instead of the full distance; point-to-point where Q has no
+    /// normal. The loss the estimator minimises and its Gauss-Newton steps both change.
+    pub point_to_plane: bool,
+    /// Try each step extrapolated (x2, x4, .. x16) first while successive steps agree.
+    pub extrapolate: bool,
+    /// Stop once an accepted step lowers the loss by less than this fraction of it.
+    pub loss_tolerance: f64,
+    /// Iterations of each frame's own refinement ([`per_frame_estimates`]).
+    pub frame_iterations: usize,
 }
 
 impl Default for PeConfig {
@@ -64,9 +159,13 @@ impl Default for PeConfig {
             translation_prior: 1.0,
             max_iterations: 30,
             max_depth_m: 60.0,
-            max_correspondences: 0,
+            max_correspondences: 2048,
             step_tolerance: 1e-5,
             threads: 1,
+            point_to_plane: true,
+            extrapolate: true,
+            loss_tolerance: 1e-3,
+            frame_iterations: 3,
         }
     }
 }
@@ -78,6 +177,8 @@ pub struct PeResult {
     pub loss_initial: f64,
     pub loss_final: f64,
     pub iterations: usize,
+    /// Passes over the window's correspondences (each tried step is one).
+    pub passes: usize,
 }
 
 fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
@@ -149,6 +250,29 @@ impl NormalSums {
     }
 }
 
+/// The Gauss-Newton system of point-to-plane residuals `r = n · (exp(ξ) p - q)`:
+/// J = [n; p x n].
+#[derive(Debug, Clone, Copy, Default)]
+struct PlaneSums {
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+}
+
+impl PlaneSums {
+    /// Adds one correspondence with weight `w`; returns its squared residual r².
+    #[inline]
+    fn add(&mut self, p: &[f32; 3], q: &[f32; 3], n: &[f32; 3], w: f64) -> f64 {
+        let v = |a: &[f32; 3]| Vector3::new(f64::from(a[0]), f64::from(a[1]), f64::from(a[2]));
+        let (p, n) = (v(p), v(n));
+        let r = n.dot(&(p - v(q)));
+        let c = p.cross(&n);
+        let j = Vector6::new(n.x, n.y, n.z, c.x, c.y, c.z);
+        self.h.ger(w, &j, &j, 1.0);
+        self.g.axpy(w * r, &j, 1.0);
+        r * r
+    }
+}
+
 struct Linearised {
     loss: f64,
     h: Matrix6<f64>,
@@ -181,27 +305,47 @@ fn frames_terms(
             |n: usize| if cfg.max_correspondences == 0 { 1 } else { n.div_ceil(cfg.max_correspondences).max(1) };
         let (fs, bs) = (stride(buf.len()), stride(f.cloud.points.len()));
         let (nf, nb) = (buf.len().div_ceil(fs), f.cloud.points.len().div_ceil(bs));
-        let (mut fwd, mut bwd) = (NormalSums::default(), NormalSums::default());
+        let (wf, wb) = (cfg.alpha / nf as f64, cfg.beta / nb as f64);
+        // Point-to-point sums (all of them, or where Q has no normal) and point-to-plane sums.
+        let (mut fwd, mut bwd, mut plane) = (NormalSums::default(), NormalSums::default(), PlaneSums::default());
+        let normal = |k: usize| if cfg.point_to_plane { f.normals.get(k).filter(|n| **n != [0.0f32; 3]) } else { None };
         let mut fwd_loss = 0.0f64;
         for p in buf.iter().step_by(fs) {
             let nn = f.cloud.nearest_one(p);
-            fwd_loss += f64::from(nn.1.min(cap32));
-            if nn.1 <= cap32 {
-                fwd.add(p, &f.cloud.points[nn.0], 1.0);
+            if nn.1 > cap32 {
+                fwd_loss += f64::from(cap32);
+                continue;
             }
+            let q = &f.cloud.points[nn.0];
+            fwd_loss += match normal(nn.0) {
+                Some(n) => plane.add(p, q, n, wf),
+                None => {
+                    fwd.add(p, q, 1.0);
+                    f64::from(nn.1)
+                }
+            };
         }
         let mut bwd_loss = 0.0f64;
-        for q in f.cloud.points.iter().step_by(bs) {
+        for (k, q) in f.cloud.points.iter().enumerate().step_by(bs) {
             let nn = tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
-            bwd_loss += f64::from(nn.distance.min(cap32));
-            if nn.distance <= cap32 {
-                bwd.add(&buf[nn.item as usize], q, 1.0);
+            if nn.distance > cap32 {
+                bwd_loss += f64::from(cap32);
+                continue;
             }
+            let p = &buf[nn.item as usize];
+            bwd_loss += match normal(k) {
+                Some(n) => plane.add(p, q, n, wb),
+                None => {
+                    bwd.add(p, q, 1.0);
+                    f64::from(nn.distance)
+                }
+            };
         }
-        let (wf, wb) = (cfg.alpha / nf as f64, cfg.beta / nb as f64);
         total += wf * fwd_loss + wb * bwd_loss;
         fwd.add_to(wf, &mut h, &mut g);
         bwd.add_to(wb, &mut h, &mut g);
+        h += plane.h;
+        g += plane.g;
     }
     (total, h, g, used)
 }
@@ -259,8 +403,19 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
     let mut buf = Vec::new();
     let mut at = linearise(frames, &t, &t_init, cfg, &mut buf);
     let loss_initial = at.loss;
+    let mut passes = 1;
     let mut mu = 1e-3;
     let mut iterations = 0;
+    // The last accepted step and the extrapolation factor (see `PeConfig::extrapolate`).
+    let mut prev: Option<Vector6<f64>> = None;
+    let mut boost = 2.0f64;
+    let done = |t: Se3, at: &Linearised, iterations, passes| PeResult {
+        camera_from_lidar: t,
+        loss_initial,
+        loss_final: at.loss,
+        iterations,
+        passes,
+    };
     for _ in 0..cfg.max_iterations {
         iterations += 1;
         if at.used == 0 {
@@ -269,14 +424,38 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
         let (h, g) = (at.h, at.g);
         // Levenberg-Marquardt: damp, accept only a decrease.
         let mut accepted = false;
-        for _ in 0..8 {
+        for attempt in 0..8 {
             let mut damped = h;
             for k in 0..6 {
                 damped[(k, k)] += mu * h[(k, k)].max(1e-9);
             }
             let Some(xi) = damped.lu().solve(&(-g)) else { break };
+            // Nearest-neighbour correspondences make each Gauss-Newton step fall short, so
+            // successive steps point the same way (ICP's crawl): then try the step times
+            // `boost` first (Besl-McKay's extrapolation along the agreeing direction).
+            if cfg.extrapolate && attempt == 0 && prev.is_some_and(|p| aligned(&p, &xi)) {
+                let big = xi * boost;
+                let candidate = apply_left(&big, &t);
+                let next = linearise(frames, &candidate, &t_init, cfg, &mut buf);
+                passes += 1;
+                tracing::trace!(iterations, boost, loss = at.loss, candidate = next.loss, "extrapolated step");
+                if next.loss < at.loss {
+                    let small = at.loss - next.loss < cfg.loss_tolerance * at.loss;
+                    t = candidate;
+                    at = next;
+                    if small {
+                        return done(t, &at, iterations, passes);
+                    }
+                    prev = Some(big);
+                    boost = (boost * 2.0).min(MAX_BOOST);
+                    accepted = true;
+                    break;
+                }
+                boost = 2.0;
+            }
             let candidate = apply_left(&xi, &t);
             let next = linearise(frames, &candidate, &t_init, cfg, &mut buf);
+            passes += 1;
             tracing::trace!(
                 iterations,
                 mu,
@@ -289,40 +468,55 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
             if next.loss < at.loss {
                 let small = (xi.norm() < 1e-7)
                     || (xi.fixed_rows::<3>(0).norm() < cfg.step_tolerance
-                        && xi.fixed_rows::<3>(3).norm() < cfg.step_tolerance);
+                        && xi.fixed_rows::<3>(3).norm() < cfg.step_tolerance)
+                    || at.loss - next.loss < cfg.loss_tolerance * at.loss;
                 t = candidate;
                 at = next;
+                prev = Some(xi);
                 mu = (mu * 0.3).max(1e-7);
                 accepted = true;
                 if small {
-                    return PeResult { camera_from_lidar: t, loss_initial, loss_final: at.loss, iterations };
+                    return done(t, &at, iterations, passes);
                 }
                 break;
             }
+            prev = None;
             mu *= 10.0;
         }
         if !accepted {
             break;
         }
     }
-    PeResult { camera_from_lidar: t, loss_initial, loss_final: at.loss, iterations }
+    done(t, &at, iterations, passes)
 }
 
-/// One estimate per frame, each refined alone from `from` (at most 8 iterations), scored by
-/// exp(-L_CD) at its result: what the top-x averaging of METHOD §8 takes. A frame whose
-/// refined pose sees no LiDAR point gives none.
+/// Largest extrapolation factor of a step.
+const MAX_BOOST: f64 = 16.0;
+
+/// Two steps point the same way: cosine > 0.9 with rotation weighted 10 m per radian.
+fn aligned(a: &Vector6<f64>, b: &Vector6<f64>) -> bool {
+    let w = |x: &Vector6<f64>| Vector6::new(x[0], x[1], x[2], 10.0 * x[3], 10.0 * x[4], 10.0 * x[5]);
+    let (a, b) = (w(a), w(b));
+    let n = a.norm() * b.norm();
+    n > 0.0 && a.dot(&b) > 0.9 * n
+}
+
+/// One estimate per frame, each refined alone from `from` ([`PeConfig::frame_iterations`]),
+/// scored by exp(-L_CD) at its result: what the top-x averaging of METHOD §8 takes. L_CD is
+/// the loss the frame's estimator ended at (the Chamfer loss of [`PeConfig`]: point-to-plane
+/// when set, on the correspondence sample; the translation prior taken out), so no extra pass
+/// scores it. A frame whose refined pose sees no LiDAR point gives none.
 pub fn per_frame_estimates(frames: &[PeFrame], from: &Se3, cfg: &PeConfig) -> Vec<super::FrameEstimate> {
-    let per_frame = PeConfig { max_iterations: 8, ..*cfg };
-    let mut buf = Vec::new();
+    let per_frame = PeConfig { max_iterations: cfg.frame_iterations, ..*cfg };
     frames
         .iter()
         .filter_map(|f| {
             let r = estimate(std::slice::from_ref(f), from, &per_frame);
-            points_in_view(&f.lidar, &r.camera_from_lidar, &f.camera, cfg.max_depth_m, &mut buf);
-            let c = chamfer(&buf, &f.cloud, cfg.alpha, cfg.beta, cfg.truncate_m)?;
-            Some(super::FrameEstimate {
+            let prior = cfg.translation_prior * (r.camera_from_lidar.translation() - from.translation()).norm_squared();
+            let c = r.loss_final - prior;
+            c.is_finite().then(|| super::FrameEstimate {
                 camera_from_lidar: r.camera_from_lidar,
-                score: super::self_supervised_score(c),
+                score: super::self_supervised_score(c.max(0.0)),
             })
         })
         .collect()
@@ -441,7 +635,13 @@ mod tests {
                     mu = (mu * 0.3).max(1e-7);
                     accepted = true;
                     if small {
-                        return PeResult { camera_from_lidar: t, loss_initial, loss_final: loss, iterations };
+                        return PeResult {
+                            camera_from_lidar: t,
+                            loss_initial,
+                            loss_final: loss,
+                            iterations,
+                            passes: 0,
+                        };
                     }
                     break;
                 }
@@ -451,7 +651,7 @@ mod tests {
                 break;
             }
         }
-        PeResult { camera_from_lidar: t, loss_initial, loss_final: loss, iterations }
+        PeResult { camera_from_lidar: t, loss_initial, loss_final: loss, iterations, passes: 0 }
     }
 
     /// Three frames of a box-shaped scene: LiDAR points on the walls and floor, Q the same
@@ -482,9 +682,46 @@ mod tests {
                         PointXYZI::new(v.x as f32, v.y as f32, v.z as f32, 0.0)
                     })
                     .collect();
-                PeFrame { lidar, cloud: CameraCloud::new(q).unwrap(), camera }
+                let cloud = CameraCloud::new(q).unwrap();
+                let normals = vec![[0.0; 3]; cloud.points.len()];
+                PeFrame { lidar, cloud, camera, normals }
             })
             .collect()
+    }
+
+    /// Q of a depth image, as the infer stage builds it (every `stride`-th pixel).
+    fn q_of(depth: impl Fn(f32, f32) -> f32, cam: &PinholeCamera, stride: usize) -> Vec<[f32; 3]> {
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let img: Vec<f32> = (0..w * h).map(|i| depth((i % w) as f32, (i / w) as f32)).collect();
+        let mut q = Vec::new();
+        crate::geometry::backproject_depth(&img, cam, stride, &mut q);
+        q.iter().map(|p| [p.x, p.y, p.z]).collect()
+    }
+
+    /// Normals of a tilted plane match its analytic normal (facing the camera) at every
+    /// point; across a depth edge each side keeps its own surface's normal (catches a cross
+    /// product in the wrong order, a flipped orientation, or differences taken across edges).
+    #[test]
+    fn grid_normals_follow_the_surface_and_not_its_edges() {
+        let cam = PinholeCamera::new(64, 48, 50.0, 50.0, 32.0, 24.0);
+        let a = Vector3::new(0.02f32, 0.05, 0.1);
+        for stride in [1usize, 2, 4] {
+            let plane = |u: f32, v: f32| 1.0 / a.dot(&Vector3::new((u - 32.0) / 50.0, (v - 24.0) / 50.0, 1.0));
+            let q = q_of(plane, &cam, stride);
+            let n = grid_normals(&q, &cam);
+            let want = -a.normalize();
+            for (p, n) in q.iter().zip(&n) {
+                let got = Vector3::new(n[0], n[1], n[2]);
+                assert!((got - want).norm() < 1e-3, "stride {stride} at {p:?}: {got:?} vs {want:?}");
+            }
+            // A step from 5 m to 10 m halfway across: fronto-parallel on both sides.
+            let q = q_of(|u, _| if u < 32.0 { 5.0 } else { 10.0 }, &cam, stride);
+            for (p, n) in q.iter().zip(&grid_normals(&q, &cam)) {
+                assert!((n[2] + 1.0).abs() < 1e-4 && n[0].abs() < 1e-2, "stride {stride} at {p:?}: {n:?}");
+            }
+        }
+        // A lone point has no neighbours: no normal.
+        assert_eq!(grid_normals(&[[0.0, 0.0, 10.0]], &cam), vec![[0.0; 3]]);
     }
 
     /// Differential: the one-pass estimator takes the same steps as the two-pass one (catches
@@ -506,6 +743,10 @@ mod tests {
                 max_iterations: 12,
                 max_correspondences: 0,
                 step_tolerance: 0.0,
+                // The reference is the plain point-to-point estimator.
+                point_to_plane: false,
+                extrapolate: false,
+                loss_tolerance: 0.0,
                 ..Default::default()
             };
             let a = estimate(&fr, &init, &cfg);

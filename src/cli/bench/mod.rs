@@ -64,6 +64,9 @@ pub struct AllArgs {
     /// Leave out the onnxruntime peer.
     #[arg(long)]
     pub no_ort: bool,
+    /// Leave out the networks (tract and onnxruntime); their keys are null.
+    #[arg(long)]
+    pub no_nets: bool,
     /// Seconds of the end-to-end pipeline run (0: leave it out).
     #[arg(long, default_value_t = 60.0)]
     pub e2e_seconds: f64,
@@ -110,9 +113,12 @@ fn run_all(a: &AllArgs) -> anyhow::Result<()> {
     out.insert("machine".into(), json!(machine()));
     out.insert("tract_cpu_isa".into(), json!(dstcalib::nn::tract_cpu_isa()));
 
-    eprintln!("bench: networks (tract{}) ...", if a.no_ort { "" } else { " and onnxruntime" });
-    let nets = nets::run(a, &mut notes)?;
-    out.extend(nets);
+    if a.no_nets {
+        notes.push("--no-nets: the networks were left out".into());
+    } else {
+        eprintln!("bench: networks (tract{}) ...", if a.no_ort { "" } else { " and onnxruntime" });
+        out.extend(nets::run(a, &mut notes)?);
+    }
 
     eprintln!("bench: per-stage work on {} synthetic frames ...", a.frames);
     let st = stages::run(a.frames, a.threads)?;
@@ -127,6 +133,7 @@ fn run_all(a: &AllArgs) -> anyhow::Result<()> {
         get("dar_ms"),
         get("cloud_ms"),
         get("diffmap_ms"),
+        get("window_push_ms"),
         get("sb_ms"),
         per_window("pe_update_ms"),
         per_window("averaging_ms"),
@@ -135,7 +142,7 @@ fn run_all(a: &AllArgs) -> anyhow::Result<()> {
     out.insert("non_depth_total_ms".into(), json!(total));
     out.insert(
         "non_depth_total_formula".into(),
-        json!("dar_ms + cloud_ms + diffmap_ms + sb_ms + (pe_update_ms + averaging_ms) / frames"),
+        json!("dar_ms + cloud_ms + diffmap_ms + window_push_ms + sb_ms + (pe_update_ms + averaging_ms) / frames"),
     );
     if total.is_none() {
         notes.push("non_depth_total_ms: a part is missing (see the null keys)".into());
