@@ -43,13 +43,17 @@ pub fn grid_normals(q: &[[f32; 3]], camera: &PinholeCamera) -> Vec<[f32; 3]> {
     const MAX_JUMP: f32 = 0.3;
     let (w, h) = (i64::from(camera.width), i64::from(camera.height));
     let (fx, fy, cx, cy) = (camera.fx as f32, camera.fy as f32, camera.cx as f32, camera.cy as f32);
+    // Nearest pixel (+0.5 then truncation: no libm call; negatives are outside anyway).
     let pixel = |p: &[f32; 3]| -> Option<(i64, i64)> {
         if p[2] <= 0.0 {
             return None;
         }
-        let u = (fx * p[0] / p[2] + cx).round() as i64;
-        let v = (fy * p[1] / p[2] + cy).round() as i64;
-        (u >= 0 && v >= 0 && u < w && v < h).then_some((u, v))
+        let (u, v) = (fx * p[0] / p[2] + cx + 0.5, fy * p[1] / p[2] + cy + 0.5);
+        if !(u >= 0.0 && v >= 0.0) {
+            return None;
+        }
+        let (u, v) = (u as i64, v as i64);
+        (u < w && v < h).then_some((u, v))
     };
     let pixels: Vec<Option<(i64, i64)>> = q.iter().map(pixel).collect();
     let step = pixels
@@ -60,15 +64,19 @@ pub fn grid_normals(q: &[[f32; 3]], camera: &PinholeCamera) -> Vec<[f32; 3]> {
         })
         .min()
         .unwrap_or(1);
-    let mut grid = vec![u32::MAX; (w * h).max(0) as usize];
+    // One cell per grid step (a point off the grid shares its cell; the last one wins).
+    let (gw, gh) = ((w + step - 1) / step, (h + step - 1) / step);
+    let mut grid = vec![u32::MAX; (gw * gh).max(0) as usize];
+    let cell = |(u, v): (i64, i64)| (u / step, v / step);
     for (i, px) in pixels.iter().enumerate() {
-        if let Some((u, v)) = px {
-            grid[(v * w + u) as usize] = i as u32;
+        if let Some(px) = px {
+            let (gu, gv) = cell(*px);
+            grid[(gv * gw + gu) as usize] = i as u32;
         }
     }
     let at = |u: i64, v: i64| -> Option<usize> {
-        (u >= 0 && v >= 0 && u < w && v < h)
-            .then(|| grid[(v * w + u) as usize])
+        (u >= 0 && v >= 0 && u < gw && v < gh)
+            .then(|| grid[(v * gw + u) as usize])
             .filter(|&k| k != u32::MAX)
             .map(|k| k as usize)
     };
@@ -98,7 +106,7 @@ pub fn grid_normals(q: &[[f32; 3]], camera: &PinholeCamera) -> Vec<[f32; 3]> {
         .zip(&pixels)
         .enumerate()
         .map(|(i, (p, px))| {
-            let Some((u, v)) = *px else { return [0.0; 3] };
+            let Some((u, v)) = px.map(cell) else { return [0.0; 3] };
             let (Some(a), Some(b)) = (tangent(i, u, v, 1, 0), tangent(i, u, v, 0, 1)) else { return [0.0; 3] };
             let n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
             let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();

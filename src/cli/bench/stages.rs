@@ -43,6 +43,7 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     let mut t_cloud = Vec::new();
     let mut t_diff = Vec::new();
     let mut t_push = Vec::new();
+    let mut t_pe_frame = Vec::new();
     let mut pe_frames = Vec::new();
     let mut avg: Option<AverageStage> = None;
     let mut init = Se3::identity();
@@ -73,10 +74,12 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
         let t = Instant::now();
         avg.push(f.average_input(&cloud)).map_err(|e| anyhow::anyhow!("frame {i}, average: {e}"))?;
         t_push.push(ms(t));
+        let t = Instant::now();
         pe_frames.push(
             PeFrame::new(&f.points, q, f.camera, opts.lidar_stride)
                 .ok_or_else(|| anyhow::anyhow!("frame {i}: empty Q"))?,
         );
+        t_pe_frame.push(ms(t));
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -87,6 +90,7 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
         ("cloud_ms", &mut t_cloud),
         ("diffmap_ms", &mut t_diff),
         ("window_push_ms", &mut t_push),
+        ("pe_frame_ms", &mut t_pe_frame),
     ] {
         let (m, p90) = median_p90(v);
         out.insert(key.into(), json!(m));
@@ -98,19 +102,27 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     // result (what the average stage does), then the top-x average.
     eprintln!("bench: pose estimator over {frames} frames ...");
     let pe: PeConfig = opts.pe;
-    let t = Instant::now();
-    let window = estimate(&pe_frames, &init, &pe);
-    let pe_window = ms(t);
-    let t = Instant::now();
-    let estimates = per_frame_estimates(&pe_frames, &window.camera_from_lidar, &pe);
-    let pe_per_frame = ms(t);
-    let t = Instant::now();
-    let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
-    let averaging = ms(t);
-    std::hint::black_box(averaged);
+    // Medians of three runs (the estimator is deterministic; this machine's timing is not).
+    let (mut tw, mut tf, mut ta) = (Vec::new(), Vec::new(), Vec::new());
+    let mut window = None;
+    for _ in 0..3 {
+        let t = Instant::now();
+        let w = estimate(&pe_frames, &init, &pe);
+        tw.push(ms(t));
+        let t = Instant::now();
+        let estimates = per_frame_estimates(&pe_frames, &w.camera_from_lidar, &pe);
+        tf.push(ms(t));
+        let t = Instant::now();
+        std::hint::black_box(average(&estimates, opts.keep_fraction, Weighting::Score));
+        ta.push(ms(t));
+        window = Some(w);
+    }
+    let window = window.expect("three runs");
+    let (pe_window, pe_per_frame, averaging) = (median_p90(&mut tw).0, median_p90(&mut tf).0, median_p90(&mut ta).0);
     out.insert("pe_update_ms".into(), json!(pe_window + pe_per_frame));
     out.insert("pe_window_ms".into(), json!(pe_window));
     out.insert("pe_window_iterations".into(), json!(window.iterations));
+    out.insert("pe_window_passes".into(), json!(window.passes));
     out.insert("pe_per_frame_refinements_ms".into(), json!(pe_per_frame));
     out.insert("averaging_ms".into(), json!(averaging));
     out.insert("pe_frames".into(), json!(frames));

@@ -30,6 +30,25 @@ pub struct AverageArgs {
     pub checkpoint: Option<PathBuf>,
 }
 
+/// The window solver's nice value: the solve is background work, the sensor-rate stages
+/// (ingest, depth, refine, infer, and this stage's own intake loop) must keep the LiDAR's rate
+/// on a small machine (2 cores here: with the solver at the same priority the intake sagged
+/// to 9.8 Hz once solves became frequent).
+const SOLVER_NICE: i32 = 10;
+
+/// Raises the calling thread's nice value (Linux nice values are per thread). Failure only
+/// costs priority: logged, not fatal.
+fn lower_this_threads_priority(nice: i32) {
+    // SAFETY: gettid has no arguments; setpriority on our own thread id changes only its nice.
+    let rc = unsafe {
+        let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+        libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+    };
+    if rc != 0 {
+        tracing::warn!("could not lower the solver thread's priority: {}", std::io::Error::last_os_error());
+    }
+}
+
 pub fn average(a: &AverageArgs) -> Result<()> {
     let init = read_init(&a.init)?;
     let resumed = match &a.checkpoint {
@@ -55,6 +74,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let (report_tx, reports) = crossbeam_channel::bounded::<Solved>(1);
     let rig = a.common.rig.clone();
     let solver = std::thread::Builder::new().name("solve".into()).spawn(move || {
+        lower_this_threads_priority(SOLVER_NICE);
         let mut stage = AverageStage::new(config, current, format!("ipc:{rig}"), "ipc".into());
         stage.set_translation_candidate(candidate);
         for w in job_rx {
