@@ -135,11 +135,12 @@ pub struct PeConfig {
     /// At most this many correspondences per direction and frame (an even stride over P̂ and
     /// over Q; 0: all). The backward queries still search all of P̂. Both terms are means, so
     /// a stride estimates the same loss with a fraction of the queries (~8k P̂, ~29k Q points
-    /// on a KITTI-like frame). Default 2048 with the point-to-plane loss: `eval --source
+    /// on a KITTI-like frame). Default 1024 with the point-to-plane loss: `eval --source
     /// synth:kitti-left,seed=1 --depth simulated:good --init-range 5,0.5 --double --trials 8
-    /// --window 10 --seed 10` mean e_r 0.680° at 2048 (0.692° with all correspondences), and the
-    /// CI soak keeps its 0.3° / 3 cm recovery bounds (with the point-to-point loss, 8192 had let
-    /// the soak confirm a translation 3.7 cm off; BENCHMARKS.md, issue 8).
+    /// --window 10 --seed 10` mean e_r / e_t 0.718° / 0.206 m at 1024, 0.716° / 0.220 m at 2048,
+    /// 0.692° / 0.270 m with all (and 8 frame iterations); the CI soak keeps its 0.3° / 3 cm
+    /// recovery bounds (with the point-to-point loss, 8192 had let the soak confirm a
+    /// translation 3.7 cm off; BENCHMARKS.md, issue 8).
     pub max_correspondences: usize,
     /// Stop once a step turns by less than this (radians) and moves by less than this (metres).
     pub step_tolerance: f64,
@@ -152,7 +153,8 @@ pub struct PeConfig {
     pub point_to_plane: bool,
     /// Try each step extrapolated (x2, x4, .. x16) first while successive steps agree.
     pub extrapolate: bool,
-    /// Stop once an accepted step lowers the loss by less than this fraction of it.
+    /// Stop once an accepted (not extrapolated) step lowers the loss by less than this
+    /// fraction of it.
     pub loss_tolerance: f64,
     /// Iterations of each frame's own refinement ([`per_frame_estimates`]).
     pub frame_iterations: usize,
@@ -167,7 +169,7 @@ impl Default for PeConfig {
             translation_prior: 1.0,
             max_iterations: 30,
             max_depth_m: 60.0,
-            max_correspondences: 2048,
+            max_correspondences: 1024,
             step_tolerance: 1e-5,
             threads: 1,
             point_to_plane: true,
@@ -447,13 +449,11 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
                 let next = linearise(frames, &candidate, &t_init, cfg, &mut buf);
                 passes += 1;
                 tracing::trace!(iterations, boost, loss = at.loss, candidate = next.loss, "extrapolated step");
+                // (A small gain here says the boost overshot, not that the loss is flat: the
+                // loss tolerance is judged on plain steps only.)
                 if next.loss < at.loss {
-                    let small = at.loss - next.loss < cfg.loss_tolerance * at.loss;
                     t = candidate;
                     at = next;
-                    if small {
-                        return done(t, &at, iterations, passes);
-                    }
                     prev = Some(big);
                     boost = (boost * 2.0).min(MAX_BOOST);
                     accepted = true;

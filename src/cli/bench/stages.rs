@@ -10,6 +10,7 @@ use dstcalib::dar::DarConfig;
 use dstcalib::depth::DepthSource;
 use dstcalib::diffmap::{difference_map, DiffMapConfig};
 use dstcalib::geometry::{project_zbuffer, Perturbation, PinholeCamera, Se3, ZBuffer};
+use dstcalib::metrics::extrinsic_error;
 use dstcalib::pose::{average, estimate, per_frame_estimates, PeConfig, PeFrame, Weighting};
 use dstcalib::stages::{AverageStage, DepthStage, InferStage, RefineStage};
 use ipc_schemas::PointXYZI;
@@ -47,11 +48,12 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     let mut pe_frames = Vec::new();
     let mut avg: Option<AverageStage> = None;
     let mut init = Se3::identity();
+    let mut reference = Se3::identity();
     let bar = indicatif::ProgressBar::new(frames as u64).with_message("stages on synthetic frames");
     for i in 0..frames {
         let f = SensorFrame::load(source.as_ref(), i)?;
         if i == 0 {
-            let reference = f.reference.ok_or_else(|| anyhow::anyhow!("the synthetic stream has no reference"))?;
+            reference = f.reference.ok_or_else(|| anyhow::anyhow!("the synthetic stream has no reference"))?;
             init = init_of(&reference);
             avg = Some(AverageStage::new(opts.window_config(frames), init, source.describe(), "simulated:good".into()));
         }
@@ -123,6 +125,13 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     out.insert("pe_window_ms".into(), json!(pe_window));
     out.insert("pe_window_iterations".into(), json!(window.iterations));
     out.insert("pe_window_passes".into(), json!(window.passes));
+    // Where the timed estimator got to (time alone would reward stopping early).
+    let e0 = extrinsic_error(&init, &reference);
+    let e1 = extrinsic_error(&window.camera_from_lidar, &reference);
+    out.insert("pe_window_init_e_r_deg".into(), json!(e0.e_r_deg));
+    out.insert("pe_window_init_e_t_m".into(), json!(e0.e_t_m));
+    out.insert("pe_window_e_r_deg".into(), json!(e1.e_r_deg));
+    out.insert("pe_window_e_t_m".into(), json!(e1.e_t_m));
     out.insert("pe_per_frame_refinements_ms".into(), json!(pe_per_frame));
     out.insert("averaging_ms".into(), json!(averaging));
     out.insert("pe_frames".into(), json!(frames));
