@@ -21,7 +21,8 @@ pub struct CalibrateArgs {
     #[arg(long)]
     pub camera: Option<String>,
     /// Initial extrinsic: `file:PATH` (JSON result or 12/16 numbers), `reference`,
-    /// `reference+perturb:DEG,M` (a seeded draw in that range, see --seed), or
+    /// `reference+perturb:DEG,M` (a seeded draw in that range, see --seed),
+    /// `reference+perturb2:DEG,M` (two draws composed, the paper's 2*[±DEG, ±M]), or
     /// `identity-axes` (a forward camera at the LiDAR's origin).
     #[arg(long)]
     pub init: String,
@@ -64,11 +65,19 @@ pub fn parse_init(spec: &str, reference: Option<Se3>, seed: u64) -> Result<Se3> 
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         return Ok(sample_perturbation(&mut rng, range).apply(&need_ref()?));
     }
+    // Two draws composed: the paper's 2*[±DEG, ±M] (what `eval --double` draws).
+    if let Some(range) = spec.strip_prefix("reference+perturb2:") {
+        let range =
+            PerturbRange::parse(range).map_err(anyhow::Error::msg).context("--init reference+perturb2:DEG,M")?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let a = sample_perturbation(&mut rng, range).to_se3();
+        return Ok(sample_perturbation(&mut rng, range).to_se3() * a * need_ref()?);
+    }
     if spec == "identity-axes" {
         let r = Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0);
         return Ok(Se3::from_rt(&r, &Vector3::zeros())?);
     }
-    bail!("unknown --init {spec:?}: expected file:PATH, reference, reference+perturb:DEG,M or identity-axes")
+    bail!("unknown --init {spec:?}: expected file:PATH, reference, reference+perturb:DEG,M, reference+perturb2:DEG,M or identity-axes")
 }
 
 /// A small YAML writer for the report (maps, lists, numbers, strings, null).
@@ -157,4 +166,26 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
         return Err(super::Refused(format!("{:?}: {}", report.verdict, report.reason)).into());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `reference+perturb2` is the composition `eval --double` draws (same seed, same two
+    /// draws, second applied after the first): catches a swapped order or a reseeded draw.
+    #[test]
+    fn perturb2_composes_two_draws_like_eval_double() {
+        let reference = Se3::from_euler_zyx_deg([-90.0, 0.0, -90.0], Vector3::new(0.1, -0.2, 0.3));
+        let got = parse_init("reference+perturb2:5,0.5", Some(reference), 7).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let range = PerturbRange::new(5.0, 0.5);
+        let a = sample_perturbation(&mut rng, range).to_se3();
+        let want = sample_perturbation(&mut rng, range).to_se3() * a * reference;
+        let d = got.inverse() * want;
+        assert!(d.translation().norm() < 1e-12 && d.rotation().angle() < 1e-12);
+        let single = parse_init("reference+perturb:5,0.5", Some(reference), 7).unwrap();
+        assert!((single.inverse() * got).rotation().angle() > 1e-6);
+        assert!(parse_init("reference+perturb2:5", Some(reference), 7).is_err());
+    }
 }
