@@ -84,20 +84,33 @@ impl DepthMapping {
     /// bin, and off by at most a bin's curvature near a knot (tested below). Branch-free so
     /// the loop vectorises: ~465k pixels of a KITTI image in well under a millisecond.
     pub fn apply(&self, relative: &[f32], out_m: &mut [f32]) {
-        const BINS: usize = 4096;
-        let mut table = [0.0f32; BINS + 2];
-        for (i, t) in table.iter_mut().enumerate().take(BINS + 1) {
-            *t = self.eval(i as f32 / BINS as f32);
-        }
-        table[BINS + 1] = table[BINS];
+        let lut = self.table();
         for (o, &x) in out_m.iter_mut().zip(relative) {
-            // NaN.clamp is NaN, and NaN as usize is 0: the select below zeroes it.
-            let f = (x * BINS as f32).clamp(0.0, BINS as f32);
-            let i = (f as usize).min(BINS);
-            let w = f - i as f32;
-            let v = table[i] + (table[i + 1] - table[i]) * w;
-            *o = if x.is_nan() { 0.0 } else { v };
+            *o = lut.lookup(x);
         }
+    }
+
+    /// [`DepthMapping::apply`] into a vector it fills (cleared first; no zeroing pass before the
+    /// values are written).
+    pub fn apply_into(&self, relative: &[f32], out_m: &mut Vec<f32>) {
+        let lut = self.table();
+        out_m.clear();
+        out_m.extend(relative.iter().map(|&x| lut.lookup(x)));
+    }
+
+    fn table(&self) -> Lut {
+        let mut base = [0.0f32; LUT_BINS + 1];
+        let mut slope = [0.0f32; LUT_BINS + 1];
+        let mut prev = self.eval(0.0);
+        for i in 0..LUT_BINS {
+            let next = self.eval((i + 1) as f32 / LUT_BINS as f32);
+            base[i] = prev;
+            slope[i] = next - prev;
+            prev = next;
+        }
+        // x = 1 exactly lands in the last bin's end: base = f(1), slope 0.
+        base[LUT_BINS] = prev;
+        Lut { base, slope }
     }
 
     /// Mean |f(x) - y| / y over anchors (AbsRel on anchors).
@@ -106,6 +119,29 @@ impl DepthMapping {
             return f64::INFINITY;
         }
         anchors.iter().map(|a| f64::from((self.eval(a.x) - a.y).abs() / a.y)).sum::<f64>() / anchors.len() as f64
+    }
+}
+
+const LUT_BINS: usize = 4096;
+
+/// The map tabulated at 4097 knots: value and slope per bin.
+struct Lut {
+    base: [f32; LUT_BINS + 1],
+    slope: [f32; LUT_BINS + 1],
+}
+
+impl Lut {
+    #[inline(always)]
+    fn lookup(&self, x: f32) -> f32 {
+        // NaN.clamp is NaN, and NaN as usize is 0: the select below zeroes it.
+        let f = (x * LUT_BINS as f32).clamp(0.0, LUT_BINS as f32);
+        let i = (f as usize).min(LUT_BINS);
+        let v = self.base[i] + self.slope[i] * (f - i as f32);
+        if x.is_nan() {
+            0.0
+        } else {
+            v
+        }
     }
 }
 

@@ -18,21 +18,45 @@ pub struct ZBuffer {
     pub depth_m: Vec<f32>,
     /// Index into the projected cloud per pixel; `u32::MAX` = empty.
     pub index: Vec<u32>,
+    /// The pixels [`project_zbuffer`] filled since the last clear, so that a clear resets
+    /// only those (a KITTI frame fills ~20k of 466k pixels: the full reset was 3.7 MB of
+    /// stores per projection). None: unknown, clear everything.
+    filled_pixels: Option<Vec<u32>>,
 }
 
 impl ZBuffer {
     pub fn new(width: u32, height: u32) -> Self {
         let n = (width as usize) * (height as usize);
-        Self { width, height, depth_m: vec![0.0; n], index: vec![u32::MAX; n] }
+        Self { width, height, depth_m: vec![0.0; n], index: vec![u32::MAX; n], filled_pixels: Some(Vec::new()) }
     }
 
     pub fn for_camera(camera: &PinholeCamera) -> Self {
         Self::new(camera.width, camera.height)
     }
 
+    /// Empties every pixel. Code that writes `depth_m` or `index` itself must call
+    /// [`ZBuffer::forget_filled`] first, or this clear may miss its pixels.
     pub fn clear(&mut self) {
-        self.depth_m.fill(0.0);
-        self.index.fill(u32::MAX);
+        match &mut self.filled_pixels {
+            Some(px) if px.len() * 8 < self.depth_m.len() => {
+                for &p in px.iter() {
+                    self.depth_m[p as usize] = 0.0;
+                    self.index[p as usize] = u32::MAX;
+                }
+                px.clear();
+            }
+            _ => {
+                self.depth_m.fill(0.0);
+                self.index.fill(u32::MAX);
+                // Keep the list's capacity (no allocation per frame once warm).
+                self.filled_pixels.get_or_insert_with(Vec::new).clear();
+            }
+        }
+    }
+
+    /// Makes the next [`ZBuffer::clear`] reset every pixel (after writing pixels directly).
+    pub fn forget_filled(&mut self) {
+        self.filled_pixels = None;
     }
 
     /// Number of non-empty pixels.
@@ -75,15 +99,24 @@ pub fn project_zbuffer(points: &[PointXYZI], camera_from_b: &Se3, camera: &Pinho
         let x = m[0] * p.x + m[1] * p.y + m[2] * p.z + m[3];
         let y = m[4] * p.x + m[5] * p.y + m[6] * p.z + m[7];
         let inv_z = 1.0 / z;
-        let u = (fx * x * inv_z + cx + 0.5).floor();
-        let v = (fy * y * inv_z + cy + 0.5).floor();
+        // The nearest pixel centre is floor(u + 0.5); the bounds test on u + 0.5 itself is the
+        // same test (w and h are integers), and after it truncation is floor: no libm call
+        // per point (x86-64 without SSE4.1 has no inline floor; it was ~5 % of the refine stage).
+        let u = fx * x * inv_z + cx + 0.5;
+        let v = fy * y * inv_z + cy + 0.5;
         if !(u >= 0.0 && v >= 0.0 && u < w && v < h) {
             continue;
         }
         landed += 1;
         let pix = v as usize * width + u as usize;
         let d = &mut out.depth_m[pix];
-        if *d == 0.0 || z < *d {
+        if *d == 0.0 {
+            *d = z;
+            out.index[pix] = i as u32;
+            if let Some(px) = &mut out.filled_pixels {
+                px.push(pix as u32);
+            }
+        } else if z < *d {
             *d = z;
             out.index[pix] = i as u32;
         }
@@ -166,6 +199,41 @@ mod tests {
         // f32 vs f64 may move a point sitting exactly on a pixel border: allow a handful.
         assert!(mismatches < 5, "{mismatches} pixels differ");
         assert!(zb.filled() > 1000);
+    }
+
+    /// A reused buffer (cleared sparsely after a sparse projection, fully after a dense one or
+    /// after `forget_filled`) holds exactly what a fresh one does: catches a stale pixel from
+    /// an earlier frame.
+    #[test]
+    fn a_reused_zbuffer_equals_a_fresh_one() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let cam = PinholeCamera::new(160, 90, 120.0, 118.0, 80.3, 44.7);
+        let mut zb = ZBuffer::new(1, 1);
+        // Dense, sparse, sparse elsewhere, dense, sparse, then a direct write the buffer is told of.
+        for (k, n) in [20_000usize, 300, 300, 20_000, 50, 300].into_iter().enumerate() {
+            let pts: Vec<PointXYZI> = (0..n)
+                .map(|_| {
+                    PointXYZI::new(
+                        rng.gen_range(-20.0..20.0),
+                        rng.gen_range(-10.0..10.0),
+                        rng.gen_range(1.0..40.0),
+                        0.0,
+                    )
+                })
+                .collect();
+            let t = Se3::from_euler_zyx_deg([k as f64, 0.0, 0.0], Vector3::zeros());
+            if k == 5 {
+                zb.depth_m[7] = 3.0;
+                zb.forget_filled();
+            }
+            let landed = project_zbuffer(&pts, &t, &cam, &mut zb);
+            let mut fresh = ZBuffer::new(1, 1);
+            assert_eq!(project_zbuffer(&pts, &t, &cam, &mut fresh), landed);
+            assert!(
+                zb.depth_m == fresh.depth_m && zb.index == fresh.index,
+                "projection {k} ({n} points) left stale pixels"
+            );
+        }
     }
 
     /// Back-projecting a rendered depth image and projecting again gives the same image.

@@ -79,8 +79,9 @@ impl Stage for RefineStage {
         let fit = fit_robust(&self.anchors, &self.config);
         let metres = match &fit.mapping {
             Some(mapping) => {
-                let mut out = vec![0.0; rel.len()];
-                mapping.apply(rel, &mut out);
+                // One allocation: this frame's output (tests/alloc.rs counts it).
+                let mut out = Vec::with_capacity(rel.len());
+                mapping.apply_into(rel, &mut out);
                 Ok(out)
             }
             None => Err(fit.reason.map_or("DAR could not fit a depth mapping".to_string(), |r| {
