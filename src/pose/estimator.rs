@@ -154,7 +154,7 @@ pub struct PeConfig {
     /// Try each step extrapolated (x2, x4, .. x16) first while successive steps agree.
     pub extrapolate: bool,
     /// Stop once an accepted (not extrapolated) step lowers the loss by less than this
-    /// fraction of it.
+    /// fraction of it, or a rejected one raises it by less.
     pub loss_tolerance: f64,
     /// Iterations of each frame's own refinement ([`per_frame_estimates`]).
     pub frame_iterations: usize,
@@ -487,6 +487,11 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
                     return done(t, &at, iterations, passes);
                 }
                 break;
+            }
+            // Rejected, but by less than the tolerance: the loss is flat here (at its minimum, a
+            // damped retry would only repeat that; at the optimum 8 retries were 8 wasted passes).
+            if next.loss - at.loss < cfg.loss_tolerance * at.loss {
+                return done(t, &at, iterations, passes);
             }
             prev = None;
             mu *= 10.0;

@@ -133,6 +133,20 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     out.insert("pe_window_e_r_deg".into(), json!(e1.e_r_deg));
     out.insert("pe_window_e_t_m".into(), json!(e1.e_t_m));
     out.insert("pe_per_frame_refinements_ms".into(), json!(pe_per_frame));
+    // The stream's case: each window starts from the previous window's result, near the
+    // estimator's optimum. Same frames, started from the cold solve's result.
+    let mut tw = Vec::new();
+    let mut warm = None;
+    for _ in 0..3 {
+        let t = Instant::now();
+        let w = estimate(&pe_frames, &window.camera_from_lidar, &pe);
+        std::hint::black_box(per_frame_estimates(&pe_frames, &w.camera_from_lidar, &pe));
+        tw.push(ms(t));
+        warm = Some(w);
+    }
+    let warm = warm.expect("three runs");
+    out.insert("pe_update_warm_ms".into(), json!(median_p90(&mut tw).0));
+    out.insert("pe_window_warm_passes".into(), json!(warm.passes));
     out.insert("averaging_ms".into(), json!(averaging));
     out.insert("pe_frames".into(), json!(frames));
     eprintln!("bench: the whole window solve (estimator, averaging, rotation polish, checks, verdict) ...");
