@@ -46,6 +46,10 @@ pub struct CalibrateArgs {
     /// wrong initial translation and bends the rotation to fit it).
     #[arg(long, default_value_t = 0.0)]
     pub translation_prior: f64,
+    /// Threads of the pose estimator (over the window's frames; the same result up to the
+    /// order of its sums).
+    #[arg(long, default_value_t = 1)]
+    pub pe_threads: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
@@ -121,6 +125,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     );
     let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
     opts.pe.translation_prior = args.translation_prior;
+    opts.pe.threads = args.pe_threads.max(1);
     bar.set_message("(then the pose estimator runs)");
     let report = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| bar.inc(1))?;
     bar.finish_and_clear();

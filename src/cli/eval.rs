@@ -47,6 +47,10 @@ pub struct EvalArgs {
     /// wrong initial translation and bends the rotation to fit it).
     #[arg(long, default_value_t = 0.0)]
     pub translation_prior: f64,
+    /// Threads of the pose estimator (over the window's frames; the same result up to the
+    /// order of its sums).
+    #[arg(long, default_value_t = 1)]
+    pub pe_threads: usize,
     /// The pose estimator's correspondences per direction and frame (0: all; issue 8).
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().max_correspondences)]
     pub pe_correspondences: usize,
@@ -128,6 +132,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let frames: Vec<usize> = (0..source.len().min(args.window)).collect();
     let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
     opts.pe.translation_prior = args.translation_prior;
+    opts.pe.threads = args.pe_threads.max(1);
     opts.pe.max_correspondences = args.pe_correspondences;
     opts.pe.point_to_plane = args.pe_point_to_plane;
     opts.pe.extrapolate = args.pe_extrapolate;

@@ -520,6 +520,18 @@ fn aligned(a: &Vector6<f64>, b: &Vector6<f64>) -> bool {
 /// when set, on the correspondence sample; the translation prior taken out), so no extra pass
 /// scores it. A frame whose refined pose sees no LiDAR point gives none.
 pub fn per_frame_estimates(frames: &[PeFrame], from: &Se3, cfg: &PeConfig) -> Vec<super::FrameEstimate> {
+    let threads = cfg.threads.clamp(1, frames.len().max(1));
+    if threads > 1 {
+        // Frames are independent: contiguous runs on scoped threads, concatenated in order
+        // (the same estimates as on one thread).
+        let chunk = frames.len().div_ceil(threads);
+        let one = PeConfig { threads: 1, ..*cfg };
+        return std::thread::scope(|s| {
+            let handles: Vec<_> =
+                frames.chunks(chunk).map(|run| s.spawn(move || per_frame_estimates(run, from, &one))).collect();
+            handles.into_iter().flat_map(|j| j.join().expect("a per-frame estimator thread panicked")).collect()
+        });
+    }
     let per_frame = PeConfig { max_iterations: cfg.frame_iterations, ..*cfg };
     frames
         .iter()
@@ -775,6 +787,11 @@ mod tests {
             assert_eq!(a.iterations, c.iterations, "seed {seed}");
             let d = a.camera_from_lidar.inverse() * c.camera_from_lidar;
             assert!(d.translation().norm() < 1e-9 && d.rotation().angle() < 1e-9, "seed {seed}: {a:?} vs {c:?}");
+            // Per-frame refinements on two threads: the same estimates in the same order.
+            let one = per_frame_estimates(&fr, &a.camera_from_lidar, &cfg);
+            let two = per_frame_estimates(&fr, &a.camera_from_lidar, &PeConfig { threads: 2, ..cfg });
+            assert_eq!(one.len(), fr.len());
+            assert_eq!(one, two, "seed {seed}");
         }
     }
 }

@@ -23,6 +23,10 @@ pub struct AverageArgs {
     /// waiting for the next window to confirm it.
     #[arg(long)]
     pub single_window_translation: bool,
+    /// Threads of the window solver's pose estimator (over the window's frames; the solver
+    /// runs at nice 10, so extra threads only take what the sensor-rate stages leave).
+    #[arg(long, default_value_t = 1)]
+    pub pe_threads: usize,
     /// The checkpoint (JSON, replaced atomically after every window): read at start, so that a
     /// restarted stage (or pipeline) goes on from its last window instead of --init. One that
     /// is corrupt, from another rig or another release is set aside and reported.
@@ -63,7 +67,8 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     };
     let current = resumed.as_ref().map_or(init, |c| c.current.se3());
     let candidate = resumed.as_ref().and_then(|c| c.translation_candidate).map(nalgebra::Vector3::from);
-    let opts = CalibrateOptions { coarse_search: a.coarse_search, ..Default::default() };
+    let mut opts = CalibrateOptions { coarse_search: a.coarse_search, ..Default::default() };
+    opts.pe.threads = a.pe_threads.max(1);
     let config = WindowConfig { confirm_translation: !a.single_window_translation, ..opts.window_config(a.window) };
     // Frames are collected here (the stage's `push`: the zero-copy samples are read in place
     // and only the estimator's subsample and the check data are kept); a full window is
