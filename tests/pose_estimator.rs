@@ -64,7 +64,7 @@ fn pose_estimator_converges_with_true_depth() {
             "seed {seed}: {:.3}° / {:.3} m -> {:.3}° / {:.3} m in {} iterations (loss {:.4} -> {:.4})",
             before.e_r_deg, before.e_t_m, after.e_r_deg, after.e_t_m, r.iterations, r.loss_initial, r.loss_final
         );
-        // Measured 0.025-0.036° / 6-9 mm in 3-6 iterations (3-5 mm without the flat-loss stop). Point-to-point (PE_P2P=1) ends at
+        // Measured 0.017-0.025° / 4-5 mm in 4-6 iterations. Point-to-point (PE_P2P=1) ends at
         // ~0.15° / 5 cm after 30: each step stops short at the nearest neighbours it was
         // linearised at (a sign error in the point-to-plane Jacobian or in the normals fails
         // this too).

@@ -20,14 +20,24 @@ pub struct ZBuffer {
     pub index: Vec<u32>,
     /// The pixels [`project_zbuffer`] filled since the last clear, so that a clear resets
     /// only those (a KITTI frame fills ~20k of 466k pixels: the full reset was 3.7 MB of
-    /// stores per projection). None: unknown, clear everything.
-    filled_pixels: Option<Vec<u32>>,
+    /// stores per projection). At most an eighth of the pixels (reserved once: projecting
+    /// never allocates); beyond that, or after a direct write, `filled_complete` is false and
+    /// the next clear resets everything.
+    filled_pixels: Vec<u32>,
+    filled_complete: bool,
 }
 
 impl ZBuffer {
     pub fn new(width: u32, height: u32) -> Self {
         let n = (width as usize) * (height as usize);
-        Self { width, height, depth_m: vec![0.0; n], index: vec![u32::MAX; n], filled_pixels: Some(Vec::new()) }
+        Self {
+            width,
+            height,
+            depth_m: vec![0.0; n],
+            index: vec![u32::MAX; n],
+            filled_pixels: Vec::with_capacity(Self::filled_limit(n)),
+            filled_complete: true,
+        }
     }
 
     pub fn for_camera(camera: &PinholeCamera) -> Self {
@@ -37,26 +47,38 @@ impl ZBuffer {
     /// Empties every pixel. Code that writes `depth_m` or `index` itself must call
     /// [`ZBuffer::forget_filled`] first, or this clear may miss its pixels.
     pub fn clear(&mut self) {
-        match &mut self.filled_pixels {
-            Some(px) if px.len() * 8 < self.depth_m.len() => {
-                for &p in px.iter() {
-                    self.depth_m[p as usize] = 0.0;
-                    self.index[p as usize] = u32::MAX;
-                }
-                px.clear();
+        if self.filled_complete {
+            for &p in &self.filled_pixels {
+                self.depth_m[p as usize] = 0.0;
+                self.index[p as usize] = u32::MAX;
             }
-            _ => {
-                self.depth_m.fill(0.0);
-                self.index.fill(u32::MAX);
-                // Keep the list's capacity (no allocation per frame once warm).
-                self.filled_pixels.get_or_insert_with(Vec::new).clear();
-            }
+        } else {
+            self.depth_m.fill(0.0);
+            self.index.fill(u32::MAX);
         }
+        self.filled_pixels.clear();
+        self.filled_complete = true;
     }
 
     /// Makes the next [`ZBuffer::clear`] reset every pixel (after writing pixels directly).
     pub fn forget_filled(&mut self) {
-        self.filled_pixels = None;
+        self.filled_complete = false;
+    }
+
+    fn filled_limit(pixels: usize) -> usize {
+        pixels / 8
+    }
+
+    /// Notes a pixel that went from empty to filled.
+    #[inline]
+    fn note_filled(&mut self, pix: usize) {
+        if self.filled_complete {
+            if self.filled_pixels.len() < Self::filled_limit(self.depth_m.len()) {
+                self.filled_pixels.push(pix as u32);
+            } else {
+                self.filled_complete = false;
+            }
+        }
     }
 
     /// Number of non-empty pixels.
@@ -109,15 +131,13 @@ pub fn project_zbuffer(points: &[PointXYZI], camera_from_b: &Se3, camera: &Pinho
         }
         landed += 1;
         let pix = v as usize * width + u as usize;
-        let d = &mut out.depth_m[pix];
-        if *d == 0.0 {
-            *d = z;
+        let d = out.depth_m[pix];
+        if d == 0.0 {
+            out.depth_m[pix] = z;
             out.index[pix] = i as u32;
-            if let Some(px) = &mut out.filled_pixels {
-                px.push(pix as u32);
-            }
-        } else if z < *d {
-            *d = z;
+            out.note_filled(pix);
+        } else if z < d {
+            out.depth_m[pix] = z;
             out.index[pix] = i as u32;
         }
     }

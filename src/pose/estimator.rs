@@ -85,8 +85,7 @@ pub fn grid_normals(q: &[[f32; 3]], camera: &PinholeCamera) -> Vec<[f32; 3]> {
     // The difference along one image axis (du, dv), towards the calmer side.
     let tangent = |i: usize, u: i64, v: i64, du: i64, dv: i64| -> Option<[f32; 3]> {
         let p = &q[i];
-        let side =
-            |s: i64| (1..=REACH).find_map(|k| at(u + s * k * step * du, v + s * k * step * dv)).map(|j| sub(&q[j], p));
+        let side = |s: i64| (1..=REACH).find_map(|k| at(u + s * k * du, v + s * k * dv)).map(|j| sub(&q[j], p));
         let jump = |d: &[f32; 3]| d[2].abs() / p[2];
         let best = match (side(1), side(-1)) {
             (Some(a), Some(b)) => {
@@ -478,6 +477,9 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
                     || (xi.fixed_rows::<3>(0).norm() < cfg.step_tolerance
                         && xi.fixed_rows::<3>(3).norm() < cfg.step_tolerance)
                     || at.loss - next.loss < cfg.loss_tolerance * at.loss;
+                if !prev.is_some_and(|p| aligned(&p, &xi)) {
+                    boost = 2.0;
+                }
                 t = candidate;
                 at = next;
                 prev = Some(xi);
@@ -744,6 +746,13 @@ mod tests {
             for (p, n) in q.iter().zip(&grid_normals(&q, &cam)) {
                 assert!((n[2] + 1.0).abs() < 1e-4 && n[0].abs() < 1e-2, "stride {stride} at {p:?}: {n:?}");
             }
+        }
+        // A pole 3 grid cells wide at 5 m before a 10 m wall (stride 4): the pole's own points
+        // are its neighbours, so every point has the fronto-parallel normal (catches a search
+        // that steps over the pole, in pixels instead of grid cells).
+        let q = q_of(|u, _| if (24.0..36.0).contains(&u) { 5.0 } else { 10.0 }, &cam, 4);
+        for (p, n) in q.iter().zip(&grid_normals(&q, &cam)) {
+            assert!((n[2] + 1.0).abs() < 1e-4, "pole at {p:?}: {n:?}");
         }
         // A lone point has no neighbours: no normal.
         assert_eq!(grid_normals(&[[0.0, 0.0, 10.0]], &cam), vec![[0.0; 3]]);

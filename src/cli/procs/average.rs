@@ -34,22 +34,33 @@ pub struct AverageArgs {
     pub checkpoint: Option<PathBuf>,
 }
 
-/// The window solver's nice value: the solve is background work, the sensor-rate stages
-/// (ingest, depth, refine, infer, and this stage's own intake loop) must keep the LiDAR's rate
-/// on a small machine (2 cores here: with the solver at the same priority the intake sagged
-/// to 9.8 Hz once solves became frequent).
-const SOLVER_NICE: i32 = 10;
+/// How much nicer than its process the window solver runs: the solve is background work, the
+/// sensor-rate stages (ingest, depth, refine, infer, and this stage's own intake loop) must keep
+/// the LiDAR's rate on a small machine (2 cores here: with the solver at the same priority the
+/// frame age at this stage rose from 25.7 to 34.9 ms p50 once solves became frequent).
+const SOLVER_NICER_BY: i32 = 10;
 
-/// Raises the calling thread's nice value (Linux nice values are per thread). Failure only
-/// costs priority: logged, not fatal.
-fn lower_this_threads_priority(nice: i32) {
-    // SAFETY: gettid has no arguments; setpriority on our own thread id changes only its nice.
-    let rc = unsafe {
+/// Raises the calling thread's nice value by `by` (capped at 19; Linux nice values are per
+/// thread). Relative, so a stage started under `nice` stays below its own loop, and a root
+/// process never ends up *above* it. Failure only costs priority: logged, not fatal.
+fn lower_this_threads_priority(by: i32) {
+    // SAFETY: gettid has no arguments; getpriority/setpriority on our own thread id read and
+    // change only its nice value; errno is cleared first because -1 is a valid priority.
+    let (rc, now) = unsafe {
         let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
-        libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+        *libc::__errno_location() = 0;
+        let now = libc::getpriority(libc::PRIO_PROCESS, tid);
+        if now == -1 && *libc::__errno_location() != 0 {
+            (-1, now)
+        } else {
+            (libc::setpriority(libc::PRIO_PROCESS, tid, (now + by).min(19)), now)
+        }
     };
     if rc != 0 {
-        tracing::warn!("could not lower the solver thread's priority: {}", std::io::Error::last_os_error());
+        tracing::warn!(
+            "could not lower the solver thread's priority (nice {now}): {}",
+            std::io::Error::last_os_error()
+        );
     }
 }
 
@@ -79,7 +90,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let (report_tx, reports) = crossbeam_channel::bounded::<Solved>(1);
     let rig = a.common.rig.clone();
     let solver = std::thread::Builder::new().name("solve".into()).spawn(move || {
-        lower_this_threads_priority(SOLVER_NICE);
+        lower_this_threads_priority(SOLVER_NICER_BY);
         let mut stage = AverageStage::new(config, current, format!("ipc:{rig}"), "ipc".into());
         stage.set_translation_candidate(candidate);
         for w in job_rx {
