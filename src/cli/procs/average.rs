@@ -24,7 +24,7 @@ pub struct AverageArgs {
     #[arg(long)]
     pub single_window_translation: bool,
     /// Threads of the window solver's pose estimator (over the window's frames; the solver
-    /// runs at nice 10, so extra threads only take what the sensor-rate stages leave).
+    /// runs 10 nicer than its process, so extra threads only take what the sensor-rate stages leave).
     #[arg(long, default_value_t = 1)]
     pub pe_threads: usize,
     /// The checkpoint (JSON, replaced atomically after every window): read at start, so that a
