@@ -97,6 +97,42 @@ impl ZBuffer {
     }
 }
 
+/// The nearest pixel of a camera-frame point, in f32 without a libm call (x86-64 without
+/// SSE4.1 has no inline floor; a `floor` per point was ~5 % of the refine stage). Pixel centres
+/// are at integer coordinates: the nearest is floor(u + 0.5); the bounds test on u + 0.5 is the
+/// same test as on its floor (width and height are integers), and after it truncation is floor.
+#[derive(Debug, Clone, Copy)]
+pub struct PixelRounding {
+    fx: f32,
+    fy: f32,
+    cx: f32,
+    cy: f32,
+    w: f32,
+    h: f32,
+}
+
+impl PixelRounding {
+    pub fn new(camera: &PinholeCamera) -> Self {
+        Self {
+            fx: camera.fx as f32,
+            fy: camera.fy as f32,
+            cx: camera.cx as f32 + 0.5,
+            cy: camera.cy as f32 + 0.5,
+            w: camera.width as f32,
+            h: camera.height as f32,
+        }
+    }
+
+    /// (column, row) of the pixel nearest to (x, y) at inverse depth `inv_z`, or None outside
+    /// the image (NaN and infinities included).
+    #[inline(always)]
+    pub fn nearest(&self, x: f32, y: f32, inv_z: f32) -> Option<(usize, usize)> {
+        let u = self.fx * x * inv_z + self.cx;
+        let v = self.fy * y * inv_z + self.cy;
+        (u >= 0.0 && v >= 0.0 && u < self.w && v < self.h).then_some((u as usize, v as usize))
+    }
+}
+
 /// Projects `points` (in frame `b`) through `camera_from_b` into a pinhole `camera` (no
 /// distortion: undistort images first). Pixel centres are at integer coordinates: a point
 /// lands in the pixel whose centre is nearest. Non-finite points are skipped.
@@ -108,8 +144,7 @@ pub fn project_zbuffer(points: &[PointXYZI], camera_from_b: &Se3, camera: &Pinho
         out.clear();
     }
     let m = camera_from_b.to_f32_3x4();
-    let (fx, fy, cx, cy) = (camera.fx as f32, camera.fy as f32, camera.cx as f32, camera.cy as f32);
-    let (w, h) = (camera.width as f32, camera.height as f32);
+    let pixels = PixelRounding::new(camera);
     let width = camera.width as usize;
     let mut landed = 0;
     for (i, p) in points.iter().enumerate() {
@@ -120,17 +155,9 @@ pub fn project_zbuffer(points: &[PointXYZI], camera_from_b: &Se3, camera: &Pinho
         }
         let x = m[0] * p.x + m[1] * p.y + m[2] * p.z + m[3];
         let y = m[4] * p.x + m[5] * p.y + m[6] * p.z + m[7];
-        let inv_z = 1.0 / z;
-        // The nearest pixel centre is floor(u + 0.5); the bounds test on u + 0.5 itself is the
-        // same test (w and h are integers), and after it truncation is floor: no libm call
-        // per point (x86-64 without SSE4.1 has no inline floor; it was ~5 % of the refine stage).
-        let u = fx * x * inv_z + cx + 0.5;
-        let v = fy * y * inv_z + cy + 0.5;
-        if !(u >= 0.0 && v >= 0.0 && u < w && v < h) {
-            continue;
-        }
+        let Some((u, v)) = pixels.nearest(x, y, 1.0 / z) else { continue };
         landed += 1;
-        let pix = v as usize * width + u as usize;
+        let pix = v * width + u;
         let d = out.depth_m[pix];
         if d == 0.0 {
             out.depth_m[pix] = z;

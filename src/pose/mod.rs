@@ -5,6 +5,7 @@ mod average;
 mod chamfer;
 mod check;
 mod estimator;
+mod normals;
 
 pub use average::{
     average, decide, quaternion_average, self_supervised_score, supervised_score, Averaged, FrameEstimate, Spread,
@@ -15,6 +16,5 @@ pub use check::{
     edge_score, mutual_information, refine_rotation, refine_rotation_bounded, refine_rotation_edges,
     refine_rotation_mi, CheckFrame, EDGE_JUMP_M,
 };
-pub use estimator::{
-    coarse_rotation_search, estimate, grid_normals, per_frame_estimates, window_loss, PeConfig, PeFrame, PeResult,
-};
+pub use estimator::{coarse_rotation_search, estimate, per_frame_estimates, window_loss, PeConfig, PeFrame, PeResult};
+pub use normals::grid_normals;

@@ -5,6 +5,7 @@
 //! coarse rotation search for large initial errors.
 
 use super::chamfer::{chamfer, points_in_view, CameraCloud};
+use super::normals::grid_normals;
 use crate::geometry::{PinholeCamera, Se3};
 use ipc_schemas::PointXYZI;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
@@ -28,95 +29,6 @@ impl PeFrame {
         let normals = grid_normals(&cloud.points, &camera);
         Some(Self { lidar: points.iter().step_by(lidar_stride.max(1)).copied().collect(), cloud, camera, normals })
     }
-}
-
-/// Surface normals of a camera depth cloud from its pixel grid: Q is a back-projected depth
-/// image (every k-th pixel), so each point's image neighbours are found by projecting it
-/// again; the normal is the cross product of the horizontal and vertical differences, each
-/// taken towards the neighbour with the smaller depth step (so a depth edge does not bend
-/// it). The grid step k is read off the points (the smallest column step within a row). Zero
-/// where a point has no neighbour within two grid steps on either axis, or where both
-/// neighbours on an axis jump by more than 30 % of the depth (an edge, not a surface). O(|Q|);
-/// no k-d tree queries.
-pub fn grid_normals(q: &[[f32; 3]], camera: &PinholeCamera) -> Vec<[f32; 3]> {
-    const REACH: i64 = 2;
-    const MAX_JUMP: f32 = 0.3;
-    let (w, h) = (i64::from(camera.width), i64::from(camera.height));
-    let (fx, fy, cx, cy) = (camera.fx as f32, camera.fy as f32, camera.cx as f32, camera.cy as f32);
-    // Nearest pixel (+0.5 then truncation: no libm call; negatives are outside anyway).
-    let pixel = |p: &[f32; 3]| -> Option<(i64, i64)> {
-        if p[2] <= 0.0 {
-            return None;
-        }
-        let (u, v) = (fx * p[0] / p[2] + cx + 0.5, fy * p[1] / p[2] + cy + 0.5);
-        if !(u >= 0.0 && v >= 0.0) {
-            return None;
-        }
-        let (u, v) = (u as i64, v as i64);
-        (u < w && v < h).then_some((u, v))
-    };
-    let pixels: Vec<Option<(i64, i64)>> = q.iter().map(pixel).collect();
-    let step = pixels
-        .windows(2)
-        .filter_map(|x| match (x[0], x[1]) {
-            (Some(a), Some(b)) if a.1 == b.1 && b.0 > a.0 => Some(b.0 - a.0),
-            _ => None,
-        })
-        .min()
-        .unwrap_or(1);
-    // One cell per grid step (a point off the grid shares its cell; the last one wins).
-    let (gw, gh) = ((w + step - 1) / step, (h + step - 1) / step);
-    let mut grid = vec![u32::MAX; (gw * gh).max(0) as usize];
-    let cell = |(u, v): (i64, i64)| (u / step, v / step);
-    for (i, px) in pixels.iter().enumerate() {
-        if let Some(px) = px {
-            let (gu, gv) = cell(*px);
-            grid[(gv * gw + gu) as usize] = i as u32;
-        }
-    }
-    let at = |u: i64, v: i64| -> Option<usize> {
-        (u >= 0 && v >= 0 && u < gw && v < gh)
-            .then(|| grid[(v * gw + u) as usize])
-            .filter(|&k| k != u32::MAX)
-            .map(|k| k as usize)
-    };
-    let sub = |a: &[f32; 3], b: &[f32; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-    let neg = |d: [f32; 3]| [-d[0], -d[1], -d[2]];
-    // The difference along one image axis (du, dv), towards the calmer side.
-    let tangent = |i: usize, u: i64, v: i64, du: i64, dv: i64| -> Option<[f32; 3]> {
-        let p = &q[i];
-        let side = |s: i64| (1..=REACH).find_map(|k| at(u + s * k * du, v + s * k * dv)).map(|j| sub(&q[j], p));
-        let jump = |d: &[f32; 3]| d[2].abs() / p[2];
-        let best = match (side(1), side(-1)) {
-            (Some(a), Some(b)) => {
-                if jump(&a) <= jump(&b) {
-                    a
-                } else {
-                    neg(b)
-                }
-            }
-            (Some(a), None) => a,
-            (None, Some(b)) => neg(b),
-            (None, None) => return None,
-        };
-        (jump(&best) <= MAX_JUMP).then_some(best)
-    };
-    q.iter()
-        .zip(&pixels)
-        .enumerate()
-        .map(|(i, (p, px))| {
-            let Some((u, v)) = px.map(cell) else { return [0.0; 3] };
-            let (Some(a), Some(b)) = (tangent(i, u, v, 1, 0), tangent(i, u, v, 0, 1)) else { return [0.0; 3] };
-            let n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
-            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-            if !(len > 0.0 && len.is_finite()) {
-                return [0.0; 3];
-            }
-            // Facing the camera: n . p < 0.
-            let s = if n[0] * p[0] + n[1] * p[1] + n[2] * p[2] > 0.0 { -1.0 / len } else { 1.0 / len };
-            [n[0] * s, n[1] * s, n[2] * s]
-        })
-        .collect()
 }
 
 /// Parameters of the estimator.
@@ -372,18 +284,11 @@ fn linearise(
     let (total, mut h, mut g, used) = if threads == 1 {
         frames_terms(frames, t, cfg, buf)
     } else {
-        // Frames are independent: contiguous runs on scoped threads, summed in order.
-        let chunk = frames.len().div_ceil(threads);
-        std::thread::scope(|s| {
-            let handles: Vec<_> =
-                frames.chunks(chunk).map(|run| s.spawn(move || frames_terms(run, t, cfg, &mut Vec::new()))).collect();
-            handles
-                .into_iter()
-                .map(|j| j.join().expect("a pose-estimator thread panicked"))
-                .fold((0.0, Matrix6::zeros(), Vector6::zeros(), 0), |acc, x| {
-                    (acc.0 + x.0, acc.1 + x.1, acc.2 + x.2, acc.3 + x.3)
-                })
-        })
+        on_threads(frames, threads, |run| frames_terms(run, t, cfg, &mut Vec::new()))
+            .into_iter()
+            .fold((0.0, Matrix6::zeros(), Vector6::zeros(), 0), |acc, x| {
+                (acc.0 + x.0, acc.1 + x.1, acc.2 + x.2, acc.3 + x.3)
+            })
     };
     if used == 0 {
         return Linearised { loss: f64::INFINITY, h, g, used };
@@ -505,6 +410,17 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
     done(t, &at, iterations, passes)
 }
 
+/// `work` on contiguous runs of the window's frames (they are independent), one scoped thread
+/// per run; the results in frame order.
+fn on_threads<T: Send>(frames: &[PeFrame], threads: usize, work: impl Fn(&[PeFrame]) -> T + Sync) -> Vec<T> {
+    let chunk = frames.len().div_ceil(threads.max(1)).max(1);
+    let work = &work;
+    std::thread::scope(|s| {
+        let handles: Vec<_> = frames.chunks(chunk).map(|run| s.spawn(move || work(run))).collect();
+        handles.into_iter().map(|j| j.join().expect("a pose-estimator thread panicked")).collect()
+    })
+}
+
 /// Largest extrapolation factor of a step.
 const MAX_BOOST: f64 = 16.0;
 
@@ -524,15 +440,9 @@ fn aligned(a: &Vector6<f64>, b: &Vector6<f64>) -> bool {
 pub fn per_frame_estimates(frames: &[PeFrame], from: &Se3, cfg: &PeConfig) -> Vec<super::FrameEstimate> {
     let threads = cfg.threads.clamp(1, frames.len().max(1));
     if threads > 1 {
-        // Frames are independent: contiguous runs on scoped threads, concatenated in order
-        // (the same estimates as on one thread).
-        let chunk = frames.len().div_ceil(threads);
+        // Concatenated in frame order: the same estimates as on one thread.
         let one = PeConfig { threads: 1, ..*cfg };
-        return std::thread::scope(|s| {
-            let handles: Vec<_> =
-                frames.chunks(chunk).map(|run| s.spawn(move || per_frame_estimates(run, from, &one))).collect();
-            handles.into_iter().flat_map(|j| j.join().expect("a per-frame estimator thread panicked")).collect()
-        });
+        return on_threads(frames, threads, |run| per_frame_estimates(run, from, &one)).into_iter().flatten().collect();
     }
     let per_frame = PeConfig { max_iterations: cfg.frame_iterations, ..*cfg };
     frames
@@ -580,227 +490,4 @@ pub fn coarse_rotation_search(
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::geometry::Perturbation;
-    use rand::{Rng, SeedableRng};
-
-    // The estimator as it was before the one-pass linearisation (issue 8): a Gauss-Newton
-    // system from 3x6 Jacobians at the iterate, then a separate loss pass per candidate.
-    fn estimate_two_pass(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
-        let t_init = init.translation();
-        let mut t = *init;
-        let loss_initial = window_loss(frames, &t, &t_init, cfg);
-        let mut loss = loss_initial;
-        let mut mu = 1e-3;
-        let mut buf = Vec::new();
-        let mut iterations = 0;
-        let cap = cfg.truncate_m.map_or(f64::INFINITY, |v| f64::from(v * v));
-        for _ in 0..cfg.max_iterations {
-            iterations += 1;
-            let mut h = Matrix6::<f64>::zeros();
-            let mut g = Vector6::<f64>::zeros();
-            let mut used = 0usize;
-            for f in frames {
-                points_in_view(&f.lidar, &t, &f.camera, cfg.max_depth_m, &mut buf);
-                if buf.is_empty() {
-                    continue;
-                }
-                used += 1;
-                let mut add = |p: &[f32; 3], q: &[f32; 3], w: f64| {
-                    let p = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-                    let e = p - Vector3::new(f64::from(q[0]), f64::from(q[1]), f64::from(q[2]));
-                    if e.norm_squared() > cap {
-                        return;
-                    }
-                    // d(exp(ξ) p)/dξ at 0 = [I | -[p]x].
-                    let mut j = nalgebra::Matrix3x6::<f64>::zeros();
-                    j.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
-                    j.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&p)));
-                    h += w * j.transpose() * j;
-                    g += w * j.transpose() * e;
-                };
-                let wf = cfg.alpha / buf.len() as f64;
-                for p in &buf {
-                    let nn = f.cloud.nearest(p);
-                    add(p, &f.cloud.points[nn], wf);
-                }
-                let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&buf) else { continue };
-                let wb = cfg.beta / f.cloud.points.len() as f64;
-                for q in &f.cloud.points {
-                    let nn = tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute().item as usize;
-                    add(&buf[nn], q, wb);
-                }
-            }
-            if used == 0 {
-                break;
-            }
-            let n = used as f64;
-            h /= n;
-            g /= n;
-            // Translation prior λ|t - t0|²: t' = t + v + ω x t, so J = [I | -[t]x].
-            let tt = t.translation();
-            let mut jp = nalgebra::Matrix3x6::<f64>::zeros();
-            jp.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
-            jp.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&tt)));
-            h += cfg.translation_prior * jp.transpose() * jp;
-            g += cfg.translation_prior * jp.transpose() * (tt - t_init);
-            // Levenberg-Marquardt: damp, accept only a decrease.
-            let mut accepted = false;
-            for _ in 0..8 {
-                let mut damped = h;
-                for k in 0..6 {
-                    damped[(k, k)] += mu * h[(k, k)].max(1e-9);
-                }
-                let Some(xi) = damped.lu().solve(&(-g)) else { break };
-                let candidate = apply_left(&xi, &t);
-                let l = window_loss(frames, &candidate, &t_init, cfg);
-                if l < loss {
-                    let small = xi.norm() < 1e-7;
-                    t = candidate;
-                    loss = l;
-                    mu = (mu * 0.3).max(1e-7);
-                    accepted = true;
-                    if small {
-                        return PeResult {
-                            camera_from_lidar: t,
-                            loss_initial,
-                            loss_final: loss,
-                            iterations,
-                            passes: 0,
-                        };
-                    }
-                    break;
-                }
-                mu *= 10.0;
-            }
-            if !accepted {
-                break;
-            }
-        }
-        PeResult { camera_from_lidar: t, loss_initial, loss_final: loss, iterations, passes: 0 }
-    }
-
-    /// Three frames of a box-shaped scene: LiDAR points on the walls and floor, Q the same
-    /// surfaces sampled elsewhere (in the camera frame at the truth).
-    fn frames(truth: &Se3, seed: u64) -> Vec<PeFrame> {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let camera = PinholeCamera::new(640, 240, 300.0, 300.0, 320.0, 120.0);
-        (0..3)
-            .map(|k| {
-                let mut surface = |n: usize| -> Vec<[f32; 3]> {
-                    (0..n)
-                        .map(|i| {
-                            let (a, b): (f32, f32) = (rng.gen_range(-1.0..1.0), rng.gen_range(0.0..1.0));
-                            match i % 3 {
-                                0 => [-4.0 - k as f32, 2.0 * a, 5.0 + 20.0 * b],
-                                1 => [4.0 * a, 1.6, 5.0 + 20.0 * b],
-                                _ => [6.0 * a, -2.0 + 3.0 * b, 25.0 + 0.5 * k as f32],
-                            }
-                        })
-                        .collect()
-                };
-                let q = surface(3000);
-                let inv = truth.inverse();
-                let lidar = surface(4000)
-                    .into_iter()
-                    .map(|p| {
-                        let v = inv.transform_point(&Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])));
-                        PointXYZI::new(v.x as f32, v.y as f32, v.z as f32, 0.0)
-                    })
-                    .collect();
-                let cloud = CameraCloud::new(q).unwrap();
-                let normals = vec![[0.0; 3]; cloud.points.len()];
-                PeFrame { lidar, cloud, camera, normals }
-            })
-            .collect()
-    }
-
-    /// Q of a depth image, as the infer stage builds it (every `stride`-th pixel).
-    fn q_of(depth: impl Fn(f32, f32) -> f32, cam: &PinholeCamera, stride: usize) -> Vec<[f32; 3]> {
-        let (w, h) = (cam.width as usize, cam.height as usize);
-        let img: Vec<f32> = (0..w * h).map(|i| depth((i % w) as f32, (i / w) as f32)).collect();
-        let mut q = Vec::new();
-        crate::geometry::backproject_depth(&img, cam, stride, &mut q);
-        q.iter().map(|p| [p.x, p.y, p.z]).collect()
-    }
-
-    /// Normals of a tilted plane match its analytic normal (facing the camera) at every
-    /// point; across a depth edge each side keeps its own surface's normal (catches a cross
-    /// product in the wrong order, a flipped orientation, or differences taken across edges).
-    #[test]
-    fn grid_normals_follow_the_surface_and_not_its_edges() {
-        let cam = PinholeCamera::new(64, 48, 50.0, 50.0, 32.0, 24.0);
-        let a = Vector3::new(0.02f32, 0.05, 0.1);
-        for stride in [1usize, 2, 4] {
-            let plane = |u: f32, v: f32| 1.0 / a.dot(&Vector3::new((u - 32.0) / 50.0, (v - 24.0) / 50.0, 1.0));
-            let q = q_of(plane, &cam, stride);
-            let n = grid_normals(&q, &cam);
-            let want = -a.normalize();
-            for (p, n) in q.iter().zip(&n) {
-                let got = Vector3::new(n[0], n[1], n[2]);
-                assert!((got - want).norm() < 1e-3, "stride {stride} at {p:?}: {got:?} vs {want:?}");
-            }
-            // A step from 5 m to 10 m halfway across: fronto-parallel on both sides.
-            let q = q_of(|u, _| if u < 32.0 { 5.0 } else { 10.0 }, &cam, stride);
-            for (p, n) in q.iter().zip(&grid_normals(&q, &cam)) {
-                assert!((n[2] + 1.0).abs() < 1e-4 && n[0].abs() < 1e-2, "stride {stride} at {p:?}: {n:?}");
-            }
-        }
-        // A pole 3 grid cells wide at 5 m before a 10 m wall (stride 4): the pole's own points
-        // are its neighbours, so every point has the fronto-parallel normal (catches a search
-        // that steps over the pole, in pixels instead of grid cells).
-        let q = q_of(|u, _| if (24.0..36.0).contains(&u) { 5.0 } else { 10.0 }, &cam, 4);
-        for (p, n) in q.iter().zip(&grid_normals(&q, &cam)) {
-            assert!((n[2] + 1.0).abs() < 1e-4, "pole at {p:?}: {n:?}");
-        }
-        // A lone point has no neighbours: no normal.
-        assert_eq!(grid_normals(&[[0.0, 0.0, 10.0]], &cam), vec![[0.0; 3]]);
-    }
-
-    /// Differential: the one-pass estimator takes the same steps as the two-pass one (catches
-    /// a sign or block error in the closed-form normal equations, or a loss that differs from
-    /// [`window_loss`]).
-    #[test]
-    fn one_pass_estimator_matches_the_two_pass_reference() {
-        let truth =
-            Perturbation { yaw_deg: 1.0, pitch_deg: -2.0, roll_deg: 0.5, translation_m: [0.1, -0.2, 0.05] }.to_se3();
-        for (seed, prior) in [(1u64, 0.0), (2, 1.0)] {
-            let fr = frames(&truth, seed);
-            let init = Perturbation { yaw_deg: 2.0, pitch_deg: 1.0, roll_deg: -1.0, translation_m: [0.2, 0.1, -0.1] }
-                .to_se3()
-                * truth;
-            // All correspondences and the old stopping rule: the two must take the same steps.
-            let cfg = PeConfig {
-                truncate_m: Some(1.0),
-                translation_prior: prior,
-                max_iterations: 12,
-                max_correspondences: 0,
-                step_tolerance: 0.0,
-                // The reference is the plain point-to-point estimator.
-                point_to_plane: false,
-                extrapolate: false,
-                loss_tolerance: 0.0,
-                ..Default::default()
-            };
-            let a = estimate(&fr, &init, &cfg);
-            let b = estimate_two_pass(&fr, &init, &cfg);
-            assert_eq!(a.iterations, b.iterations, "seed {seed}");
-            assert!((a.loss_initial - b.loss_initial).abs() < 1e-9 * b.loss_initial.max(1.0), "seed {seed}");
-            assert!((a.loss_final - b.loss_final).abs() < 1e-7 * b.loss_final.max(1.0), "seed {seed}: {a:?} {b:?}");
-            let d = a.camera_from_lidar.inverse() * b.camera_from_lidar;
-            assert!(d.translation().norm() < 1e-6 && d.rotation().angle() < 1e-7, "seed {seed}: {a:?} vs {b:?}");
-            assert!(a.loss_final < a.loss_initial);
-            // Frames on two threads: the same steps (sums in another order).
-            let c = estimate(&fr, &init, &PeConfig { threads: 2, ..cfg });
-            assert_eq!(a.iterations, c.iterations, "seed {seed}");
-            let d = a.camera_from_lidar.inverse() * c.camera_from_lidar;
-            assert!(d.translation().norm() < 1e-9 && d.rotation().angle() < 1e-9, "seed {seed}: {a:?} vs {c:?}");
-            // Per-frame refinements on two threads: the same estimates in the same order.
-            let one = per_frame_estimates(&fr, &a.camera_from_lidar, &cfg);
-            let two = per_frame_estimates(&fr, &a.camera_from_lidar, &PeConfig { threads: 2, ..cfg });
-            assert_eq!(one.len(), fr.len());
-            assert_eq!(one, two, "seed {seed}");
-        }
-    }
-}
+mod tests;
