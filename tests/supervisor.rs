@@ -210,7 +210,9 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
     loop {
         let r: Option<serde_json::Value> =
             std::fs::read_to_string(&result).ok().and_then(|t| serde_json::from_str(&t).ok());
-        if r.as_ref().is_some_and(|r| r["windows"].as_u64().unwrap_or(0) >= 1)
+        // A window may be refused (the simulated depth's bad regions can spread the per-frame
+        // estimates); wait for one that converged.
+        if r.as_ref().is_some_and(|r| r["windows"].as_u64().unwrap_or(0) >= 1 && r["state"] != "not converged")
             || t0.elapsed() > Duration::from_secs(140)
         {
             break;

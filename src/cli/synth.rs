@@ -46,14 +46,27 @@ Rig file (--rig FILE.toml; unknown keys are refused):
   yaw-deg = 0.0                # 0 forward, 90 left, 180 rear
   pitch-down-deg = 0.0
   roll-deg = 0.0
+  [simulated-depth]            # optional: this rig's own simulated monocular depth, used
+                               # by --depth simulated:FILE.toml (all log-disparity units)
+  smooth-amplitude = 0.01      # smooth multiplicative distortion, 0-2
+  smooth-cycles = 1.0          # its spatial frequency, cycles across the image
+  object-bias = 0.01           # per-object bias (std), 0-3
+  flatten-beyond-m = 0.0       # lose depth ordering beyond this range (0 = off)
+  noise = 0.005                # smooth per-pixel noise (std), 0-3
+  edge-blur-px = 1             # smear across occlusion edges, 0-32 px
+  outlier-fraction = 0.13      # share of the image badly wrong, 0-0.5
+  outlier-amplitude = 0.55     # how wrong there, 0-3
 The ground truth is camera_from_lidar of the mount. By default the LiDAR sweeps from one
 pose; sweep-motion = true fires each beam from the pose at its own time.
 
 Simulated monocular depth presets (--depth simulated:PRESET in dar-eval):
   ideal  per-frame scale/shift and a 0.5 % smooth distortion only (Spearman with 1/z: 1.00;
          DAR AbsRel 0.019 on kitti-left)
-  good   + 5 % smooth distortion, 10 % per-object bias, 8 % smooth noise, 4 px edge smear (Spearman 0.98;
-         DAR AbsRel 0.076, like Depth Anything V2 + DAR on KITTI: 0.087)
+  good   a 1 % smooth distortion, 1 % per-object bias, 0.5 % noise, 1 px edge smear, and 13 %
+         of the image in regions that are badly wrong (discs 12-40 px, log-disparity off by
+         +-0.55 on average: glass, reflections, shadows): the heavy-tailed errors of a good
+         network (Spearman with 1/z: 0.94; DAR AbsRel 0.095 on kitti-left, like Depth Anything
+         V2 + DAR on KITTI: 0.087)
   weak   45 % distortion, 90 % object bias, no ordering beyond 14 m (Spearman 0.53, like
          PyDNet on the shared KITTI drive; DAR loses to least squares, as there)
 

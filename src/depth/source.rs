@@ -3,7 +3,7 @@
 
 use super::runner::{normalise_relative, DepthModel, DepthModelError, RelativeDepth};
 use super::OutputKind;
-use crate::synth::{mono_preset, simulate_disparity, MonoSimParams, SyntheticTruth, MONO_PRESETS};
+use crate::synth::{mono_preset, simulate_disparity, MonoSimParams, Rig, RigError, SyntheticTruth, MONO_PRESETS};
 
 pub enum DepthSource {
     Model(Box<DepthModel>),
@@ -16,12 +16,17 @@ pub enum DepthSourceError {
     Model(#[from] DepthModelError),
     #[error("--depth simulated needs a synthetic recording (synth:RIG or a folder written by `dstcalib synth`): this frame has no exact depth")]
     NoTruth,
-    #[error("unknown --depth {0:?}: expected simulated or simulated:PRESET with PRESET one of {1}")]
+    #[error("unknown --depth {0:?}: expected simulated, simulated:FILE.toml (a rig file) or simulated:PRESET with PRESET one of {1}")]
     BadSpec(String, String),
+    #[error(transparent)]
+    Rig(#[from] RigError),
+    #[error("--depth simulated:{0}: the rig file has no [simulated-depth] table (keys: smooth-amplitude, smooth-cycles, object-bias, flatten-beyond-m, noise, edge-blur-px, outlier-fraction, outlier-amplitude; see `dstcalib synth --help`)")]
+    NoTable(String),
 }
 
 impl DepthSource {
-    /// Parses `simulated` or `simulated:PRESET` (default preset `good`).
+    /// Parses `simulated`, `simulated:PRESET` (default preset `good`) or `simulated:FILE.toml`
+    /// (a rig file's `[simulated-depth]` table).
     pub fn simulated(spec: &str, seed: u64) -> Result<Self, DepthSourceError> {
         let names = || MONO_PRESETS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", ");
         let preset = match spec.split_once(':') {
@@ -29,6 +34,11 @@ impl DepthSource {
             Some(("simulated", p)) => p,
             _ => return Err(DepthSourceError::BadSpec(spec.to_string(), names())),
         };
+        if preset.ends_with(".toml") {
+            let rig = Rig::read(std::path::Path::new(preset))?;
+            let params = rig.simulated_depth.ok_or_else(|| DepthSourceError::NoTable(preset.to_string()))?;
+            return Ok(Self::Simulated { preset: preset.to_string(), params, seed });
+        }
         let params = mono_preset(preset).ok_or_else(|| DepthSourceError::BadSpec(spec.to_string(), names()))?;
         Ok(Self::Simulated { preset: preset.to_string(), params, seed })
     }

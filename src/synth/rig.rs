@@ -2,6 +2,7 @@
 //! its ground-truth `camera_from_lidar`.
 
 use super::lidar::LidarModel;
+use super::mono::MonoSimParams;
 use super::scene::SceneKind;
 use crate::geometry::{PinholeCamera, Se3};
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -60,6 +61,10 @@ pub struct Rig {
     /// pose at its own time, points uncompensated in the sensor frame of that instant.
     #[serde(default)]
     pub sweep_motion: bool,
+    /// This rig's own simulated monocular depth (`--depth simulated:FILE.toml` uses it);
+    /// presets leave it unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub simulated_depth: Option<MonoSimParams>,
 }
 
 /// Why a rig file is refused.
@@ -119,6 +124,11 @@ impl Rig {
                 f64::from(self.road_curvature_per_m),
                 "expected |k| <= 0.05 (radius >= 20 m)",
             );
+        }
+        if let Some(p) = &self.simulated_depth {
+            if let Err((key, value, expected)) = p.validate() {
+                return Err(RigError::Invalid { path: path.to_string(), key, value: value.to_string(), expected });
+            }
         }
         if self.mount.position_m.iter().any(|v| !v.is_finite() || v.abs() > 10.0) {
             return bad(
@@ -181,6 +191,7 @@ pub fn rig_preset(name: &str) -> Option<Rig> {
         time_offset_s: 0.0,
         road_curvature_per_m: 0.0,
         sweep_motion: false,
+        simulated_depth: None,
     };
     let kitti = PinholeCamera::new(1242, 375, 721.5377, 721.5377, 609.5593, 172.854);
     Some(match name {
@@ -276,6 +287,33 @@ roll-deg = 0.0
         assert!(Rig::read(&p).unwrap_err().to_string().contains("os1-128"));
         let e = Rig::from_name_or_file("kitti-lft").unwrap_err().to_string();
         assert!(e.contains("kitti-left"), "{e}");
+    }
+
+    /// A rig file's `[simulated-depth]` table is what `--depth simulated:FILE.toml` simulates;
+    /// a value out of range names its key, a file without the table says so.
+    #[test]
+    fn rig_file_simulated_depth_is_used_and_checked() {
+        use crate::depth::DepthSource;
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("r.toml");
+        let table = "[simulated-depth]\nsmooth-amplitude = 0.1\nsmooth-cycles = 2.0\nobject-bias = 0.2\n\
+                     flatten-beyond-m = 0.0\nnoise = 0.05\noutlier-fraction = 0.2\noutlier-amplitude = 0.7\n";
+        std::fs::write(&p, format!("{RIG_TOML}{table}")).unwrap();
+        let spec = format!("simulated:{}", p.display());
+        match DepthSource::simulated(&spec, 1).unwrap() {
+            DepthSource::Simulated { params, .. } => {
+                assert_eq!((params.object_bias, params.outlier_fraction, params.edge_blur_px), (0.2, 0.2, 0));
+            }
+            DepthSource::Model(_) => unreachable!(),
+        }
+        std::fs::write(&p, format!("{RIG_TOML}{}", table.replace("noise = 0.05", "noise = -1.0"))).unwrap();
+        let e = DepthSource::simulated(&spec, 1).err().unwrap().to_string();
+        assert!(e.contains("simulated-depth.noise") && e.contains("r.toml"), "{e}");
+        std::fs::write(&p, format!("{RIG_TOML}{}", table.replace("noise", "nosie"))).unwrap();
+        assert!(DepthSource::simulated(&spec, 1).err().unwrap().to_string().contains("nosie"));
+        std::fs::write(&p, RIG_TOML).unwrap();
+        let e = DepthSource::simulated(&spec, 1).err().unwrap().to_string();
+        assert!(e.contains("no [simulated-depth] table"), "{e}");
     }
 
     /// kitti-left's ground truth is close to the real KITTI reference (within a degree and
