@@ -5,7 +5,9 @@
 use crate::dar::DarConfig;
 use crate::depth::DepthSource;
 use crate::geometry::{PinholeCamera, Se3};
-use crate::pose::{PeConfig, Spread, Verdict, VerdictLimits};
+use crate::pose::{
+    edge_score, global_rotation_search, CheckFrame, GlobalSearch, PeConfig, SearchBox, Spread, Verdict, VerdictLimits,
+};
 use crate::sources::Source;
 use crate::stages::{
     rgb_view, AverageInput, AverageStage, DepthInput, DepthStage, FrameCloud, InferConfig, InferInput, InferStage,
@@ -24,7 +26,8 @@ pub struct CalibrateOptions {
     /// The camera depth cloud takes every `q_stride`-th pixel in both directions.
     pub q_stride: usize,
     pub pe: PeConfig,
-    /// Search a rotation grid (±30° yaw, ±6° pitch/roll) before the estimator.
+    /// Search rotations by mutual information (±40° yaw, ±15° pitch/roll, `SearchBox`)
+    /// before the depth stages; the window starts from the result.
     pub coarse_search: bool,
     pub keep_fraction: f64,
     pub limits: VerdictLimits,
@@ -99,6 +102,9 @@ pub struct CalibrationReport {
     /// Whether the camera centre moved (false: the estimator's translation was not supported
     /// by the edge check and the initial camera centre was kept).
     pub translation_updated: bool,
+    /// The coarse rotation search (`--coarse`), when it ran.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub coarse_search: Option<CoarseSearchReport>,
     #[serde(skip)]
     pub final_se3: Se3,
 }
@@ -118,6 +124,7 @@ impl CalibrateOptions {
             limits: self.limits,
             translation_check_margin: self.translation_check_margin,
             polish: self.polish,
+            mi_translation: self.coarse_search,
             confirm_translation: false,
         }
     }
@@ -222,14 +229,20 @@ pub fn calibrate(
     mut on_frame: impl FnMut(usize),
 ) -> anyhow::Result<CalibrationReport> {
     let id = depth.id();
+    let coarse = if opts.coarse_search { coarse_search(source, frames, init)? } else { None };
+    let start = coarse.as_ref().map_or(*init, |c| c.found);
     let mut depth = DepthStage::new(depth);
     let mut refine = RefineStage::new(DarConfig::default());
     let mut infer = InferStage::new(opts.infer_config());
-    let mut avg = AverageStage::new(opts.window_config(frames.len()), *init, source.describe(), id);
+    let mut window = opts.window_config(frames.len());
+    // The search replaces the estimator's own (Chamfer) rotation grid.
+    window.coarse_search = false;
+    let mut avg = AverageStage::new(window, start, source.describe(), id);
     for &i in frames {
         let f = SensorFrame::load(source, i)?;
         avg.reference = avg.reference.or(f.reference);
-        match front_stages(&f, init, &mut depth, &mut refine, &mut infer).and_then(|c| avg.push(f.average_input(&c))) {
+        match front_stages(&f, &start, &mut depth, &mut refine, &mut infer).and_then(|c| avg.push(f.average_input(&c)))
+        {
             Ok(()) => {}
             Err(Reject::Failed(why)) => anyhow::bail!("frame {i}: {why}"),
             Err(other) => {
@@ -239,5 +252,111 @@ pub fn calibrate(
         }
         on_frame(i);
     }
-    Ok(avg.solve())
+    let mut report = avg.solve();
+    if let Some(mut c) = coarse {
+        // The report speaks of the user's initial guess; the window's checks compared the
+        // result with the search's. The result must also beat the user's guess on the
+        // search's frames, or it is not published.
+        c.edge_score_final = edge_score(&c.frames, &report.final_se3).unwrap_or(f64::NAN);
+        report.initial_camera_from_lidar = init.into();
+        report.initial_error_vs_reference = avg.reference.map(|r| crate::metrics::extrinsic_error(init, &r));
+        // An initial guess the score cannot see (no edge point in view) is beaten by any
+        // result it can.
+        let lowered = !c.edge_score_final.is_finite()
+            || (c.edge_score_initial.is_finite() && c.edge_score_final <= c.edge_score_initial);
+        if report.verdict == Verdict::Converged && lowered {
+            report.verdict = Verdict::FailedIndependentCheck;
+            report.reason = format!(
+                "the result lowers the edge-alignment score against the initial guess ({:.4} -> {:.4}) on the coarse search's frames",
+                c.edge_score_initial, c.edge_score_final
+            );
+        }
+        report.coarse_search = Some(c.summary());
+    }
+    Ok(report)
+}
+
+/// Frames the coarse search scores, spread over the window.
+const COARSE_SEARCH_FRAMES: usize = 6;
+
+/// The coarse rotation search's frames and result.
+struct CoarseRun {
+    frames: Vec<CheckFrame>,
+    found: Se3,
+    search: GlobalSearch,
+    edge_score_initial: f64,
+    edge_score_found: f64,
+    edge_score_final: f64,
+    seconds: f64,
+}
+
+/// What the report says of the coarse search.
+#[derive(Debug, Clone, Serialize)]
+pub struct CoarseSearchReport {
+    /// Where the search put the rotation (translation as given), and the window started.
+    pub found: TransformOut,
+    pub frames: usize,
+    pub hypotheses: usize,
+    /// MI at the initial guess and at the search's result; the best distinct optimum.
+    pub mi_initial: f64,
+    pub mi_found: f64,
+    pub mi_runner_up: f64,
+    pub runner_up_deg: f64,
+    /// The edge-alignment score on the search's frames at the initial guess, the search's
+    /// result and the final result.
+    pub edge_score_initial: f64,
+    pub edge_score_found: f64,
+    pub edge_score_final: f64,
+    pub seconds: f64,
+}
+
+impl CoarseRun {
+    fn summary(&self) -> CoarseSearchReport {
+        CoarseSearchReport {
+            found: (&self.found).into(),
+            frames: self.frames.len(),
+            hypotheses: self.search.hypotheses,
+            mi_initial: self.search.initial_score,
+            mi_found: self.search.score,
+            mi_runner_up: self.search.runner_up_score,
+            runner_up_deg: self.search.runner_up_deg,
+            edge_score_initial: self.edge_score_initial,
+            edge_score_found: self.edge_score_found,
+            edge_score_final: self.edge_score_final,
+            seconds: self.seconds,
+        }
+    }
+}
+
+/// The global rotation search ([`global_rotation_search`]) on up to
+/// [`COARSE_SEARCH_FRAMES`] frames spread over `frames`; None when it finds nothing to score
+/// (the window then starts from `init`, and its own verdict says why it cannot calibrate).
+fn coarse_search(source: &dyn Source, frames: &[usize], init: &Se3) -> anyhow::Result<Option<CoarseRun>> {
+    let t = std::time::Instant::now();
+    let n = frames.len().min(COARSE_SEARCH_FRAMES);
+    let mut checks = Vec::with_capacity(n);
+    for k in 0..n {
+        let f = SensorFrame::load(source, frames[k * frames.len() / n])?;
+        checks.push(CheckFrame::new(&f.points, &f.image, &f.camera));
+    }
+    let Some(search) = global_rotation_search(&checks, init, SearchBox::default()) else {
+        tracing::warn!("coarse rotation search: no rotation in the search box puts enough LiDAR points into the image");
+        return Ok(None);
+    };
+    let found = search.camera_from_lidar;
+    tracing::info!(
+        mi_initial = search.initial_score,
+        mi_found = search.score,
+        turned_deg = found.rotation().angle_to(&init.rotation()).to_degrees(),
+        "coarse rotation search"
+    );
+    Ok(Some(CoarseRun {
+        edge_score_initial: edge_score(&checks, init).unwrap_or(f64::NAN),
+        edge_score_found: edge_score(&checks, &found).unwrap_or(f64::NAN),
+        edge_score_final: f64::NAN,
+        frames: checks,
+        found,
+        search,
+        seconds: t.elapsed().as_secs_f64(),
+    }))
 }

@@ -46,29 +46,38 @@ fn calibrate_improves_a_perturbed_synthetic_window() {
     assert!(image::image_dimensions(out.join("overlay.png")).unwrap() == (1242, 2 * 375 + 6));
 }
 
-/// A camera that looks at the sky sees almost no LiDAR point: refused, not a confident answer.
-#[test]
-fn a_camera_seeing_only_sky_is_refused() {
+/// Calibrates a kitti-left rig whose camera looks at the sky (3 frames, `--init reference`).
+fn calibrate_sky(extra: &[&str]) -> (std::process::Output, serde_json::Value) {
     let tmp = tempfile::tempdir().unwrap();
     let mut rig = dstcalib::synth::rig_preset("kitti-left").unwrap();
     rig.mount.pitch_down_deg = -80.0;
     let rig_file = tmp.path().join("sky.toml");
     std::fs::write(&rig_file, toml::to_string(&rig).unwrap()).unwrap();
     let out = tmp.path().join("cal");
-    let o = calibrate(&[
-        "--source",
-        &format!("synth:{},frames=3", rig_file.display()),
-        "--init",
-        "reference",
-        "--depth",
-        "simulated:ideal",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let source = format!("synth:{},frames=3", rig_file.display());
+    let mut args =
+        vec!["--source", &source, "--init", "reference", "--depth", "simulated:ideal", "--out", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let o = calibrate(&args);
     assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stdout));
     let r = report(&out);
+    (o, r)
+}
+
+/// A camera that looks at the sky sees almost no LiDAR point: refused, not a confident answer.
+#[test]
+fn a_camera_seeing_only_sky_is_refused() {
+    let (o, r) = calibrate_sky(&[]);
     assert_eq!(r["verdict"], "degenerate-scene", "{r}");
     assert!(String::from_utf8_lossy(&o.stderr).contains("LiDAR points land in the camera's view"));
+}
+
+/// The coarse rotation search turns the camera up to 15° in pitch: it must not find "a view"
+/// of the few points there and publish it.
+#[test]
+fn a_camera_seeing_only_sky_is_refused_with_the_coarse_search() {
+    let (_, r) = calibrate_sky(&["--coarse"]);
+    assert_ne!(r["verdict"], "converged", "{r}");
 }
 
 /// Empty scans: refused with a reason.

@@ -40,6 +40,10 @@ pub struct EvalArgs {
     /// LCCNet-style CSV (id,tx,ty,tz,rx,ry,rz in metres/radians): trial k uses row k.
     #[arg(long)]
     pub perturbations: Option<PathBuf>,
+    /// Large initial errors (tens of degrees): search rotations by mutual information
+    /// (±40° yaw, ±15° pitch and roll) before the depth stages, and let a 6-DoF MI search
+    /// propose a translation next to the estimator's. Measured on synthetic rigs; on the real
+    /// KITTI frames MI has a spurious optimum ~18° off in pitch (BENCHMARKS.md).
     #[arg(long)]
     pub coarse: bool,
     /// Weight of the squared translation prior |t - t_init|² (the paper's L_tini); 0 lets

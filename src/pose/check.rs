@@ -7,6 +7,7 @@ use ipc_schemas::PointXYZI;
 
 /// Per-frame data of the checks: the image's smoothed edge map and grey levels, and the
 /// LiDAR points with their discontinuity weights.
+#[derive(Clone)]
 pub struct CheckFrame {
     pub camera: PinholeCamera,
     edges: Vec<f32>,
@@ -14,6 +15,8 @@ pub struct CheckFrame {
     /// LiDAR points with a range discontinuity, and its weight.
     edge_points: Vec<(PointXYZI, f32)>,
     points: Vec<PointXYZI>,
+    /// The largest reflectance in `points` (MI's reflectance scale).
+    max_intensity: f32,
 }
 
 /// Minimum range jump to a neighbour in scan order that makes a point an edge, metres.
@@ -58,7 +61,8 @@ impl CheckFrame {
                 edge_points.push((points[i], jump.min(10.0).sqrt()));
             }
         }
-        Self { camera: *camera, edges, grey, edge_points, points: points.to_vec() }
+        let max_intensity = points.iter().map(|p| p.intensity).fold(0.0f32, f32::max);
+        Self { camera: *camera, edges, grey, edge_points, points: points.to_vec(), max_intensity }
     }
 
     /// Edge points of this frame.
@@ -142,14 +146,31 @@ pub fn edge_score(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64>
 /// points, one 32x32 joint histogram over the window. None below 1000 points (MI on a
 /// handful of points latches onto noise, METHOD §7).
 pub fn mutual_information(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64> {
+    mi_histogram(frames, camera_from_lidar, usize::MAX).map(|(mi, _)| mi)
+}
+
+/// [`mutual_information`] over an even sample of at most `max_points` points per frame, less
+/// its small-sample bias (Miller-Madow: each entropy estimate is low by (occupied bins - 1)
+/// / 2N): the score of the global rotation search, which compares rotations that put very
+/// different numbers of points into the image. Independent signals read 0.37 nats from a
+/// 32x32 histogram of 1500 points (0.13 corrected: the first-order correction takes most,
+/// not all, of a sparse histogram's bias; test `corrected_mi_of_independent_signals_is_near_zero`).
+pub fn mutual_information_corrected(frames: &[CheckFrame], camera_from_lidar: &Se3, max_points: usize) -> Option<f64> {
+    mi_histogram(frames, camera_from_lidar, max_points).map(|(mi, bias)| mi - bias)
+}
+
+/// MI of the joint histogram over (a sample of) the window's points, and its Miller-Madow
+/// bias.
+fn mi_histogram(frames: &[CheckFrame], camera_from_lidar: &Se3, max_points: usize) -> Option<(f64, f64)> {
     const BINS: usize = 32;
     let m = camera_from_lidar.to_f32_3x4();
     // Reflectance scale: KITTI 0..1, others 0..255.
-    let max_i = frames.iter().flat_map(|f| f.points.iter().map(|p| p.intensity)).fold(0.0f32, f32::max).max(1e-6);
+    let max_i = frames.iter().map(|f| f.max_intensity).fold(0.0f32, f32::max).max(1e-6);
     let mut joint = vec![0u32; BINS * BINS];
     let mut n = 0u32;
     for f in frames {
-        for p in &f.points {
+        let stride = f.points.len().div_ceil(max_points.max(1)).max(1);
+        for p in f.points.iter().step_by(stride) {
             if let Some(pix) = project(&f.camera, &m, p) {
                 let a = ((p.intensity / max_i).clamp(0.0, 1.0) * (BINS as f32 - 1.0)).round() as usize;
                 let b = usize::from(f.grey[pix]) * BINS / 256;
@@ -180,7 +201,11 @@ pub fn mutual_information(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Opt
             }
         }
     }
-    Some(mi)
+    let occupied = |v: &[f64]| v.iter().filter(|&&c| c > 0.0).count() as f64;
+    let m_ab = joint.iter().filter(|&&c| c > 0).count() as f64;
+    // MI = H_a + H_b - H_ab; each plug-in entropy is low by (m - 1) / 2N.
+    let bias = (m_ab - occupied(&pa) - occupied(&pb) + 1.0) / (2.0 * nf);
+    Some((mi, bias))
 }
 
 /// Rotation-only refinement that maximises mutual information over the window: coordinate
@@ -195,6 +220,63 @@ pub fn refine_rotation_mi(frames: &[CheckFrame], init: &Se3, start_step_deg: f64
 /// same coordinate search as [`refine_rotation_mi`]); translation is kept.
 pub fn refine_rotation_edges(frames: &[CheckFrame], init: &Se3, start_step_deg: f64, min_step_deg: f64) -> Se3 {
     refine_rotation(frames, init, edge_score, start_step_deg, min_step_deg)
+}
+
+/// Coordinate search over all six degrees of freedom maximising `score`: yaw, pitch, roll
+/// about the camera centre in steps from `start_step_deg`, and the camera-frame translation
+/// in steps from `start_step_m`, both halved until the rotation step is below
+/// `min_step_deg`. Used with MI for the translation candidate of large-error runs (see
+/// `WindowConfig::mi_translation`).
+pub fn refine_pose(
+    frames: &[CheckFrame],
+    init: &Se3,
+    score: impl Fn(&[CheckFrame], &Se3) -> Option<f64>,
+    start_step_deg: f64,
+    start_step_m: f64,
+    min_step_deg: f64,
+) -> Se3 {
+    let Some(mut best) = score(frames, init) else { return *init };
+    let mut t = *init;
+    let (mut rs, mut ts) = (start_step_deg, start_step_m);
+    while rs >= min_step_deg {
+        let mut improved = true;
+        while improved {
+            improved = false;
+            for axis in 0..6 {
+                for sign in [-1.0, 1.0] {
+                    let mut p = crate::geometry::Perturbation {
+                        yaw_deg: 0.0,
+                        pitch_deg: 0.0,
+                        roll_deg: 0.0,
+                        translation_m: [0.0; 3],
+                    };
+                    match axis {
+                        0 => p.yaw_deg = sign * rs,
+                        1 => p.pitch_deg = sign * rs,
+                        2 => p.roll_deg = sign * rs,
+                        k => p.translation_m[k - 3] = sign * ts,
+                    }
+                    let candidate = if axis < 3 {
+                        let centre = -(t.rotation().inverse() * t.translation());
+                        let r = p.to_se3().rotation() * t.rotation();
+                        Se3::from_parts(r, -(r * centre))
+                    } else {
+                        p.to_se3() * t
+                    };
+                    if let Some(s) = score(frames, &candidate) {
+                        if s > best {
+                            best = s;
+                            t = candidate;
+                            improved = true;
+                        }
+                    }
+                }
+            }
+        }
+        rs /= 2.0;
+        ts /= 2.0;
+    }
+    t
 }
 
 /// Coordinate search over yaw, pitch, roll about the camera centre maximising `score`.

@@ -5,6 +5,7 @@ mod average;
 mod chamfer;
 mod check;
 mod estimator;
+mod global;
 mod normals;
 
 pub use average::{
@@ -13,8 +14,9 @@ pub use average::{
 };
 pub use chamfer::{chamfer, chamfer_brute, points_in_view, CameraCloud};
 pub use check::{
-    edge_score, mutual_information, refine_rotation, refine_rotation_bounded, refine_rotation_edges,
-    refine_rotation_mi, CheckFrame, EDGE_JUMP_M,
+    edge_score, mutual_information, mutual_information_corrected, refine_pose, refine_rotation,
+    refine_rotation_bounded, refine_rotation_edges, refine_rotation_mi, CheckFrame, EDGE_JUMP_M,
 };
 pub use estimator::{coarse_rotation_search, estimate, per_frame_estimates, window_loss, PeConfig, PeFrame, PeResult};
+pub use global::{global_rotation_search, GlobalSearch, SearchBox};
 pub use normals::grid_normals;

@@ -10,7 +10,8 @@ use crate::geometry::Se3;
 use crate::pose::Spread;
 use crate::pose::{
     average, coarse_rotation_search, decide, edge_score, estimate, mutual_information, per_frame_estimates,
-    refine_rotation_bounded, CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
+    refine_pose, refine_rotation_bounded, CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits,
+    Weighting,
 };
 use ipc_schemas::PointXYZI;
 
@@ -41,6 +42,11 @@ pub struct WindowConfig {
     pub translation_check_margin: f64,
     /// Polish the rotation by MI then the edge score after the estimator (see `solve`).
     pub polish: bool,
+    /// Large-error runs (`--coarse`): a 6-DoF MI search from the estimate proposes a second
+    /// translation next to the Chamfer estimator's; the edge vote decides between them. With
+    /// the translation 0.3-0.6 m off and kept, the rotation that fits best is off by ~1° with
+    /// it (eval, BENCHMARKS.md).
+    pub mi_translation: bool,
     /// Streaming (one window after another): a new translation is published only when the
     /// next window's estimate, from the same starting point, also passes the vote and lands
     /// within [`TRANSLATION_CONFIRM_M`] of it. Off for a single window (`calibrate`).
@@ -272,25 +278,84 @@ impl AverageStage {
                 .map_or_else(Vec::new, |w| per_frame_estimates(&pe_frames, &w.camera_from_lidar, &opts.pe));
             frames_used = estimates.len();
             let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
-            let estimated = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);
+            let chamfer = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);
             // Translation is what the Chamfer estimator gets wrong (issue 4 note): publish a
             // new translation only if the depth-free edge check prefers it to the same rotation
             // with the initial translation, frame by frame; otherwise the user's translation is returned
             // unchanged (so an uncalibrated translation is never made worse).
-            let rotation_only = keep_t(&estimated);
             // A frame-by-frame vote: at least 80 % of the frames (and 4) must prefer the new
             // translation. A window-mean comparison let a translation 2 cm worse through.
-            let votes: Vec<bool> = checks
-                .iter()
-                .filter_map(|c| {
-                    let one = std::slice::from_ref(c);
-                    Some(
-                        edge_score(one, &estimated)? > edge_score(one, &rotation_only)? + opts.translation_check_margin,
-                    )
-                })
-                .collect();
-            let prefer = votes.iter().filter(|&&v| v).count();
-            let voted = votes.len() >= 4 && prefer * 5 >= votes.len() * 4;
+            let votes_for = |t: &Se3| -> Vec<bool> {
+                checks
+                    .iter()
+                    .filter_map(|c| {
+                        let one = std::slice::from_ref(c);
+                        Some(edge_score(one, t)? > edge_score(one, &keep_t(t))? + opts.translation_check_margin)
+                    })
+                    .collect()
+            };
+            let count = |v: &[bool]| v.iter().filter(|&&b| b).count();
+            let passes = |v: &[bool]| v.len() >= 4 && count(v) * 5 >= v.len() * 4;
+            // Large initial errors: MI over six degrees of freedom proposes two more poses (from
+            // the estimator's result and from its rotation with the initial translation: the
+            // Chamfer translation can sit in MI's wrong basin). Of the candidates that pass the
+            // vote below, the one with the highest MI goes on: the vote only says a translation
+            // beats the initial one, and it passed Chamfer translations 0.26-0.33 m off on
+            // synthetic kitti-left whose MI candidates were 3-5 cm off (issue 4 note).
+            let mut mi_spread = None;
+            let (estimated, votes) = match opts.mi_translation && averaged.is_some() {
+                true => {
+                    let mut candidates = vec![(chamfer, votes_for(&chamfer), None)];
+                    for from in [chamfer, keep_t(&chamfer)] {
+                        let mi = refine_pose(&checks, &from, mutual_information, 0.8, 0.2, 0.05);
+                        let v = votes_for(&mi);
+                        candidates.push((mi, v, Some(from)));
+                    }
+                    for (k, (t, v, _)) in candidates.iter().enumerate() {
+                        tracing::debug!(
+                            candidate = k,
+                            votes = count(v),
+                            of = v.len(),
+                            e_t = self.reference.map(|r| crate::metrics::extrinsic_error(t, &r).e_t_m),
+                            "translation candidates (0: Chamfer, 1-2: MI)"
+                        );
+                    }
+                    let mi_of = |t: &Se3| mutual_information(&checks, t).unwrap_or(f64::NEG_INFINITY);
+                    let (t, v, from) = candidates
+                        .iter()
+                        .filter(|(_, v, _)| passes(v))
+                        .max_by(|a, b| mi_of(&a.0).total_cmp(&mi_of(&b.0)))
+                        .cloned()
+                        .unwrap_or_else(|| candidates.swap_remove(0));
+                    // An MI pose's confidence: how far the same search from the same start lands
+                    // on the window's even and odd frames (the Chamfer per-frame spread says
+                    // nothing of it).
+                    if let (Some(from), true) = (from, split) {
+                        let half = |r: usize| -> Vec<&CheckFrame> { checks.iter().skip(r).step_by(2).collect() };
+                        let solve_half = |r: usize| {
+                            let frames: Vec<CheckFrame> = half(r).into_iter().cloned().collect();
+                            refine_pose(&frames, &from, mutual_information, 0.8, 0.2, 0.05)
+                        };
+                        let (a, b) = (solve_half(0), solve_half(1));
+                        let d = Se3::from_parts(a.rotation() * b.rotation().inverse(), nalgebra::Vector3::zeros())
+                            .euler_zyx_deg()
+                            .map(f64::abs);
+                        let dt = (a.translation() - b.translation()).abs();
+                        mi_spread = Some(Spread {
+                            yaw_deg: d[1],
+                            pitch_deg: d[2],
+                            roll_deg: d[0],
+                            x_m: dt.x,
+                            y_m: dt.y,
+                            z_m: dt.z,
+                        });
+                    }
+                    (t, v)
+                }
+                false => (chamfer, votes_for(&chamfer)),
+            };
+            let rotation_only = keep_t(&estimated);
+            let voted = passes(&votes);
             // In a stream, one window's vote is not enough: a biased Chamfer translation
             // passed it once in ten minutes and each later window started from it
             // (BENCHMARKS.md, "10 minutes"); the next window must agree.
@@ -329,7 +394,7 @@ impl AverageStage {
             } else {
                 estimated_final
             };
-            spread = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
+            spread = mi_spread.unwrap_or_else(|| averaged.as_ref().map(|a| a.spread).unwrap_or_default());
             edge_i = edge_score(held_out, &init).unwrap_or(f64::NAN);
             edge_f = edge_score(held_out, &final_se3).unwrap_or(f64::NAN);
             check_gain = if edge_i.is_finite() && edge_f.is_finite() { edge_f - edge_i } else { f64::NEG_INFINITY };
@@ -397,6 +462,7 @@ impl AverageStage {
             initial_error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&init, &r)),
             seconds: collected.started.elapsed().as_secs_f64(),
             translation_updated,
+            coarse_search: None,
             final_se3,
         }
     }

@@ -16,7 +16,9 @@ pub struct AverageArgs {
     /// The result file (JSON, replaced atomically after every window).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Search a rotation grid before the estimator in the first window.
+    /// Search a rotation grid by the Chamfer loss before the estimator in the first window
+    /// (weak: 18.6° -> 17.3° in `eval`; `calibrate --coarse` and `eval --coarse` run the MI
+    /// search, which the stream does not have yet).
     #[arg(long)]
     pub coarse_search: bool,
     /// Publish a new translation on one window's evidence (as `calibrate` does) instead of
