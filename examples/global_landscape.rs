@@ -4,16 +4,8 @@
 //! `cargo run --release --example global_landscape -- [FRAMES] [SOURCE]`
 
 use dstcalib::calibrate::SensorFrame;
-use dstcalib::geometry::{Perturbation, Se3};
-use dstcalib::pose::{edge_score, mutual_information, CheckFrame};
+use dstcalib::pose::{edge_score, mutual_information, turned_about_camera_centre, CheckFrame};
 use dstcalib::sources::open_source;
-
-fn rotated(init: &Se3, d: [f64; 3]) -> Se3 {
-    let p = Perturbation { yaw_deg: d[0], pitch_deg: d[1], roll_deg: d[2], translation_m: [0.0; 3] }.to_se3();
-    let centre = -(init.rotation().inverse() * init.translation());
-    let r = p.rotation() * init.rotation();
-    Se3::from_parts(r, -(r * centre))
-}
 
 fn main() {
     let a: Vec<String> = std::env::args().skip(1).collect();
@@ -28,7 +20,7 @@ fn main() {
         for k in -10..=10 {
             let mut d = [0.0; 3];
             d[axis] = f64::from(k) * 3.0;
-            let t = rotated(&reference, d);
+            let t = turned_about_camera_centre(&reference, d[0], d[1], d[2]);
             println!(
                 "  {:+5.1}  {:.3}  {:.3}",
                 d[axis],

@@ -8,48 +8,12 @@
 use dstcalib::calibrate::SensorFrame;
 use dstcalib::geometry::{sample_perturbation, PerturbRange, Perturbation, Se3};
 use dstcalib::metrics::extrinsic_error;
-use dstcalib::pose::{edge_score, mutual_information, CheckFrame};
+use dstcalib::pose::{edge_score, mutual_information, refine_pose, CheckFrame};
 use dstcalib::sources::open_source;
 use rand::SeedableRng;
 
 fn search(frames: &[CheckFrame], init: &Se3, score: impl Fn(&[CheckFrame], &Se3) -> Option<f64>) -> Se3 {
-    let mut t = *init;
-    let Some(mut best) = score(frames, &t) else { return t };
-    let (mut rs, mut ts) = (0.5f64, 0.1f64);
-    while rs >= 0.05 {
-        let mut improved = true;
-        while improved {
-            improved = false;
-            for axis in 0..6 {
-                for sign in [-1.0, 1.0] {
-                    let mut p = Perturbation { yaw_deg: 0.0, pitch_deg: 0.0, roll_deg: 0.0, translation_m: [0.0; 3] };
-                    match axis {
-                        0 => p.yaw_deg = sign * rs,
-                        1 => p.pitch_deg = sign * rs,
-                        2 => p.roll_deg = sign * rs,
-                        k => p.translation_m[k - 3] = sign * ts,
-                    }
-                    let c = if axis < 3 {
-                        let centre = -(t.rotation().inverse() * t.translation());
-                        let r = p.to_se3().rotation() * t.rotation();
-                        Se3::from_parts(r, -(r * centre))
-                    } else {
-                        p.to_se3() * t
-                    };
-                    if let Some(s) = score(frames, &c) {
-                        if s > best {
-                            best = s;
-                            t = c;
-                            improved = true;
-                        }
-                    }
-                }
-            }
-        }
-        rs /= 2.0;
-        ts /= 2.0;
-    }
-    t
+    refine_pose(frames, init, score, 0.5, 0.1, 0.05)
 }
 
 fn main() {

@@ -235,34 +235,52 @@ pub fn refine_pose(
     start_step_m: f64,
     min_step_deg: f64,
 ) -> Se3 {
+    coordinate_search(frames, init, score, start_step_deg, Some(start_step_m), min_step_deg, f64::INFINITY)
+}
+
+/// `t` turned by yaw, pitch and roll (camera axes, degrees) about its camera centre: the
+/// translation vector changes, the camera centre does not.
+pub fn turned_about_camera_centre(t: &Se3, yaw_deg: f64, pitch_deg: f64, roll_deg: f64) -> Se3 {
+    let d = crate::geometry::Perturbation { yaw_deg, pitch_deg, roll_deg, translation_m: [0.0; 3] }.to_se3();
+    let centre = -(t.rotation().inverse() * t.translation());
+    let r = d.rotation() * t.rotation();
+    Se3::from_parts(r, -(r * centre))
+}
+
+/// The coordinate search of [`refine_pose`] (translation steps when `start_step_m` is set)
+/// and [`refine_rotation_bounded`] (rotation only, at most `max_deg` from `init`).
+fn coordinate_search(
+    frames: &[CheckFrame],
+    init: &Se3,
+    score: impl Fn(&[CheckFrame], &Se3) -> Option<f64>,
+    start_step_deg: f64,
+    start_step_m: Option<f64>,
+    min_step_deg: f64,
+    max_deg: f64,
+) -> Se3 {
     let Some(mut best) = score(frames, init) else { return *init };
     let mut t = *init;
-    let (mut rs, mut ts) = (start_step_deg, start_step_m);
+    let (mut rs, mut ts) = (start_step_deg, start_step_m.unwrap_or(0.0));
+    let axes = if start_step_m.is_some() { 6 } else { 3 };
     while rs >= min_step_deg {
         let mut improved = true;
         while improved {
             improved = false;
-            for axis in 0..6 {
+            for axis in 0..axes {
                 for sign in [-1.0, 1.0] {
-                    let mut p = crate::geometry::Perturbation {
-                        yaw_deg: 0.0,
-                        pitch_deg: 0.0,
-                        roll_deg: 0.0,
-                        translation_m: [0.0; 3],
+                    let candidate = match axis {
+                        0 => turned_about_camera_centre(&t, sign * rs, 0.0, 0.0),
+                        1 => turned_about_camera_centre(&t, 0.0, sign * rs, 0.0),
+                        2 => turned_about_camera_centre(&t, 0.0, 0.0, sign * rs),
+                        k => {
+                            let mut v = nalgebra::Vector3::zeros();
+                            v[k - 3] = sign * ts;
+                            Se3::from_parts(t.rotation(), t.translation() + v)
+                        }
                     };
-                    match axis {
-                        0 => p.yaw_deg = sign * rs,
-                        1 => p.pitch_deg = sign * rs,
-                        2 => p.roll_deg = sign * rs,
-                        k => p.translation_m[k - 3] = sign * ts,
+                    if candidate.rotation().angle_to(&init.rotation()).to_degrees() > max_deg {
+                        continue;
                     }
-                    let candidate = if axis < 3 {
-                        let centre = -(t.rotation().inverse() * t.translation());
-                        let r = p.to_se3().rotation() * t.rotation();
-                        Se3::from_parts(r, -(r * centre))
-                    } else {
-                        p.to_se3() * t
-                    };
                     if let Some(s) = score(frames, &candidate) {
                         if s > best {
                             best = s;
@@ -301,41 +319,5 @@ pub fn refine_rotation_bounded(
     min_step_deg: f64,
     max_deg: f64,
 ) -> Se3 {
-    let Some(mut best) = score(frames, init) else { return *init };
-    let mut t = *init;
-    let mut step = start_step_deg;
-    while step >= min_step_deg {
-        let mut improved = true;
-        while improved {
-            improved = false;
-            for axis in 0..3 {
-                for sign in [-1.0, 1.0] {
-                    let mut d = [0.0f64; 3];
-                    d[axis] = sign * step;
-                    let delta = crate::geometry::Perturbation {
-                        yaw_deg: d[0],
-                        pitch_deg: d[1],
-                        roll_deg: d[2],
-                        translation_m: [0.0; 3],
-                    }
-                    .to_se3();
-                    let centre = -(t.rotation().inverse() * t.translation());
-                    let r = delta.rotation() * t.rotation();
-                    let candidate = Se3::from_parts(r, -(r * centre));
-                    if r.angle_to(&init.rotation()).to_degrees() > max_deg {
-                        continue;
-                    }
-                    if let Some(mi) = score(frames, &candidate) {
-                        if mi > best {
-                            best = mi;
-                            t = candidate;
-                            improved = true;
-                        }
-                    }
-                }
-            }
-        }
-        step /= 2.0;
-    }
-    t
+    coordinate_search(frames, init, score, start_step_deg, None, min_step_deg, max_deg)
 }

@@ -11,8 +11,8 @@
 //! ~1° off on real frames (METHOD §7): the search only has to land in the pose estimator's
 //! basin, which the later stages and the polish then refine.
 
-use super::check::{mutual_information_corrected, refine_rotation_bounded, CheckFrame};
-use crate::geometry::{Perturbation, Se3};
+use super::check::{mutual_information_corrected, refine_rotation_bounded, turned_about_camera_centre, CheckFrame};
+use crate::geometry::Se3;
 
 /// The rotations searched: a box of yaw (about the camera's y, panning), pitch (about x) and
 /// roll (about z) around the initial rotation, in `step_deg` steps.
@@ -53,14 +53,6 @@ const GRID_POINTS: usize = 8000;
 /// Grid maxima refined.
 const CANDIDATES: usize = 6;
 
-/// `init` rotated by `delta` about its camera centre.
-fn rotated(init: &Se3, yaw: f64, pitch: f64, roll: f64) -> Se3 {
-    let d = Perturbation { yaw_deg: yaw, pitch_deg: pitch, roll_deg: roll, translation_m: [0.0; 3] }.to_se3();
-    let centre = -(init.rotation().inverse() * init.translation());
-    let r = d.rotation() * init.rotation();
-    Se3::from_parts(r, -(r * centre))
-}
-
 /// Searches `bx` around `init` on `frames`; None when no rotation puts enough LiDAR
 /// points into the image to score (no structure, or no overlap anywhere in the box).
 pub fn global_rotation_search(frames: &[CheckFrame], init: &Se3, bx: SearchBox) -> Option<GlobalSearch> {
@@ -73,7 +65,9 @@ pub fn global_rotation_search(frames: &[CheckFrame], init: &Se3, bx: SearchBox) 
     for (i, &y) in yaws.iter().enumerate() {
         for (j, &p) in pitches.iter().enumerate() {
             for (k, &r) in rolls.iter().enumerate() {
-                if let Some(s) = mutual_information_corrected(frames, &rotated(init, y, p, r), GRID_POINTS) {
+                if let Some(s) =
+                    mutual_information_corrected(frames, &turned_about_camera_centre(init, y, p, r), GRID_POINTS)
+                {
                     grid.push((s, [i, j, k]));
                 }
             }
@@ -95,7 +89,7 @@ pub fn global_rotation_search(frames: &[CheckFrame], init: &Se3, bx: SearchBox) 
     let mut refined: Vec<(f64, Se3)> = picked
         .iter()
         .filter_map(|c| {
-            let start = rotated(init, yaws[c[0]], pitches[c[1]], rolls[c[2]]);
+            let start = turned_about_camera_centre(init, yaws[c[0]], pitches[c[1]], rolls[c[2]]);
             let fine = refine_rotation_bounded(frames, &start, full, bx.step_deg / 2.0, 0.25, 1.5 * bx.step_deg);
             Some((full(frames, &fine)?, fine))
         })

@@ -15,7 +15,8 @@ pub use average::{
 pub use chamfer::{chamfer, chamfer_brute, points_in_view, CameraCloud};
 pub use check::{
     edge_score, mutual_information, mutual_information_corrected, refine_pose, refine_rotation,
-    refine_rotation_bounded, refine_rotation_edges, refine_rotation_mi, CheckFrame, EDGE_JUMP_M,
+    refine_rotation_bounded, refine_rotation_edges, refine_rotation_mi, turned_about_camera_centre, CheckFrame,
+    EDGE_JUMP_M,
 };
 pub use estimator::{coarse_rotation_search, estimate, per_frame_estimates, window_loss, PeConfig, PeFrame, PeResult};
 pub use global::{global_rotation_search, GlobalSearch, SearchBox};
