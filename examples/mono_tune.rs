@@ -9,10 +9,8 @@
 use dstcalib::dar::DarConfig;
 use dstcalib::dar_eval::DarEvaluator;
 use dstcalib::depth::{DepthSource, RelativeDepth};
-use dstcalib::geometry::{project_zbuffer, ZBuffer};
-use dstcalib::metrics::spearman;
 use dstcalib::sources::{Source, SynthSource};
-use dstcalib::synth::{mono_preset, simulate_disparity};
+use dstcalib::synth::{mono_preset, spearman_at_lidar_pixels};
 
 fn main() {
     let mut args = std::env::args().skip(1);
@@ -43,21 +41,7 @@ fn main() {
     let src = SynthSource::open(&spec, None).unwrap();
     let mut rhos = Vec::new();
     for i in frames {
-        let f = src.frame(i).unwrap();
-        let truth = f.synthetic.as_ref().unwrap();
-        let mut disp = Vec::new();
-        simulate_disparity(truth, &p, f.index as u64, &mut disp);
-        let mut zb = ZBuffer::new(1, 1);
-        project_zbuffer(&f.points, &f.reference.as_ref().unwrap().camera_from_lidar, &f.camera, &mut zb);
-        let (mut sim, mut inv) = (Vec::new(), Vec::new());
-        for (pix, _, _) in zb.iter_filled() {
-            let z = truth.depth_m[pix];
-            if z > 0.0 {
-                sim.push(f64::from(disp[pix]));
-                inv.push(1.0 / f64::from(z));
-            }
-        }
-        rhos.push(spearman(&sim, &inv));
+        rhos.push(spearman_at_lidar_pixels(&src.frame(i).unwrap(), &p).expect("synthetic frame"));
     }
     let rho = rhos.iter().sum::<f64>() / rhos.len() as f64;
     let src = SynthSource::open("kitti-left,seed=1", None).unwrap();

@@ -4,10 +4,8 @@
 use dstcalib::dar::DarConfig;
 use dstcalib::dar_eval::DarEvaluator;
 use dstcalib::depth::{DepthSource, RelativeDepth};
-use dstcalib::geometry::{project_zbuffer, ZBuffer};
-use dstcalib::metrics::spearman;
 use dstcalib::sources::{open_source, Source, SynthSource};
-use dstcalib::synth::{mono_preset, rig_preset, simulate_disparity, LidarModel, SynthFrame, World};
+use dstcalib::synth::{mono_preset, rig_preset, spearman_at_lidar_pixels, LidarModel, SynthFrame, World};
 use std::process::Command;
 
 fn files_under(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
@@ -84,22 +82,7 @@ fn simulated_depth_presets_stay_in_their_bands() {
         // Per frame (each has its own random scale and shift), then the mean.
         let mut rhos = Vec::new();
         for f in &frames {
-            let truth = f.synthetic.as_ref().unwrap();
-            let mut disp = Vec::new();
-            simulate_disparity(truth, &params, f.index as u64, &mut disp);
-            let mut zb = ZBuffer::new(1, 1);
-            project_zbuffer(&f.points, &f.reference.as_ref().unwrap().camera_from_lidar, &f.camera, &mut zb);
-            let (mut sim, mut inv) = (Vec::new(), Vec::new());
-            // True inverse depth = the exact camera depth at the LiDAR pixels (the LiDAR's own
-            // depth differs at occlusion edges: it sees from 0.27 m behind the camera).
-            for (pix, _, _) in zb.iter_filled() {
-                let z = truth.depth_m[pix];
-                if z > 0.0 {
-                    sim.push(f64::from(disp[pix]));
-                    inv.push(1.0 / f64::from(z));
-                }
-            }
-            rhos.push(spearman(&sim, &inv));
+            rhos.push(spearman_at_lidar_pixels(f, &params).expect("synthetic frame"));
         }
         let rho = rhos.iter().sum::<f64>() / rhos.len() as f64;
         eprintln!("{name}: Spearman {rho:.3} (per frame {rhos:.3?})");
