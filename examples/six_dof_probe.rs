@@ -32,12 +32,7 @@ fn main() {
         let p = sample_perturbation(&mut rng, range).to_se3() * d;
         // The translation error of the draw, a 1° rotation error.
         let small = Perturbation { yaw_deg: 0.7, pitch_deg: -0.5, roll_deg: 0.5, translation_m: [0.0; 3] }.to_se3();
-        let init = Se3::from_parts(
-            small.rotation() * reference.rotation(),
-            reference.translation() + (p * reference).translation()
-                - (Se3::from_parts(p.rotation(), nalgebra::Vector3::zeros()) * reference).translation(),
-        );
-        let e0 = extrinsic_error(&init, &reference);
+        let init = Se3::from_parts(small.rotation() * reference.rotation(), reference.translation() + p.translation());
         let mi = search(&checks, &init, mutual_information);
         let ed = search(&checks, &init, edge_score);
         let both = search(&checks, &mi, edge_score);
@@ -46,6 +41,5 @@ fn main() {
             format!("{:.2}°/{:.3} m (x {:+.3} y {:+.3} z {:+.3})", e.e_r_deg, e.e_t_m, e.x_m, e.y_m, e.z_m)
         };
         println!("trial {k}: init {}  MI {}  edges {}  MI+edges {}", show(&init), show(&mi), show(&ed), show(&both));
-        let _ = e0;
     }
 }

@@ -296,15 +296,19 @@ fn linearise(
     let n = used as f64;
     h /= n;
     g /= n;
-    // Translation prior λ|t - t0|²: t' = t + v + ω x t, so J = [I | -[t]x].
+    let (hp, gp) = translation_prior_terms(t, t_init, cfg.translation_prior);
+    let loss = total / n + cfg.translation_prior * (t.translation() - t_init).norm_squared();
+    Linearised { loss, h: h + hp, g: g + gp, used }
+}
+
+/// The Gauss-Newton terms (H, g) of the translation prior λ|t - t0|² at `t`: t' = t + v +
+/// ω x t under a left update, so J = [I | -[t]x].
+fn translation_prior_terms(t: &Se3, t_init: &Vector3<f64>, lambda: f64) -> (Matrix6<f64>, Vector6<f64>) {
     let tt = t.translation();
     let mut jp = nalgebra::Matrix3x6::<f64>::zeros();
     jp.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
     jp.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&tt)));
-    h += cfg.translation_prior * jp.transpose() * jp;
-    g += cfg.translation_prior * jp.transpose() * (tt - t_init);
-    let loss = total / n + cfg.translation_prior * (tt - t_init).norm_squared();
-    Linearised { loss, h, g, used }
+    (lambda * jp.transpose() * jp, lambda * jp.transpose() * (tt - t_init))
 }
 
 /// Minimises the window loss from `init` by Levenberg-Marquardt. One pass over the window's

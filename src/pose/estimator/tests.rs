@@ -57,13 +57,9 @@ fn estimate_two_pass(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult
         let n = used as f64;
         h /= n;
         g /= n;
-        // Translation prior λ|t - t0|²: t' = t + v + ω x t, so J = [I | -[t]x].
-        let tt = t.translation();
-        let mut jp = nalgebra::Matrix3x6::<f64>::zeros();
-        jp.fixed_view_mut::<3, 3>(0, 0).copy_from(&Matrix3::identity());
-        jp.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&tt)));
-        h += cfg.translation_prior * jp.transpose() * jp;
-        g += cfg.translation_prior * jp.transpose() * (tt - t_init);
+        let (hp, gp) = translation_prior_terms(&t, &t_init, cfg.translation_prior);
+        h += hp;
+        g += gp;
         // Levenberg-Marquardt: damp, accept only a decrease.
         let mut accepted = false;
         for _ in 0..8 {
