@@ -119,7 +119,7 @@ impl CalibrateOptions {
             frames,
             lidar_stride: self.lidar_stride,
             pe: self.pe,
-            coarse_search: self.coarse_search,
+            chamfer_grid: false,
             keep_fraction: self.keep_fraction,
             limits: self.limits,
             translation_check_margin: self.translation_check_margin,
@@ -229,17 +229,19 @@ pub fn calibrate(
     mut on_frame: impl FnMut(usize),
 ) -> anyhow::Result<CalibrationReport> {
     let id = depth.id();
-    let coarse = if opts.coarse_search { coarse_search(source, frames, init)? } else { None };
+    // The search's frames are loaded once: the window takes them as it reaches them.
+    let mut loaded = Vec::new();
+    let coarse = if opts.coarse_search { coarse_search(source, frames, init, &mut loaded)? } else { None };
     let start = coarse.as_ref().map_or(*init, |c| c.found);
     let mut depth = DepthStage::new(depth);
     let mut refine = RefineStage::new(DarConfig::default());
     let mut infer = InferStage::new(opts.infer_config());
-    let mut window = opts.window_config(frames.len());
-    // The search replaces the estimator's own (Chamfer) rotation grid.
-    window.coarse_search = false;
-    let mut avg = AverageStage::new(window, start, source.describe(), id);
+    let mut avg = AverageStage::new(opts.window_config(frames.len()), start, source.describe(), id);
     for &i in frames {
-        let f = SensorFrame::load(source, i)?;
+        let f = match loaded.iter().position(|f: &SensorFrame| f.index == i) {
+            Some(k) => loaded.swap_remove(k),
+            None => SensorFrame::load(source, i)?,
+        };
         avg.reference = avg.reference.or(f.reference);
         match front_stages(&f, &start, &mut depth, &mut refine, &mut infer).and_then(|c| avg.push(f.average_input(&c)))
         {
@@ -331,13 +333,20 @@ impl CoarseRun {
 /// The global rotation search ([`global_rotation_search`]) on up to
 /// [`COARSE_SEARCH_FRAMES`] frames spread over `frames`; None when it finds nothing to score
 /// (the window then starts from `init`, and its own verdict says why it cannot calibrate).
-fn coarse_search(source: &dyn Source, frames: &[usize], init: &Se3) -> anyhow::Result<Option<CoarseRun>> {
+/// The frames it loads go into `loaded`.
+fn coarse_search(
+    source: &dyn Source,
+    frames: &[usize],
+    init: &Se3,
+    loaded: &mut Vec<SensorFrame>,
+) -> anyhow::Result<Option<CoarseRun>> {
     let t = std::time::Instant::now();
     let n = frames.len().min(COARSE_SEARCH_FRAMES);
     let mut checks = Vec::with_capacity(n);
     for k in 0..n {
         let f = SensorFrame::load(source, frames[k * frames.len() / n])?;
         checks.push(CheckFrame::new(&f.points, &f.image, &f.camera));
+        loaded.push(f);
     }
     let Some(search) = global_rotation_search(&checks, init, SearchBox::default()) else {
         tracing::warn!("coarse rotation search: no rotation in the search box puts enough LiDAR points into the image");

@@ -53,6 +53,34 @@ impl Spread {
     pub fn max_translation_m(&self) -> f64 {
         self.x_m.max(self.y_m).max(self.z_m)
     }
+
+    /// How far two estimates of one extrinsic are apart, per axis: the ZYX Euler angles of
+    /// `a b^-1` (camera axes: roll about z, yaw about y, pitch about x) and the camera-frame
+    /// translation difference, as absolute values.
+    pub fn between(a: &Se3, b: &Se3) -> Self {
+        let d = Se3::from_parts(a.rotation() * b.rotation().inverse(), Vector3::zeros()).euler_zyx_deg();
+        let t = a.translation() - b.translation();
+        Self {
+            yaw_deg: d[1].abs(),
+            pitch_deg: d[2].abs(),
+            roll_deg: d[0].abs(),
+            x_m: t.x.abs(),
+            y_m: t.y.abs(),
+            z_m: t.z.abs(),
+        }
+    }
+
+    /// The larger of two spreads, axis by axis.
+    pub fn max(self, o: Self) -> Self {
+        Self {
+            yaw_deg: self.yaw_deg.max(o.yaw_deg),
+            pitch_deg: self.pitch_deg.max(o.pitch_deg),
+            roll_deg: self.roll_deg.max(o.roll_deg),
+            x_m: self.x_m.max(o.x_m),
+            y_m: self.y_m.max(o.y_m),
+            z_m: self.z_m.max(o.z_m),
+        }
+    }
 }
 
 /// The averaged extrinsic.

@@ -7,7 +7,6 @@ use ipc_schemas::PointXYZI;
 
 /// Per-frame data of the checks: the image's smoothed edge map and grey levels, and the
 /// LiDAR points with their discontinuity weights.
-#[derive(Clone)]
 pub struct CheckFrame {
     pub camera: PinholeCamera,
     edges: Vec<f32>,
@@ -166,7 +165,7 @@ fn mi_histogram(frames: &[CheckFrame], camera_from_lidar: &Se3, max_points: usiz
     let m = camera_from_lidar.to_f32_3x4();
     // Reflectance scale: KITTI 0..1, others 0..255.
     let max_i = frames.iter().map(|f| f.max_intensity).fold(0.0f32, f32::max).max(1e-6);
-    let mut joint = vec![0u32; BINS * BINS];
+    let mut joint = [0u32; BINS * BINS];
     let mut n = 0u32;
     for f in frames {
         let stride = f.points.len().div_ceil(max_points.max(1)).max(1);

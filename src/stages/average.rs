@@ -34,8 +34,10 @@ pub struct WindowConfig {
     /// Every `lidar_stride`-th LiDAR point goes into the pose estimator.
     pub lidar_stride: usize,
     pub pe: PeConfig,
-    /// Search a rotation grid (±30° yaw, ±6° pitch/roll) before the estimator.
-    pub coarse_search: bool,
+    /// Search a rotation grid by the Chamfer loss (±30° yaw, ±6° pitch/roll) before the
+    /// estimator, every window: the stream's `--coarse-search`. `calibrate --coarse` runs the
+    /// MI search (`pose::global_rotation_search`) before the window instead.
+    pub chamfer_grid: bool,
     pub keep_fraction: f64,
     pub limits: VerdictLimits,
     /// The edge score must rise by more than this for a moved camera centre to be published.
@@ -210,7 +212,14 @@ impl AverageStage {
         };
         let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
         let split = checks.len() >= 4;
-        let (mut even, mut odd) = (Vec::new(), Vec::new());
+        // The window's even frames, then its odd ones: each half is a slice of the one window
+        // (the polish fits one half, the verdict checks the other), and the whole is both.
+        let checks: Vec<CheckFrame> = {
+            let mut v: Vec<(usize, CheckFrame)> = checks.into_iter().enumerate().collect();
+            v.sort_by_key(|(k, _)| (k % 2, *k));
+            v.into_iter().map(|(_, c)| c).collect()
+        };
+        let (even, odd) = checks.split_at(if split { checks.len().div_ceil(2) } else { checks.len() });
         let mut window = None;
         let mut frames_used;
         let (final_se3, spread, translation_updated, check_gain, edge_i, edge_f, mi_i, mi_f);
@@ -218,27 +227,17 @@ impl AverageStage {
         if checks_only {
             // No translation is estimated on this pathway: nothing to confirm later.
             self.translation_candidate = None;
-            for (k, c) in checks.into_iter().enumerate() {
-                if k % 2 == 0 {
-                    even.push(c)
-                } else {
-                    odd.push(c)
-                }
-            }
-            let a = keep_t(&polish(&even, &init));
-            let b = keep_t(&polish(&odd, &init));
-            let diff = |x: &Se3, y: &Se3| {
-                Se3::from_parts(x.rotation() * y.rotation().inverse(), nalgebra::Vector3::zeros()).euler_zyx_deg()
-            };
-            let mut d = diff(&a, &b).map(f64::abs);
+            let a = keep_t(&polish(even, &init));
+            let b = keep_t(&polish(odd, &init));
+            let mut d = Spread::between(&a, &b);
             // Each half's result checked on the other half: the worse gain counts.
             let gain = |fr: &[CheckFrame], t: &Se3| match (edge_score(fr, t), edge_score(fr, &init)) {
                 (Some(f), Some(i)) => f - i,
                 _ => f64::NEG_INFINITY,
             };
-            check_gain = gain(&odd, &a).min(gain(&even, &b));
-            let all: Vec<CheckFrame> = even.drain(..).chain(odd.drain(..)).collect();
-            final_se3 = keep_t(&polish(&all, &init));
+            check_gain = gain(odd, &a).min(gain(even, &b));
+            let all = &checks[..];
+            final_se3 = keep_t(&polish(all, &init));
             // Start-point sensitivity: the polish from the initial guess turned 0.75° about two
             // axes either way must land where the unturned one does. A real optimum in reach
             // attracts every start; a search stopped at its trust-region edge does not (at ±30°
@@ -251,20 +250,18 @@ impl AverageStage {
                     translation_m: [0.0; 3],
                 };
                 let start = Se3::from_parts(p.to_se3().rotation() * init.rotation(), init.translation());
-                let v = diff(&final_se3, &keep_t(&polish(&all, &start)));
-                for (dk, vk) in d.iter_mut().zip(v) {
-                    *dk = dk.max(vk.abs());
-                }
+                d = d.max(Spread::between(&final_se3, &keep_t(&polish(all, &start))));
             }
-            spread = Spread { yaw_deg: d[1], pitch_deg: d[2], roll_deg: d[0], ..Spread::default() };
+            // Every result here keeps the initial translation: the translation spread is 0.
+            spread = d;
             translation_updated = false;
             frames_used = all.len();
-            edge_i = edge_score(&all, &init).unwrap_or(f64::NAN);
-            edge_f = edge_score(&all, &final_se3).unwrap_or(f64::NAN);
-            mi_i = mutual_information(&all, &init).unwrap_or(f64::NAN);
-            mi_f = mutual_information(&all, &final_se3).unwrap_or(f64::NAN);
+            edge_i = edge_score(all, &init).unwrap_or(f64::NAN);
+            edge_f = edge_score(all, &final_se3).unwrap_or(f64::NAN);
+            mi_i = mutual_information(all, &init).unwrap_or(f64::NAN);
+            mi_f = mutual_information(all, &final_se3).unwrap_or(f64::NAN);
         } else {
-            let start_pose = if opts.coarse_search && !pe_frames.is_empty() {
+            let start_pose = if opts.chamfer_grid && !pe_frames.is_empty() {
                 let yaw: Vec<f64> = (-10..=10).map(|k| 3.0 * f64::from(k)).collect();
                 let small = [-6.0, -3.0, 0.0, 3.0, 6.0];
                 coarse_rotation_search(&pe_frames, &init, &opts.pe, &yaw, &small, &small)
@@ -331,24 +328,8 @@ impl AverageStage {
                     // on the window's even and odd frames (the Chamfer per-frame spread says
                     // nothing of it).
                     if let (Some(from), true) = (from, split) {
-                        let half = |r: usize| -> Vec<&CheckFrame> { checks.iter().skip(r).step_by(2).collect() };
-                        let solve_half = |r: usize| {
-                            let frames: Vec<CheckFrame> = half(r).into_iter().cloned().collect();
-                            refine_pose(&frames, &from, mutual_information, 0.8, 0.2, 0.05)
-                        };
-                        let (a, b) = (solve_half(0), solve_half(1));
-                        let d = Se3::from_parts(a.rotation() * b.rotation().inverse(), nalgebra::Vector3::zeros())
-                            .euler_zyx_deg()
-                            .map(f64::abs);
-                        let dt = (a.translation() - b.translation()).abs();
-                        mi_spread = Some(Spread {
-                            yaw_deg: d[1],
-                            pitch_deg: d[2],
-                            roll_deg: d[0],
-                            x_m: dt.x,
-                            y_m: dt.y,
-                            z_m: dt.z,
-                        });
+                        let on = |half: &[CheckFrame]| refine_pose(half, &from, mutual_information, 0.8, 0.2, 0.05);
+                        mi_spread = Some(Spread::between(&on(even), &on(odd)));
                     }
                     (t, v)
                 }
@@ -376,16 +357,9 @@ impl AverageStage {
             let estimated_final = if translation_updated { estimated } else { rotation_only };
             // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
             // the even frames; the verdict's check the odd ones (all when fewer than 4).
-            for (k, c) in checks.into_iter().enumerate() {
-                if split && k % 2 == 1 {
-                    odd.push(c)
-                } else {
-                    even.push(c)
-                }
-            }
-            let held_out: &[CheckFrame] = if split { &odd } else { &even };
+            let held_out = if split { odd } else { even };
             final_se3 = if opts.polish && averaged.is_some() {
-                let polished = polish(&even, &estimated_final);
+                let polished = polish(even, &estimated_final);
                 if translation_updated {
                     polished
                 } else {

@@ -16,9 +16,9 @@ pub struct AverageArgs {
     /// The result file (JSON, replaced atomically after every window).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Search a rotation grid by the Chamfer loss before the estimator in the first window
-    /// (weak: 18.6° -> 17.3° in `eval`; `calibrate --coarse` and `eval --coarse` run the MI
-    /// search, which the stream does not have yet).
+    /// Search a rotation grid by the Chamfer loss before the estimator, in every window (weak:
+    /// 18.6° -> 17.3° in `eval`; `calibrate --coarse` and `eval --coarse` run the MI search,
+    /// which the stream does not have yet).
     #[arg(long)]
     pub coarse_search: bool,
     /// Publish a new translation on one window's evidence (as `calibrate` does) instead of
@@ -80,9 +80,13 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     };
     let current = resumed.as_ref().map_or(init, |c| c.current.se3());
     let candidate = resumed.as_ref().and_then(|c| c.translation_candidate).map(nalgebra::Vector3::from);
-    let mut opts = CalibrateOptions { coarse_search: a.coarse_search, ..Default::default() };
+    let mut opts = CalibrateOptions::default();
     opts.pe.threads = a.pe_threads.max(1);
-    let config = WindowConfig { confirm_translation: !a.single_window_translation, ..opts.window_config(a.window) };
+    let config = WindowConfig {
+        chamfer_grid: a.coarse_search,
+        confirm_translation: !a.single_window_translation,
+        ..opts.window_config(a.window)
+    };
     // Frames are collected here (the stage's `push`: the zero-copy samples are read in place
     // and only the estimator's subsample and the check data are kept); a full window is
     // solved on its own thread, so this loop keeps beating, counting and answering SIGTERM
