@@ -31,26 +31,50 @@ pub fn difference_map(ldp_m: &[f32], cdp_m: &[f32], config: &DiffMapConfig, out:
     assert_eq!(out.len(), 3 * n, "output must be 3 x H x W");
     let (c0, rest) = out.split_at_mut(n);
     let (c1, c2) = rest.split_at_mut(n);
-    let [s0, s1, s2] = config.channel_scale;
-    let e = config.e_tar_m;
     for i in 0..n {
-        let l = ldp_m[i];
-        let c = cdp_m[i];
-        let (mut a, mut b, mut d) = (0.0, 0.0, 0.0);
-        if l > 0.0 {
-            a = l * s0;
-            if c > 0.0 {
-                let delta = l - c;
-                if delta.abs() > e {
-                    b = delta * s1;
-                } else {
-                    d = delta * s2;
-                }
-            }
-        }
-        c0[i] = a;
-        c1[i] = b;
-        c2[i] = d;
+        [c0[i], c1[i], c2[i]] = difference_pixel(ldp_m[i], cdp_m[i], config);
+    }
+}
+
+/// The three channels of D at one pixel (the rule of [`difference_map`]).
+#[inline]
+fn difference_pixel(l: f32, c: f32, config: &DiffMapConfig) -> [f32; 3] {
+    let [s0, s1, s2] = config.channel_scale;
+    if l <= 0.0 {
+        return [0.0; 3];
+    }
+    if c <= 0.0 {
+        return [l * s0, 0.0, 0.0];
+    }
+    let delta = l - c;
+    if delta.abs() > config.e_tar_m {
+        [l * s0, delta * s1, 0.0]
+    } else {
+        [l * s0, 0.0, delta * s2]
+    }
+}
+
+/// [`difference_map`] of a sparse LDP: `ldp_m[k]` and `cdp_m[k]` at pixel `pixels[k]` of a
+/// `width` x `height` image, every other pixel empty (how the training data stores a pair).
+pub fn difference_map_sparse(
+    width: u32,
+    height: u32,
+    pixels: &[u32],
+    ldp_m: &[f32],
+    cdp_m: &[f32],
+    config: &DiffMapConfig,
+    out: &mut [f32],
+) {
+    let n = width as usize * height as usize;
+    assert_eq!(out.len(), 3 * n, "output must be 3 x H x W");
+    assert!(pixels.len() == ldp_m.len() && pixels.len() == cdp_m.len(), "one LDP and one CDP value per pixel");
+    out.fill(0.0);
+    for ((&p, &l), &c) in pixels.iter().zip(ldp_m).zip(cdp_m) {
+        let p = p as usize;
+        let [a, b, d] = difference_pixel(l, c, config);
+        out[p] = a;
+        out[n + p] = b;
+        out[2 * n + p] = d;
     }
 }
 
@@ -138,6 +162,27 @@ mod tests {
         assert!((out[10] + 0.05).abs() < 1e-5);
         // Large difference goes to [Δ]+.
         assert!((out[7] - 1.0).abs() < 1e-6 && out[11] == 0.0);
+    }
+
+    /// The sparse form the training data uses gives the dense map bit for bit (catches a
+    /// channel offset or a pixel the sparse form forgets to clear).
+    #[test]
+    fn sparse_difference_map_equals_the_dense_one() {
+        let (w, h) = (7u32, 5u32);
+        let n = (w * h) as usize;
+        let ldp: Vec<f32> = (0..n).map(|i| if i % 3 == 0 { 0.0 } else { 5.0 + i as f32 * 0.37 }).collect();
+        let cdp: Vec<f32> =
+            (0..n).map(|i| if i % 4 == 0 { 0.0 } else { ldp[i] + ((i % 5) as f32 - 2.0) * 0.04 }).collect();
+        let cfg = DiffMapConfig::default();
+        let mut dense = vec![0.0; 3 * n];
+        difference_map(&ldp, &cdp, &cfg, &mut dense);
+        let pix: Vec<u32> = (0..n as u32).filter(|&i| ldp[i as usize] > 0.0).collect();
+        let l: Vec<f32> = pix.iter().map(|&i| ldp[i as usize]).collect();
+        let c: Vec<f32> = pix.iter().map(|&i| cdp[i as usize]).collect();
+        let mut sparse = vec![9.0; 3 * n];
+        difference_map_sparse(w, h, &pix, &l, &c, &cfg, &mut sparse);
+        assert_eq!(dense, sparse);
+        assert!(dense[n..].iter().any(|v| *v != 0.0) && dense[2 * n..].iter().any(|v| *v != 0.0));
     }
 
     /// T_gt maps the virtual LiDAR view onto the virtual camera view: applied to the LiDAR

@@ -14,6 +14,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod dar;
 pub mod dar_eval;
+pub mod dataset;
 pub mod depth;
 pub mod diffmap;
 pub mod extrinsic_file;

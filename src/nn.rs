@@ -74,6 +74,14 @@ impl Network {
     }
 }
 
+/// The metadata (`metadata_props`) of an ONNX file, as (key, value) pairs in file order.
+pub fn onnx_metadata(path: &Path) -> Result<Vec<(String, String)>, NetworkError> {
+    let proto = tract_onnx::onnx()
+        .proto_model_for_path(path)
+        .map_err(|e| NetworkError::Load { path: path.to_path_buf(), detail: format!("{e:#}") })?;
+    Ok(proto.metadata_props.iter().map(|e| (e.key.clone(), e.value.clone())).collect())
+}
+
 /// The instruction-set choice [`tune_tract_for_cpu`] made for this process (the value of
 /// `TRACT_CPU_ISA`), or None when tract uses everything it detects.
 pub fn tract_cpu_isa() -> Option<String> {

@@ -3,6 +3,7 @@
 mod bench;
 mod calibrate;
 mod dar_eval;
+mod dataset;
 mod eval;
 pub mod fuzz;
 mod launch;
@@ -43,6 +44,9 @@ pub enum Command {
     Calibrate(calibrate::CalibrateArgs),
     /// The paper's evaluation protocol: seeded (or CSV) initial errors, one calibration each.
     Eval(eval::EvalArgs),
+    /// Training pairs for the single-branch evaluation module: double-sided (or single-sided,
+    /// LDP-LDP) augmentation of a recording's frames, sharded, with a manifest.
+    Dataset(dataset::DatasetArgs),
     /// Write a synthetic recording (KITTI raw layout) from a rig preset.
     Synth(synth::SynthArgs),
     /// Benchmarks: the per-frame budget (networks on tract against onnxruntime, every stage,
@@ -88,6 +92,7 @@ pub fn main() -> ExitCode {
         Command::Overlay(args) => overlay::run(&args),
         Command::DarEval(args) => dar_eval::run(&args),
         Command::Synth(args) => synth::run(&args),
+        Command::Dataset(args) => dataset::run(&args),
         Command::Calibrate(args) => calibrate::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Bench(args) => bench::run(&args),

@@ -1,0 +1,52 @@
+//! The trained network as an ONNX file with the metadata dstcalib's runtime reads.
+
+use crate::model::SbNet;
+use crate::onnx::{encode, OnnxBuilder};
+use crate::train::CheckpointState;
+use anyhow::{Context, Result};
+use std::path::Path;
+
+/// Metadata keys (`dstcalib.sb.*`) of an exported evaluation module.
+pub const META_SCHEMA: &str = "dstcalib.sb.schema";
+pub const META_VIRTUAL_CAMERA: &str = "dstcalib.sb.virtual_camera";
+pub const META_DIFFMAP: &str = "dstcalib.sb.diffmap";
+pub const META_OUTPUT: &str = "dstcalib.sb.output";
+pub const META_TRAINING: &str = "dstcalib.sb.training";
+pub const META_DATASETS: &str = "dstcalib.sb.datasets";
+
+/// The ONNX bytes of `net` for a batch of one, with `state`'s metadata.
+pub fn onnx_bytes(net: &SbNet, state: &CheckpointState) -> Result<Vec<u8>> {
+    let mut g = OnnxBuilder::new(1);
+    net.export(&mut g)?;
+    let c = &net.config;
+    let meta = vec![
+        (META_SCHEMA.to_string(), "1".to_string()),
+        (META_VIRTUAL_CAMERA.to_string(), serde_json::to_string(&state.virtual_camera)?),
+        (META_DIFFMAP.to_string(), serde_json::to_string(&state.config.diffmap)?),
+        (
+            META_OUTPUT.to_string(),
+            "rotation [1,3] axis-angle rad, translation [1,3] m: the correction dT with dT * T_lidar = T_cam \
+             (LDP rendered at T_init * P, CDP from Q at identity; T* = dT * T_init)"
+                .to_string(),
+        ),
+        (
+            META_TRAINING.to_string(),
+            serde_json::to_string(&serde_json::json!({
+                "config": state.config,
+                "steps_done": state.step,
+                "seconds": state.seconds,
+                "macs": net.macs(),
+                "validation": state.validation,
+            }))?,
+        ),
+        (META_DATASETS.to_string(), serde_json::to_string(&state.datasets)?),
+    ];
+    let doc = "dstcalib single-branch evaluation module (DST-Calib, METHOD section 6): difference map \
+               (L, [d]+, [d]-) in the virtual camera -> extrinsic correction";
+    Ok(encode(&g.finish(&[1, 3, c.height, c.width], &meta, doc)))
+}
+
+pub fn export(net: &SbNet, state: &CheckpointState, path: &Path) -> Result<()> {
+    let bytes = onnx_bytes(net, state)?;
+    dstcalib::checkpoint::write_atomic(path, &bytes).with_context(|| format!("writing {}", path.display()))
+}

@@ -1,0 +1,168 @@
+//! The exported ONNX file against the trainer's own forward pass, on tract; a few training
+//! steps on a tiny synthetic set.
+
+use candle_core::{Device, Tensor};
+use dstcalib::calibrate::SensorFrame;
+use dstcalib::dataset::{Dataset, DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
+use dstcalib::diffmap::{AugmentConfig, AugmentMode};
+use dstcalib::geometry::PinholeCamera;
+use dstcalib::nn::{Network, NetworkError};
+use dstcalib::sources::open_source;
+use dstcalib::PointXYZI;
+use dstcalib_trainer::model::{SbConfig, SbNet};
+use dstcalib_trainer::train::{load_checkpoint, train, CheckpointState, TrainConfig};
+use rand::SeedableRng;
+
+fn state(config: TrainConfig) -> CheckpointState {
+    CheckpointState {
+        config,
+        step: 0,
+        datasets: vec![],
+        virtual_camera: PinholeCamera::virtual_camera(),
+        history: vec![],
+        seconds: 0.0,
+        validation: None,
+    }
+}
+
+/// Every weight random (the residual branches start at zero in training, which would hide a
+/// wrong export of them) and outputs scaled to O(1).
+fn random_net() -> SbNet {
+    let config = SbConfig { rotation_scale: 20.0, translation_scale: 20.0, ..Default::default() };
+    let (vm, net) = SbNet::init(config, 3).unwrap();
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        let dims = var.dims().to_vec();
+        let fan_in: usize = dims[1..].iter().product::<usize>().max(1);
+        let std = if name.ends_with("bias") { 0.1 } else { (1.5 / fan_in as f64).sqrt() };
+        var.set(&Tensor::randn(0f32, std as f32, dims.as_slice(), &Device::Cpu).unwrap()).unwrap();
+    }
+    net
+}
+
+/// A difference-map-like input: sparse depths with signed differences.
+fn input() -> Vec<f32> {
+    let n = 256 * 512;
+    let mut x = vec![0f32; 3 * n];
+    for i in (0..n).step_by(7) {
+        let v = dstcalib::nn::deterministic_input(i + 1)[i];
+        x[i] = 0.5 + v;
+        if i % 3 == 0 {
+            x[n + i] = 2.0 * v;
+        } else {
+            x[2 * n + i] = v;
+        }
+    }
+    x
+}
+
+fn export_to(net: &SbNet, dir: &std::path::Path) -> std::path::PathBuf {
+    let path = dir.join("sb.onnx");
+    dstcalib_trainer::export::export(net, &state(TrainConfig::default()), &path).unwrap();
+    path
+}
+
+/// tract on the exported file equals candle's forward pass within 1e-4 (catches any layer the
+/// export writes differently: strides, padding, the block window, CBAM's reductions, Gemm's
+/// transpose, the output scales), and the file carries the runtime's metadata.
+#[test]
+fn tract_on_the_export_equals_the_trainer_within_1e_4() {
+    let dir = tempfile::tempdir().unwrap();
+    let net = random_net();
+    let path = export_to(&net, dir.path());
+    let x = input();
+    let (r, t) = net.forward(&Tensor::from_slice(&x, (1, 3, 256, 512), &Device::Cpu).unwrap()).unwrap();
+    let want: Vec<f32> =
+        [r.flatten_all().unwrap().to_vec1::<f32>().unwrap(), t.flatten_all().unwrap().to_vec1().unwrap()].concat();
+    assert!(want.iter().map(|v| v.abs()).fold(0.0, f32::max) > 0.05, "outputs too small to compare: {want:?}");
+    let tract = Network::load(&path, &[1, 3, 256, 512]).unwrap();
+    let out = tract.run(&[1, 3, 256, 512], &x).unwrap();
+    assert_eq!(out.len(), 2);
+    assert_eq!(out[0].shape, vec![1, 3]);
+    let got: Vec<f32> = [out[0].values.clone(), out[1].values.clone()].concat();
+    let diff = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    assert!(diff <= 1e-4, "max |candle - tract| = {diff}: {want:?} vs {got:?}");
+    let meta = dstcalib::nn::onnx_metadata(&path).unwrap();
+    for key in ["dstcalib.sb.schema", "dstcalib.sb.virtual_camera", "dstcalib.sb.diffmap", "dstcalib.sb.training"] {
+        assert!(meta.iter().any(|(k, _)| k == key), "{key} missing from {meta:?}");
+    }
+}
+
+/// An input of another size is refused, never reshaped, and a load for a size the network was
+/// not built for fails with a message.
+#[test]
+fn a_wrong_input_shape_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = export_to(&random_net(), dir.path());
+    let net = Network::load(&path, &[1, 3, 256, 512]).unwrap();
+    let small = vec![0f32; 3 * 128 * 256];
+    match net.run(&[1, 3, 128, 256], &small) {
+        Err(NetworkError::InputShape { expected, .. }) => assert_eq!(expected, vec![1, 3, 256, 512]),
+        other => panic!("expected a shape refusal, got {other:?}"),
+    }
+    assert!(net.run(&[1, 3, 256, 512], &small).is_err(), "a short buffer with the right shape was run");
+    assert!(Network::load(&path, &[1, 3, 128, 256]).is_err());
+}
+
+/// 40 steps on 12 pairs of one synthetic frame: the loss falls (catches a sign error in the
+/// update, a learning-rate schedule stuck at zero or gradients not reaching the weights), and the
+/// checkpoint exports to a file tract runs to the trainer's outputs.
+#[test]
+fn a_few_steps_lower_the_loss_and_the_checkpoint_exports() {
+    let dir = tempfile::tempdir().unwrap();
+    let source = open_source("synth:kitti-left,seed=0,frames=1", None).unwrap();
+    let f = SensorFrame::load(source.as_ref(), 0).unwrap();
+    let reference = f.reference.unwrap();
+    let p_c: Vec<PointXYZI> = f
+        .points
+        .iter()
+        .map(|p| {
+            let v = reference.transform_point(&nalgebra::Vector3::new(p.x as f64, p.y as f64, p.z as f64));
+            PointXYZI::new(v.x as f32, v.y as f32, v.z as f32, p.intensity)
+        })
+        .collect();
+    let vc = PinholeCamera::virtual_camera();
+    let augment = AugmentConfig { mode: AugmentMode::LdpLdp, ..Default::default() };
+    let data = dir.path().join("data");
+    let mut w = DatasetWriter::create(&data, &vc, 8).unwrap();
+    let mut renderer = PairRenderer::new(vc, augment, 32);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    for k in 0..12 {
+        w.push(&renderer.render(&mut rng, &p_c, &p_c, 0, k)).unwrap();
+    }
+    w.finish(Manifest {
+        schema: MANIFEST_SCHEMA,
+        dstcalib_version: "test".into(),
+        source: source.describe(),
+        depth: "lidar".into(),
+        augment,
+        virtual_camera: vc,
+        seed: 1,
+        frames: vec![0],
+        pairs_per_frame: 12,
+        points_per_pair: 32,
+        records: 0,
+        skipped: 0,
+        min_pixels: 0,
+        shards: vec![],
+        hash: String::new(),
+    })
+    .unwrap();
+    let ds = Dataset::open(&data).unwrap();
+    let out = dir.path().join("ckpt");
+    let config =
+        TrainConfig { steps: 40, batch: 4, lr_max: 2e-3, checkpoint_every: 20, cloud_points: 32, ..Default::default() };
+    let state = train(std::slice::from_ref(&ds), None, &out, &config, false, |_, _, _| {}).unwrap();
+    let first = state.history.first().unwrap().1;
+    let last = state.history.last().unwrap().1;
+    assert!(last < 0.8 * first, "loss {first} -> {last}: {:?}", state.history);
+    let (state, _vm, net) = load_checkpoint(&out).unwrap();
+    assert_eq!(state.step, 40);
+    let path = out.join("sb.onnx");
+    dstcalib_trainer::export::export(&net, &state, &path).unwrap();
+    let x = input();
+    let (r, _) = net.forward(&Tensor::from_slice(&x, (1, 3, 256, 512), &Device::Cpu).unwrap()).unwrap();
+    let want = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let got = Network::load(&path, &[1, 3, 256, 512]).unwrap().run(&[1, 3, 256, 512], &x).unwrap();
+    let diff = want.iter().zip(&got[0].values).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    assert!(diff <= 1e-4, "{want:?} vs {:?}", got[0].values);
+}

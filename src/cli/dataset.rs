@@ -1,0 +1,188 @@
+//! `dstcalib dataset`: training pairs for the single-branch evaluation module (METHOD §4).
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use dstcalib::calibrate::{front_stages, SensorFrame};
+use dstcalib::dar::DarConfig;
+use dstcalib::dataset::{DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
+use dstcalib::diffmap::{AugmentConfig, AugmentMode};
+use dstcalib::geometry::{PerturbRange, PinholeCamera};
+use dstcalib::sources::open_source;
+use dstcalib::stages::{DepthStage, InferConfig, InferStage, RefineStage};
+use dstcalib::PointXYZI;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use std::path::PathBuf;
+
+#[derive(Debug, Args)]
+pub struct DatasetArgs {
+    /// The recording, KIND:PATH (see `dstcalib --help`); it must carry a reference extrinsic.
+    #[arg(long)]
+    pub source: String,
+    #[arg(long)]
+    pub camera: Option<String>,
+    #[command(flatten)]
+    pub depth: super::DepthArgs,
+    /// Output folder (new or empty): manifest.json and shard-NNNNN.bin.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frames to use (default: all), from the first.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Pairs drawn per frame.
+    #[arg(long, default_value_t = 16)]
+    pub pairs_per_frame: usize,
+    /// double-sided (DST-Calib), single-sided (the camera side unperturbed, the prior art) or
+    /// ldp-ldp (the camera side rendered from the LiDAR too: an upper bound).
+    #[arg(long, default_value = "double-sided")]
+    pub mode: String,
+    /// Range of the virtual camera's perturbation, DEG,M (ignored when single-sided).
+    #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
+    pub c_cam: String,
+    /// Range of the LiDAR side's perturbation (centred on the camera's), DEG,M.
+    #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
+    pub c_lidar: String,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Records per shard file.
+    #[arg(long, default_value_t = 256)]
+    pub shard_size: usize,
+    /// LiDAR points kept per pair for the point-cloud loss.
+    #[arg(long, default_value_t = 256)]
+    pub points_per_pair: usize,
+    /// A pair whose LiDAR side fills fewer virtual-camera pixels is left out (counted).
+    #[arg(long, default_value_t = 500)]
+    pub min_pixels: usize,
+    /// Camera depth cloud stride (every N-th pixel both ways).
+    #[arg(long, default_value_t = 2)]
+    pub q_stride: usize,
+}
+
+pub fn parse_mode(s: &str) -> Result<AugmentMode> {
+    Ok(match s {
+        "double-sided" => AugmentMode::DoubleSided,
+        "single-sided" => AugmentMode::SingleSided,
+        "ldp-ldp" => AugmentMode::LdpLdp,
+        other => bail!("--mode {other:?}: expected double-sided, single-sided or ldp-ldp"),
+    })
+}
+
+pub fn run(args: &DatasetArgs) -> Result<()> {
+    let mode = parse_mode(&args.mode)?;
+    let range = |s: &str, what: &str| PerturbRange::parse(s).map_err(anyhow::Error::msg).context(what.to_string());
+    let augment =
+        AugmentConfig { mode, c_cam: range(&args.c_cam, "--c-cam")?, c_lidar: range(&args.c_lidar, "--c-lidar")? };
+    if args.pairs_per_frame == 0 {
+        bail!("--pairs-per-frame must be at least 1");
+    }
+    let source =
+        open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
+    let n = args.frames.unwrap_or(source.len()).min(source.len());
+    if n == 0 {
+        bail!("{} has no frames", source.describe());
+    }
+    let mut depth = args.depth.open(args.seed)?;
+    let depth_id = depth.id();
+    let vc = PinholeCamera::virtual_camera();
+    let mut writer = DatasetWriter::create(&args.out, &vc, args.shard_size)?;
+    let mut renderer = PairRenderer::new(vc, augment, args.points_per_pair);
+    let mut depth_stage = DepthStage::new(&mut depth);
+    let mut refine = RefineStage::new(DarConfig::default());
+    let mut infer = InferStage::new(InferConfig { q_stride: args.q_stride, max_depth_m: 80.0 });
+    eprintln!(
+        "dataset: {} frames x {} pairs of {}, {:?}, c_cam {}, c_lidar {}, camera depth {} refined by DAR at the reference",
+        n, args.pairs_per_frame, source.describe(), mode, args.c_cam, args.c_lidar, depth_id
+    );
+    let bar = ProgressBar::new((n * args.pairs_per_frame) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("dataset {bar:30} {pos}/{len} pairs, {elapsed} ({eta} left) {msg}")
+            .expect("valid template"),
+    );
+    let (mut frames, mut skipped, mut written) = (Vec::new(), 0usize, 0usize);
+    for i in 0..n {
+        let f = SensorFrame::load(source.as_ref(), i).with_context(|| format!("frame {i} of {}", source.describe()))?;
+        let Some(reference) = f.reference else {
+            bail!("{} frame {i} has no reference extrinsic: training pairs need one", source.describe());
+        };
+        let cloud = match front_stages(&f, &reference, &mut depth_stage, &mut refine, &mut infer) {
+            Ok(c) => c,
+            Err(e) => {
+                bar.println(format!("frame {i} left out: {e}"));
+                bar.inc(args.pairs_per_frame as u64);
+                continue;
+            }
+        };
+        let q = match cloud.cloud {
+            Ok(q) if !q.is_empty() => q,
+            Ok(_) => {
+                bar.println(format!("frame {i} left out: the camera depth cloud is empty"));
+                bar.inc(args.pairs_per_frame as u64);
+                continue;
+            }
+            Err(why) => {
+                bar.println(format!("frame {i} left out: {why}"));
+                bar.inc(args.pairs_per_frame as u64);
+                continue;
+            }
+        };
+        let p_c: Vec<PointXYZI> = f
+            .points
+            .iter()
+            .filter(|p| p.x.is_finite() && p.y.is_finite() && p.z.is_finite())
+            .map(|p| {
+                let v =
+                    reference.transform_point(&nalgebra::Vector3::new(f64::from(p.x), f64::from(p.y), f64::from(p.z)));
+                PointXYZI::new(v.x as f32, v.y as f32, v.z as f32, p.intensity)
+            })
+            .collect();
+        // One stream per frame: a frame's pairs do not depend on which frames came before.
+        let mut rng =
+            rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        for k in 0..args.pairs_per_frame {
+            let r = renderer.render(&mut rng, &p_c, &q, i as u32, k as u32);
+            if r.pixels.len() < args.min_pixels {
+                skipped += 1;
+            } else {
+                writer.push(&r)?;
+                written += 1;
+            }
+            bar.inc(1);
+        }
+        frames.push(i);
+        bar.set_message(format!("{written} written, {skipped} skipped"));
+    }
+    bar.finish_and_clear();
+    let manifest = writer.finish(Manifest {
+        schema: MANIFEST_SCHEMA,
+        dstcalib_version: env!("CARGO_PKG_VERSION").into(),
+        source: source.describe(),
+        depth: depth_id,
+        augment,
+        virtual_camera: vc,
+        seed: args.seed,
+        frames,
+        pairs_per_frame: args.pairs_per_frame,
+        points_per_pair: args.points_per_pair,
+        records: 0,
+        skipped,
+        min_pixels: args.min_pixels,
+        shards: vec![],
+        hash: String::new(),
+    })?;
+    let bytes: u64 = manifest.shards.iter().map(|s| s.bytes).sum();
+    println!(
+        "dataset: {} pairs from {} frames in {} shards ({:.1} MB), {} skipped (fewer than {} LiDAR pixels), hash {} -> {}",
+        manifest.records,
+        manifest.frames.len(),
+        manifest.shards.len(),
+        bytes as f64 / 1e6,
+        skipped,
+        args.min_pixels,
+        manifest.hash,
+        args.out.display()
+    );
+    if manifest.records == 0 {
+        bail!("no pair was written: every frame was left out or every pair had too few LiDAR pixels");
+    }
+    Ok(())
+}
