@@ -24,6 +24,7 @@ pub mod nn;
 pub mod overlay;
 pub mod pipeline;
 pub mod pose;
+pub mod sb;
 pub mod sources;
 pub mod stages;
 pub mod synth;

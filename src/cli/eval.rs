@@ -19,9 +19,20 @@ pub struct EvalArgs {
     pub source: String,
     #[arg(long)]
     pub camera: Option<String>,
-    /// pe (self-supervised pose estimator); sb, sb-star, pe-sb-star need the learned model (issue 5).
+    /// pe (self-supervised pose estimator), sb (the learned evaluation module on one frame per
+    /// trial: frame k of the window for trial k) or sb-star (SB on every frame of the window,
+    /// the top --sb-keep by self-consistency averaged). sb and sb-star need --sb-model.
     #[arg(long, default_value = "pe")]
     pub pathway: String,
+    /// The evaluation module (ONNX exported by models/trainer, with its metadata).
+    #[arg(long)]
+    pub sb_model: Option<PathBuf>,
+    /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
+    #[arg(long, default_value_t = 1)]
+    pub sb_iterations: usize,
+    /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
+    #[arg(long, default_value_t = 0.3)]
+    pub sb_keep: f64,
     /// Initial error range DEG,M (per axis, METHOD §0 weights).
     #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
     pub init_range: String,
@@ -107,12 +118,15 @@ fn stats(v: &[f64]) -> serde_json::Value {
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
-    if args.pathway != "pe" {
-        bail!(
-            "pathway {:?} needs the learned evaluation module, which ships with issue 5; available now: pe",
-            args.pathway
-        );
-    }
+    let mut module = match args.pathway.as_str() {
+        "pe" => None,
+        "sb" | "sb-star" => {
+            let path = args.sb_model.as_deref().context("--pathway sb and sb-star need --sb-model FILE.onnx")?;
+            eprintln!("loading and optimising {} ...", path.display());
+            Some(dstcalib::sb::EvalModule::load(path)?)
+        }
+        other => bail!("--pathway {other:?}: expected pe, sb or sb-star"),
+    };
     let range = PerturbRange::parse(&args.init_range).map_err(anyhow::Error::msg).context("--init-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
@@ -167,6 +181,33 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             }
         };
         let init = delta * reference;
+        if let Some(m) = module.as_mut() {
+            // The learned pathways have no independent check of their own: every result counts
+            // as converged here, and the table shows what they would publish.
+            let window: Vec<usize> = if args.pathway == "sb" { vec![frames[k % frames.len()]] } else { frames.clone() };
+            let r = dstcalib::sb::calibrate_sb(
+                source.as_ref(),
+                &window,
+                &init,
+                &mut depth,
+                m,
+                args.sb_iterations,
+                args.sb_keep,
+            )?;
+            seconds += r.seconds * frames.len() as f64 / window.len() as f64;
+            inits.push(dstcalib::metrics::extrinsic_error(&init, &reference));
+            finals.push(dstcalib::metrics::extrinsic_error(&r.estimate, &reference));
+            verdicts.push(Verdict::Converged);
+            per_trial.push(serde_json::json!({
+                "init_e_r_deg": inits[k].e_r_deg, "init_e_t_m": inits[k].e_t_m,
+                "e_r_deg": finals[k].e_r_deg, "e_t_m": finals[k].e_t_m,
+                "frames": window, "frames_used": r.per_frame.len(), "skipped": r.skipped,
+                "spread": r.averaged.as_ref().map(|a| a.spread),
+            }));
+            bar.set_message(format!("last: {:.2}° -> {:.2}°", inits[k].e_r_deg, finals[k].e_r_deg));
+            bar.inc(1);
+            continue;
+        }
         let r = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {})?;
         seconds += r.seconds;
         inits.push(r.initial_error_vs_reference.expect("reference known"));

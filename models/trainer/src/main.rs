@@ -97,6 +97,10 @@ fn main() -> Result<()> {
                 smooth = Some(s);
                 bar.set_position(step as u64);
                 bar.set_message(format!("{s:.4}"));
+                // Without a terminal (a log file) the bar is hidden: a line every 100 steps.
+                if bar.is_hidden() && step % 100 == 0 {
+                    eprintln!("train: step {step}/{steps}, loss {s:.4}, {:.0} s", bar.elapsed().as_secs_f64());
+                }
             })?;
             bar.finish_and_clear();
             let first = state.history.first().map_or(f32::NAN, |h| h.1);

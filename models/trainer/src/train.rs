@@ -94,10 +94,13 @@ impl AdamW {
         let c2 = 1.0 - b2.powi(self.step as i32);
         for (k, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var) else { continue };
-            let m = ((&self.m[k] * b1)? + (g * (1.0 - b1))?)?;
-            let v = ((&self.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            // Detached: the moments must not carry the step's graph into the next (they did,
+            // and the process grew by ~100 MB per second).
+            let g = g.detach();
+            let m = ((&self.m[k] * b1)? + (&g * (1.0 - b1))?)?.detach();
+            let v = ((&self.v[k] * b2)? + (g.sqr()? * (1.0 - b2))?)?.detach();
             let update = ((&m / c1)? / ((&v / c2)?.sqrt()? + self.eps)?)?;
-            let decayed = (var.as_tensor() * (1.0 - lr * self.weight_decay))?;
+            let decayed = (var.as_tensor().detach() * (1.0 - lr * self.weight_decay))?;
             var.set(&(decayed - (update * lr)?)?)?;
             self.m[k] = m;
             self.v[k] = v;

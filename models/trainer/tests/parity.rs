@@ -166,3 +166,36 @@ fn a_few_steps_lower_the_loss_and_the_checkpoint_exports() {
     let diff = want.iter().zip(&got[0].values).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
     assert!(diff <= 1e-4, "{want:?} vs {:?}", got[0].values);
 }
+
+/// The exported file also loads and runs in onnxruntime (tools/ort_bench.py, the peer of
+/// `dstcalib bench`), to tract's rotation within 1e-4: the export is valid ONNX, not only what
+/// tract accepts.
+#[test]
+fn onnxruntime_runs_the_export_to_the_same_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = export_to(&random_net(), dir.path());
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tools/ort_bench.py");
+    let out = std::process::Command::new("python3")
+        .arg(&script)
+        .args(["--threads", "1", "--runs", "1", "--warmup", "0"])
+        .arg(&path)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "onnxruntime refused the export (pip install -r tools/requirements.txt?): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ort: Vec<f32> = report[path.to_str().unwrap()]["output"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect();
+    let x = dstcalib::nn::deterministic_input(3 * 256 * 512);
+    let tract = Network::load(&path, &[1, 3, 256, 512]).unwrap().run(&[1, 3, 256, 512], &x).unwrap();
+    assert_eq!(ort.len(), 3);
+    let diff = ort.iter().zip(&tract[0].values).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    assert!(diff <= 1e-4, "onnxruntime {ort:?} vs tract {:?}", tract[0].values);
+}

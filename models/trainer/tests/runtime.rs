@@ -1,0 +1,111 @@
+//! dstcalib's run-time evaluation module (`dstcalib::sb`) on files the trainer exports.
+
+use candle_core::{Device, Tensor};
+use dstcalib::calibrate::SensorFrame;
+use dstcalib::diffmap::difference_map;
+use dstcalib::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
+use dstcalib::sb::{EvalModule, SbError};
+use dstcalib::sources::open_source;
+use dstcalib_trainer::model::{SbConfig, SbNet};
+use dstcalib_trainer::onnx::{encode, OnnxBuilder};
+use dstcalib_trainer::train::{CheckpointState, TrainConfig};
+
+fn state() -> CheckpointState {
+    CheckpointState {
+        config: TrainConfig::default(),
+        step: 0,
+        datasets: vec![],
+        virtual_camera: PinholeCamera::virtual_camera(),
+        history: vec![],
+        seconds: 0.0,
+        validation: None,
+    }
+}
+
+fn net() -> SbNet {
+    let (vm, net) =
+        SbNet::init(SbConfig { rotation_scale: 5.0, translation_scale: 5.0, ..Default::default() }, 7).unwrap();
+    for (name, var) in vm.data().lock().unwrap().iter() {
+        let dims = var.dims().to_vec();
+        let fan_in: usize = dims[1..].iter().product::<usize>().max(1);
+        let std = if name.ends_with("bias") { 0.05 } else { (1.5 / fan_in as f64).sqrt() };
+        var.set(&Tensor::randn(0f32, std as f32, dims.as_slice(), &Device::Cpu).unwrap()).unwrap();
+    }
+    net
+}
+
+/// The module renders LDP at T and CDP at identity in the metadata's virtual camera with the
+/// metadata's scales, and returns the network's correction as a transform: compared with
+/// candle on a difference map built here from the same frame (catches LDP and CDP swapped,
+/// the trainer's scales ignored in favour of the defaults, rotation and translation outputs
+/// swapped).
+#[test]
+fn the_runtime_correction_is_the_trainers_output_on_the_rendered_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let net = net();
+    let path = dir.path().join("sb.onnx");
+    dstcalib_trainer::export::export(&net, &state(), &path).unwrap();
+    let source = open_source("synth:kitti-left,seed=3,frames=1", None).unwrap();
+    let f = SensorFrame::load(source.as_ref(), 0).unwrap();
+    let reference = f.reference.unwrap();
+    // Q: the scan itself in the camera frame at the reference, every other point.
+    let q: Vec<_> = f
+        .points
+        .iter()
+        .step_by(2)
+        .map(|p| {
+            let v = reference.transform_point(&nalgebra::Vector3::new(p.x as f64, p.y as f64, p.z as f64));
+            dstcalib::PointXYZI::new(v.x as f32, v.y as f32, v.z as f32, 0.0)
+        })
+        .collect();
+    let at =
+        Se3::from_rotation_vector(nalgebra::Vector3::new(0.02, -0.03, 0.01), nalgebra::Vector3::new(0.1, -0.2, 0.05))
+            * reference;
+    let mut module = EvalModule::load(&path).unwrap();
+    let got = module.correction(&f.points, &q, &at).unwrap();
+    let vc = PinholeCamera::virtual_camera();
+    let (mut ldp, mut cdp) = (ZBuffer::for_camera(&vc), ZBuffer::for_camera(&vc));
+    project_zbuffer(&f.points, &at, &vc, &mut ldp);
+    project_zbuffer(&q, &Se3::identity(), &vc, &mut cdp);
+    let mut d = vec![0f32; 3 * 256 * 512];
+    difference_map(&ldp.depth_m, &cdp.depth_m, &TrainConfig::default().diffmap, &mut d);
+    let (r, t) = net.forward(&Tensor::from_slice(&d, (1, 3, 256, 512), &Device::Cpu).unwrap()).unwrap();
+    let r: Vec<f32> = r.flatten_all().unwrap().to_vec1().unwrap();
+    let t: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+    let want = Se3::from_rotation_vector(
+        nalgebra::Vector3::new(r[0] as f64, r[1] as f64, r[2] as f64),
+        nalgebra::Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64),
+    );
+    assert!(want.angle_deg() > 0.5 || want.translation().norm() > 0.05, "outputs too small to compare");
+    assert!((got.rotation_vector() - want.rotation_vector()).norm() < 1e-4, "{got:?} vs {want:?}");
+    assert!((got.translation() - want.translation()).norm() < 1e-4, "{got:?} vs {want:?}");
+    // Two iterations compose two corrections: T2 = ΔT(T1) ΔT(T0) T0.
+    let t1 = got * at;
+    let d1 = module.correction(&f.points, &q, &t1).unwrap();
+    let t2 = module.estimate(&f.points, &q, &at, 2).unwrap();
+    assert!((d1 * t1).compose(&t2.inverse()).angle_deg() < 1e-6);
+}
+
+/// A file without the module's metadata (the shared PyDNet depth network) and one with an
+/// unknown schema are refused with what to do.
+#[test]
+fn files_that_are_not_evaluation_modules_are_refused() {
+    // The shared models folder beside the data (CI sets DSTCALIB_DATA); skipped without it.
+    let data = std::env::var_os("DSTCALIB_DATA").map(std::path::PathBuf::from);
+    if let Some(pydnet) = data.map(|d| d.join("../models/mobile_pydnet_kitti.onnx")).filter(|p| p.exists()) {
+        let e = EvalModule::load(&pydnet).err().unwrap().to_string();
+        assert!(e.contains("dstcalib.sb.schema") && e.contains("not an evaluation module"), "{e}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mut g = OnnxBuilder::new(1);
+    net().export(&mut g).unwrap();
+    let meta = vec![("dstcalib.sb.schema".to_string(), "2".to_string())];
+    let path = dir.path().join("future.onnx");
+    std::fs::write(&path, encode(&g.finish(&[1, 3, 256, 512], &meta, ""))).unwrap();
+    match EvalModule::load(&path) {
+        Err(SbError::Metadata { why, .. }) => {
+            assert!(why.contains("schema 2") && why.contains("export the model again"), "{why}")
+        }
+        other => panic!("expected a metadata refusal, got {:?}", other.err()),
+    }
+}

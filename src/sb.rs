@@ -1,0 +1,194 @@
+//! The learned evaluation module at run time (METHOD §6): the single-branch network exported by
+//! `models/trainer`, on tract. Per frame: LDP from T_init * P and CDP from Q (the camera depth
+//! cloud) in the model's virtual camera, the difference map, the network's correction ΔT,
+//! T* = ΔT * T_init; optionally iterated (render again at T*). SB* averages the per-frame
+//! estimates of a window with the self-consistency score of METHOD §8.
+
+use crate::diffmap::{difference_map, DiffMapConfig};
+use crate::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
+use crate::nn::{onnx_metadata, Network, NetworkError};
+use crate::pose::{average, supervised_score, Averaged, FrameEstimate, Weighting};
+use ipc_schemas::PointXYZI;
+use nalgebra::Vector3;
+use std::path::{Path, PathBuf};
+
+/// The metadata schema this runtime reads (`dstcalib.sb.schema`).
+pub const SB_SCHEMA: &str = "1";
+
+#[derive(Debug, thiserror::Error)]
+pub enum SbError {
+    #[error(transparent)]
+    Network(#[from] NetworkError),
+    #[error("{}: {why}", path.display())]
+    Metadata { path: PathBuf, why: String },
+    #[error("the network's output is not a finite correction: {0:?}")]
+    NotFinite([f32; 6]),
+}
+
+/// A loaded evaluation module and its rendering buffers.
+pub struct EvalModule {
+    pub path: PathBuf,
+    pub virtual_camera: PinholeCamera,
+    pub diffmap: DiffMapConfig,
+    net: Network,
+    ldp: ZBuffer,
+    cdp: ZBuffer,
+    input: Vec<f32>,
+}
+
+impl EvalModule {
+    /// Loads an exported module; its metadata (schema, virtual camera, difference-map scales)
+    /// decides the input, never an assumption.
+    pub fn load(path: &Path) -> Result<Self, SbError> {
+        let meta = onnx_metadata(path)?;
+        let get = |k: &str| -> Result<&str, SbError> {
+            meta.iter().find(|(key, _)| key == k).map(|(_, v)| v.as_str()).ok_or_else(|| SbError::Metadata {
+                path: path.to_path_buf(),
+                why: format!("no {k} metadata: not an evaluation module exported by dstcalib_trainer"),
+            })
+        };
+        let schema = get("dstcalib.sb.schema")?;
+        if schema != SB_SCHEMA {
+            return Err(SbError::Metadata {
+                path: path.to_path_buf(),
+                why: format!("metadata schema {schema}, this dstcalib reads {SB_SCHEMA}: export the model again with this version"),
+            });
+        }
+        let parse = |k: &str| -> Result<serde_json::Value, SbError> {
+            serde_json::from_str(get(k)?)
+                .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("{k}: {e}") })
+        };
+        let virtual_camera: PinholeCamera = serde_json::from_value(parse("dstcalib.sb.virtual_camera")?)
+            .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("virtual camera: {e}") })?;
+        virtual_camera
+            .validate()
+            .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("virtual camera: {e}") })?;
+        let diffmap: DiffMapConfig = serde_json::from_value(parse("dstcalib.sb.diffmap")?)
+            .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("difference map: {e}") })?;
+        let (w, h) = (virtual_camera.width as usize, virtual_camera.height as usize);
+        let net = Network::load(path, &[1, 3, h, w])?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            ldp: ZBuffer::for_camera(&virtual_camera),
+            cdp: ZBuffer::for_camera(&virtual_camera),
+            input: vec![0.0; 3 * w * h],
+            virtual_camera,
+            diffmap,
+            net,
+        })
+    }
+
+    /// The network's correction ΔT for a scan `points` (LiDAR frame) at `camera_from_lidar`
+    /// against the camera depth cloud `q` (camera frame).
+    pub fn correction(
+        &mut self,
+        points: &[PointXYZI],
+        q: &[PointXYZI],
+        camera_from_lidar: &Se3,
+    ) -> Result<Se3, SbError> {
+        self.ldp.clear();
+        self.cdp.clear();
+        project_zbuffer(points, camera_from_lidar, &self.virtual_camera, &mut self.ldp);
+        project_zbuffer(q, &Se3::identity(), &self.virtual_camera, &mut self.cdp);
+        difference_map(&self.ldp.depth_m, &self.cdp.depth_m, &self.diffmap, &mut self.input);
+        let (w, h) = (self.virtual_camera.width as usize, self.virtual_camera.height as usize);
+        let out = self.net.run(&[1, 3, h, w], &self.input)?;
+        let v = |k: usize, i: usize| out.get(k).and_then(|o| o.values.get(i)).copied().unwrap_or(f32::NAN);
+        let xi = [v(0, 0), v(0, 1), v(0, 2), v(1, 0), v(1, 1), v(1, 2)];
+        if xi.iter().any(|x| !x.is_finite()) {
+            return Err(SbError::NotFinite(xi));
+        }
+        let f = |x: f32| f64::from(x);
+        Ok(Se3::from_rotation_vector(
+            Vector3::new(f(xi[0]), f(xi[1]), f(xi[2])),
+            Vector3::new(f(xi[3]), f(xi[4]), f(xi[5])),
+        ))
+    }
+
+    /// SB on one frame: `iterations` >= 1 rounds of T <- ΔT * T from `init`.
+    pub fn estimate(
+        &mut self,
+        points: &[PointXYZI],
+        q: &[PointXYZI],
+        init: &Se3,
+        iterations: usize,
+    ) -> Result<Se3, SbError> {
+        let mut t = *init;
+        for _ in 0..iterations.max(1) {
+            t = self.correction(points, q, &t)? * t;
+        }
+        Ok(t)
+    }
+
+    /// The supervised self-consistency score of an estimate (METHOD §8, [`supervised_score`]):
+    /// rendered at T_i, a consistent module asks for no further correction.
+    pub fn self_consistency(&mut self, points: &[PointXYZI], q: &[PointXYZI], estimate: &Se3) -> Result<f64, SbError> {
+        let again = self.correction(points, q, estimate)? * *estimate;
+        Ok(supervised_score(estimate, &again))
+    }
+}
+
+/// What SB or SB* found over a window.
+#[derive(Debug, Clone)]
+pub struct SbReport {
+    pub estimate: Se3,
+    /// Each frame's SB estimate and its self-consistency score.
+    pub per_frame: Vec<FrameEstimate>,
+    /// The averaged estimates' indices and per-axis spread (SB*), or None for one frame.
+    pub averaged: Option<Averaged>,
+    /// Frames the front stages could not prepare (no camera depth).
+    pub skipped: usize,
+    pub seconds: f64,
+}
+
+/// SB over `frames` of `source` from `init`: each frame's camera depth refined at `init` (the
+/// front stages, as in the pipeline), then the module per frame with `iterations` rounds. With
+/// one frame the result is that frame's (SB); with more, the top `keep_fraction` by
+/// self-consistency averaged (SB*).
+pub fn calibrate_sb(
+    source: &dyn crate::sources::Source,
+    frames: &[usize],
+    init: &Se3,
+    depth: &mut crate::depth::DepthSource,
+    module: &mut EvalModule,
+    iterations: usize,
+    keep_fraction: f64,
+) -> anyhow::Result<SbReport> {
+    use crate::calibrate::{front_stages, SensorFrame};
+    use crate::stages::{DepthStage, InferConfig, InferStage, RefineStage};
+    let start = std::time::Instant::now();
+    let mut depth = DepthStage::new(depth);
+    let mut refine = RefineStage::new(crate::dar::DarConfig::default());
+    let mut infer = InferStage::new(InferConfig { q_stride: 2, max_depth_m: 80.0 });
+    let (mut per_frame, mut skipped) = (Vec::new(), 0);
+    for &i in frames {
+        let f = SensorFrame::load(source, i)?;
+        let q = match front_stages(&f, init, &mut depth, &mut refine, &mut infer).map(|c| c.cloud) {
+            Ok(Ok(q)) if !q.is_empty() => q,
+            Ok(Ok(_)) => {
+                tracing::warn!(frame = i, "no camera depth cloud: frame left out");
+                skipped += 1;
+                continue;
+            }
+            Ok(Err(why)) => {
+                tracing::warn!(frame = i, "{why}: frame left out");
+                skipped += 1;
+                continue;
+            }
+            Err(e) => {
+                tracing::warn!(frame = i, "{e}: frame left out");
+                skipped += 1;
+                continue;
+            }
+        };
+        let t = module.estimate(&f.points, &q, init, iterations)?;
+        let score = if frames.len() > 1 { module.self_consistency(&f.points, &q, &t)? } else { 1.0 };
+        per_frame.push(FrameEstimate { camera_from_lidar: t, score });
+    }
+    if per_frame.is_empty() {
+        anyhow::bail!("no frame of the window had camera depth: nothing to evaluate");
+    }
+    let averaged = (per_frame.len() > 1).then(|| average(&per_frame, keep_fraction, Weighting::Score)).flatten();
+    let estimate = averaged.as_ref().map_or(per_frame[0].camera_from_lidar, |a| a.camera_from_lidar);
+    Ok(SbReport { estimate, per_frame, averaged, skipped, seconds: start.elapsed().as_secs_f64() })
+}
