@@ -71,3 +71,45 @@ fn bad_arguments_give_one_clear_error() {
     let out = dstcalib().args(["overlay", "--source", "kitti-raw:/nowhere", "--out", "/tmp/x.png"]).output().unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nowhere: no such directory"));
 }
+
+/// `dataset` writes the manifest it documents, the same pairs for the same seed (catches a
+/// frame's draws depending on global state), and refuses a folder that holds a dataset and an
+/// unknown mode.
+#[test]
+fn dataset_writes_a_reproducible_manifest_and_refuses_bad_requests() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |out: &std::path::Path, extra: &[&str]| {
+        dstcalib()
+            .args(["dataset", "--source", "synth:kitti-left,seed=4,frames=2", "--depth", "simulated:good"])
+            .args(["--pairs-per-frame", "3", "--shard-size", "4", "--seed", "5", "--out"])
+            .arg(out)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let a = tmp.path().join("a");
+    let out = run(&a, &[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["records"], 6);
+    assert_eq!(m["shards"].as_array().unwrap().len(), 2);
+    assert_eq!(m["augment"]["mode"], "double-sided");
+    assert_eq!(m["depth"], "simulated:good");
+    let b = tmp.path().join("b");
+    assert!(run(&b, &[]).status.success());
+    let mb: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(b.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(m["hash"], mb["hash"], "same seed, other pairs");
+    let single = tmp.path().join("single");
+    assert!(run(&single, &["--mode", "single-sided"]).status.success());
+    let ms: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(single.join("manifest.json")).unwrap()).unwrap();
+    assert_ne!(m["hash"], ms["hash"]);
+    let again = run(&a, &[]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("already holds a dataset"));
+    let bad = run(&tmp.path().join("c"), &["--mode", "triple"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("double-sided, single-sided or ldp-ldp"));
+}

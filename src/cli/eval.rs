@@ -21,7 +21,9 @@ pub struct EvalArgs {
     pub camera: Option<String>,
     /// pe (self-supervised pose estimator), sb (the learned evaluation module on one frame per
     /// trial: frame k of the window for trial k) or sb-star (SB on every frame of the window,
-    /// the top --sb-keep by self-consistency averaged). sb and sb-star need --sb-model.
+    /// the top --sb-keep by self-consistency averaged) or pe-sb-star (SB* first, then the pose
+    /// estimator from SB*'s result with L_eva' pulling towards it, --sb-prior). The learned
+    /// pathways need --sb-model.
     #[arg(long, default_value = "pe")]
     pub pathway: String,
     /// The evaluation module (ONNX exported by models/trainer, with its metadata).
@@ -33,6 +35,9 @@ pub struct EvalArgs {
     /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
     #[arg(long, default_value_t = 0.3)]
     pub sb_keep: f64,
+    /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
+    #[arg(long, default_value_t = 1.0)]
+    pub sb_prior: f64,
     /// Initial error range DEG,M (per axis, METHOD §0 weights).
     #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
     pub init_range: String,
@@ -120,12 +125,12 @@ fn stats(v: &[f64]) -> serde_json::Value {
 pub fn run(args: &EvalArgs) -> Result<()> {
     let mut module = match args.pathway.as_str() {
         "pe" => None,
-        "sb" | "sb-star" => {
+        "sb" | "sb-star" | "pe-sb-star" => {
             let path = args.sb_model.as_deref().context("--pathway sb and sb-star need --sb-model FILE.onnx")?;
             eprintln!("loading and optimising {} ...", path.display());
             Some(dstcalib::sb::EvalModule::load(path)?)
         }
-        other => bail!("--pathway {other:?}: expected pe, sb or sb-star"),
+        other => bail!("--pathway {other:?}: expected pe, sb, sb-star or pe-sb-star"),
     };
     let range = PerturbRange::parse(&args.init_range).map_err(anyhow::Error::msg).context("--init-range")?;
     let source =
@@ -181,6 +186,37 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             }
         };
         let init = delta * reference;
+        if let (Some(m), "pe-sb-star") = (module.as_mut(), args.pathway.as_str()) {
+            let sb = dstcalib::sb::calibrate_sb(
+                source.as_ref(),
+                &frames,
+                &init,
+                &mut depth,
+                m,
+                args.sb_iterations,
+                args.sb_keep,
+            )?;
+            let mut o = opts;
+            o.pe.eva_prior = Some(dstcalib::pose::EvaPrior { target: sb.estimate, weight: args.sb_prior });
+            let r = calibrate(source.as_ref(), &frames, &sb.estimate, &mut depth, &o, |_| {})?;
+            seconds += r.seconds + sb.seconds;
+            inits.push(dstcalib::metrics::extrinsic_error(&init, &reference));
+            let sb_error = dstcalib::metrics::extrinsic_error(&sb.estimate, &reference);
+            finals.push(r.error_vs_reference.expect("reference known"));
+            verdicts.push(r.verdict);
+            per_trial.push(serde_json::json!({
+                "init_e_r_deg": inits[k].e_r_deg, "init_e_t_m": inits[k].e_t_m,
+                "sb_star_e_r_deg": sb_error.e_r_deg, "sb_star_e_t_m": sb_error.e_t_m,
+                "e_r_deg": finals[k].e_r_deg, "e_t_m": finals[k].e_t_m,
+                "verdict": r.verdict, "reason": r.reason, "translation_updated": r.translation_updated,
+            }));
+            bar.set_message(format!(
+                "last: {:.2}° -> SB* {:.2}° -> {:.2}° ({:?})",
+                inits[k].e_r_deg, sb_error.e_r_deg, finals[k].e_r_deg, r.verdict
+            ));
+            bar.inc(1);
+            continue;
+        }
         if let Some(m) = module.as_mut() {
             // The learned pathways have no independent check of their own: every result counts
             // as converged here, and the table shows what they would publish.

@@ -18,6 +18,8 @@ pub use check::{
     refine_rotation_bounded, refine_rotation_edges, refine_rotation_mi, turned_about_camera_centre, CheckFrame,
     EDGE_JUMP_M,
 };
-pub use estimator::{coarse_rotation_search, estimate, per_frame_estimates, window_loss, PeConfig, PeFrame, PeResult};
+pub use estimator::{
+    coarse_rotation_search, estimate, per_frame_estimates, window_loss, EvaPrior, PeConfig, PeFrame, PeResult,
+};
 pub use global::{global_rotation_search, GlobalSearch, SearchBox};
 pub use normals::grid_normals;

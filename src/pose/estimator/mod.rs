@@ -69,6 +69,46 @@ pub struct PeConfig {
     pub loss_tolerance: f64,
     /// Iterations of each frame's own refinement ([`per_frame_estimates`]).
     pub frame_iterations: usize,
+    /// L_eva' (METHOD §7): a pull towards the evaluation module's estimate (PE+SB*).
+    pub eva_prior: Option<EvaPrior>,
+}
+
+/// The evaluation module's estimate as a prior of the pose estimator: weight * ((a |ω|)² +
+/// |t - t_eva|²) with ω = log(R R_evaᵀ) in degrees and a = 0.1 (1° ~ 0.1 m), METHOD §7's L_eva'
+/// squared so Gauss-Newton sees it (the paper's is the plain norms).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvaPrior {
+    pub target: Se3,
+    pub weight: f64,
+}
+
+/// Metres per radian of the L_eva' prior: a = 0.1 per degree.
+const EVA_M_PER_RAD: f64 = 0.1 * 180.0 / std::f64::consts::PI;
+
+impl EvaPrior {
+    /// The prior's loss at `t`.
+    pub fn loss(&self, t: &Se3) -> f64 {
+        let w = (t.rotation() * self.target.rotation().inverse()).scaled_axis();
+        self.weight
+            * ((EVA_M_PER_RAD * w.norm()).powi(2) + (t.translation() - self.target.translation()).norm_squared())
+    }
+
+    /// Its Gauss-Newton terms at `t` under a left update (v, ω): the translation part as
+    /// [`translation_prior_terms`], the rotation residual log(exp(ω) R R_evaᵀ) ≈ r0 + ω.
+    fn terms(&self, t: &Se3) -> (Matrix6<f64>, Vector6<f64>) {
+        let (mut h, mut g) = translation_prior_terms(t, &self.target.translation(), self.weight);
+        let r0 = (t.rotation() * self.target.rotation().inverse()).scaled_axis();
+        let k = self.weight * EVA_M_PER_RAD * EVA_M_PER_RAD;
+        for i in 0..3 {
+            h[(3 + i, 3 + i)] += k;
+            g[3 + i] += k * r0[i];
+        }
+        (h, g)
+    }
+}
+
+fn eva_loss(cfg: &PeConfig, t: &Se3) -> f64 {
+    cfg.eva_prior.map_or(0.0, |p| p.loss(t))
 }
 
 impl Default for PeConfig {
@@ -87,6 +127,7 @@ impl Default for PeConfig {
             extrapolate: true,
             loss_tolerance: 1e-3,
             frame_iterations: 3,
+            eva_prior: None,
         }
     }
 }
@@ -127,7 +168,7 @@ pub fn window_loss(frames: &[PeFrame], t: &Se3, t_init: &Vector3<f64>, cfg: &PeC
     if used == 0 {
         return f64::INFINITY;
     }
-    total / used as f64 + cfg.translation_prior * (t.translation() - t_init).norm_squared()
+    total / used as f64 + cfg.translation_prior * (t.translation() - t_init).norm_squared() + eva_loss(cfg, t)
 }
 
 /// Sums of one side's correspondences (p, q) with weights w, e = p - q, from which the
@@ -296,8 +337,13 @@ fn linearise(
     let n = used as f64;
     h /= n;
     g /= n;
-    let (hp, gp) = translation_prior_terms(t, t_init, cfg.translation_prior);
-    let loss = total / n + cfg.translation_prior * (t.translation() - t_init).norm_squared();
+    let (mut hp, mut gp) = translation_prior_terms(t, t_init, cfg.translation_prior);
+    if let Some(p) = &cfg.eva_prior {
+        let (he, ge) = p.terms(t);
+        hp += he;
+        gp += ge;
+    }
+    let loss = total / n + cfg.translation_prior * (t.translation() - t_init).norm_squared() + eva_loss(cfg, t);
     Linearised { loss, h: h + hp, g: g + gp, used }
 }
 
@@ -453,7 +499,8 @@ pub fn per_frame_estimates(frames: &[PeFrame], from: &Se3, cfg: &PeConfig) -> Ve
         .iter()
         .filter_map(|f| {
             let r = estimate(std::slice::from_ref(f), from, &per_frame);
-            let prior = cfg.translation_prior * (r.camera_from_lidar.translation() - from.translation()).norm_squared();
+            let prior = cfg.translation_prior * (r.camera_from_lidar.translation() - from.translation()).norm_squared()
+                + eva_loss(cfg, &r.camera_from_lidar);
             let c = r.loss_final - prior;
             c.is_finite().then(|| super::FrameEstimate {
                 camera_from_lidar: r.camera_from_lidar,
