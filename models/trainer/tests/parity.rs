@@ -1,6 +1,8 @@
 //! The exported ONNX file against the trainer's own forward pass, on tract; a few training
 //! steps on a tiny synthetic set.
 
+mod common;
+
 use candle_core::{Device, Tensor};
 use dstcalib::calibrate::SensorFrame;
 use dstcalib::dataset::{Dataset, DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
@@ -9,34 +11,12 @@ use dstcalib::geometry::PinholeCamera;
 use dstcalib::nn::{Network, NetworkError};
 use dstcalib::sources::open_source;
 use dstcalib::PointXYZI;
-use dstcalib_trainer::model::{SbConfig, SbNet};
-use dstcalib_trainer::train::{load_checkpoint, train, CheckpointState, TrainConfig};
+use dstcalib_trainer::model::SbNet;
+use dstcalib_trainer::train::{load_checkpoint, train, TrainConfig};
 use rand::SeedableRng;
 
-fn state(config: TrainConfig) -> CheckpointState {
-    CheckpointState {
-        config,
-        step: 0,
-        datasets: vec![],
-        virtual_camera: PinholeCamera::virtual_camera(),
-        history: vec![],
-        seconds: 0.0,
-        validation: None,
-    }
-}
-
-/// Every weight random (the residual branches start at zero in training, which would hide a
-/// wrong export of them) and outputs scaled to O(1).
 fn random_net() -> SbNet {
-    let config = SbConfig { rotation_scale: 20.0, translation_scale: 20.0, ..Default::default() };
-    let (vm, net) = SbNet::init(config, 3).unwrap();
-    for (name, var) in vm.data().lock().unwrap().iter() {
-        let dims = var.dims().to_vec();
-        let fan_in: usize = dims[1..].iter().product::<usize>().max(1);
-        let std = if name.ends_with("bias") { 0.1 } else { (1.5 / fan_in as f64).sqrt() };
-        var.set(&Tensor::randn(0f32, std as f32, dims.as_slice(), &Device::Cpu).unwrap()).unwrap();
-    }
-    net
+    common::random_net(3, 20.0, 0.1)
 }
 
 /// A difference-map-like input: sparse depths with signed differences.
@@ -57,7 +37,7 @@ fn input() -> Vec<f32> {
 
 fn export_to(net: &SbNet, dir: &std::path::Path) -> std::path::PathBuf {
     let path = dir.join("sb.onnx");
-    dstcalib_trainer::export::export(net, &state(TrainConfig::default()), &path).unwrap();
+    dstcalib_trainer::export::export(net, &common::state(), &path).unwrap();
     path
 }
 

@@ -1,37 +1,19 @@
 //! dstcalib's run-time evaluation module (`dstcalib::sb`) on files the trainer exports.
 
+mod common;
+
 use candle_core::{Device, Tensor};
 use dstcalib::calibrate::SensorFrame;
 use dstcalib::diffmap::difference_map;
 use dstcalib::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
 use dstcalib::sb::{EvalModule, SbError};
 use dstcalib::sources::open_source;
-use dstcalib_trainer::model::{SbConfig, SbNet};
+use dstcalib_trainer::model::SbNet;
 use dstcalib_trainer::onnx::{encode, OnnxBuilder};
-use dstcalib_trainer::train::{CheckpointState, TrainConfig};
-
-fn state() -> CheckpointState {
-    CheckpointState {
-        config: TrainConfig::default(),
-        step: 0,
-        datasets: vec![],
-        virtual_camera: PinholeCamera::virtual_camera(),
-        history: vec![],
-        seconds: 0.0,
-        validation: None,
-    }
-}
+use dstcalib_trainer::train::TrainConfig;
 
 fn net() -> SbNet {
-    let (vm, net) =
-        SbNet::init(SbConfig { rotation_scale: 5.0, translation_scale: 5.0, ..Default::default() }, 7).unwrap();
-    for (name, var) in vm.data().lock().unwrap().iter() {
-        let dims = var.dims().to_vec();
-        let fan_in: usize = dims[1..].iter().product::<usize>().max(1);
-        let std = if name.ends_with("bias") { 0.05 } else { (1.5 / fan_in as f64).sqrt() };
-        var.set(&Tensor::randn(0f32, std as f32, dims.as_slice(), &Device::Cpu).unwrap()).unwrap();
-    }
-    net
+    common::random_net(7, 5.0, 0.05)
 }
 
 /// The module renders LDP at T and CDP at identity in the metadata's virtual camera with the
@@ -44,7 +26,7 @@ fn the_runtime_correction_is_the_trainers_output_on_the_rendered_frame() {
     let dir = tempfile::tempdir().unwrap();
     let net = net();
     let path = dir.path().join("sb.onnx");
-    dstcalib_trainer::export::export(&net, &state(), &path).unwrap();
+    dstcalib_trainer::export::export(&net, &common::state(), &path).unwrap();
     let source = open_source("synth:kitti-left,seed=3,frames=1", None).unwrap();
     let f = SensorFrame::load(source.as_ref(), 0).unwrap();
     let reference = f.reference.unwrap();
