@@ -7,5 +7,5 @@ mod source;
 
 pub use crate::nn::clear_upper_vector_state;
 pub use card::{ColourOrder, InputContract, Layout, ModelCard, ModelCardError, OutputContract, OutputKind, Resize};
-pub use runner::{normalise_relative, upsample_bilinear, DepthModel, DepthModelError, RelativeDepth};
+pub use runner::{fill_input, normalise_relative, upsample_bilinear, DepthModel, DepthModelError, RelativeDepth};
 pub use source::{DepthSource, DepthSourceError};

@@ -125,8 +125,9 @@ impl DepthModel {
 }
 
 /// Bilinear resampling of an 8-bit RGB image straight into the network's input layout,
-/// normalised as the card says (half-pixel centres, as in OpenCV/PIL resizing).
-fn fill_input<C: std::ops::Deref<Target = [u8]>>(
+/// normalised as the card says (half-pixel centres, as in OpenCV/PIL resizing). The trainer of
+/// the depth network prepares its inputs with it, so training and run time see the same input.
+pub fn fill_input<C: std::ops::Deref<Target = [u8]>>(
     image: &image::ImageBuffer<image::Rgb<u8>, C>,
     card: &ModelCard,
     out: &mut [f32],

@@ -50,6 +50,33 @@ enum Command {
         #[arg(long, required = true)]
         data: Vec<PathBuf>,
     },
+    /// Train the synthetic-world monocular depth network (RGB -> relative disparity) on the
+    /// renders' true depth; writes model.safetensors and state.json into --out.
+    DepthTrain {
+        /// Synthetic sources (repeat the flag), e.g. synth:kitti-left,seed=0.
+        #[arg(long, required = true)]
+        source: Vec<String>,
+        /// Frames taken from each source.
+        #[arg(long, default_value_t = 150)]
+        frames: usize,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 3000)]
+        steps: usize,
+        #[arg(long, default_value_t = 8)]
+        batch: usize,
+        #[arg(long, default_value_t = 2e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Write a depth checkpoint as ONNX and its model card (<stem>.card.toml beside it).
+    DepthExport {
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Write a checkpoint as ONNX with its metadata.
     Export {
         #[arg(long)]
@@ -115,6 +142,55 @@ fn main() -> Result<()> {
             let (records, vc) = load_records(&open_all(&data)?)?;
             let v = validate(&net, &records, &vc, &state.config)?;
             println!("{}", serde_json::to_string_pretty(&v)?);
+        }
+        Command::DepthTrain { source, frames, out, steps, batch, lr, seed } => {
+            use dstcalib_trainer::depthnet::{load_samples, train_depth, DepthNetConfig};
+            if batch == 0 || steps == 0 {
+                bail!("--batch and --steps must be at least 1");
+            }
+            let config = DepthNetConfig::default();
+            let bar = ProgressBar::new((frames * source.len()) as u64);
+            bar.set_style(
+                ProgressStyle::with_template("depth-train: rendering {bar:30} {pos}/{len} frames, {elapsed}")
+                    .expect("valid template"),
+            );
+            let samples = load_samples(&source, frames, &config, || bar.inc(1))?;
+            bar.finish_and_clear();
+            eprintln!(
+                "depth-train: {} frames, {steps} steps of {batch}, peak lr {lr} -> {}",
+                samples.len(),
+                out.display()
+            );
+            let bar = ProgressBar::new(steps as u64);
+            bar.set_style(
+                ProgressStyle::with_template(
+                    "depth-train {bar:30} {pos}/{len} steps, {elapsed} ({eta} left) loss {msg}",
+                )
+                .expect("valid template"),
+            );
+            let mut smooth = None::<f32>;
+            let (state, _) =
+                train_depth(&samples, &source, frames, config, steps, batch, lr, seed, &out, |step, l| {
+                    let s = smooth.map_or(l, |s| 0.95 * s + 0.05 * l);
+                    smooth = Some(s);
+                    bar.set_position(step as u64);
+                    bar.set_message(format!("{s:.4}"));
+                    if bar.is_hidden() && step % 100 == 0 {
+                        eprintln!(
+                            "depth-train: step {step}/{steps}, loss {s:.4}, {:.0} s",
+                            bar.elapsed().as_secs_f64()
+                        );
+                    }
+                })?;
+            bar.finish_and_clear();
+            let first = state.history.first().map_or(f32::NAN, |h| h.1);
+            let last = state.history.last().map_or(f32::NAN, |h| h.1);
+            println!("trained {} steps in {:.0} s: loss {first:.4} -> {last:.4}", state.step, state.seconds);
+        }
+        Command::DepthExport { checkpoint, out } => {
+            let (state, net) = dstcalib_trainer::depthnet::load_depth(&checkpoint)?;
+            dstcalib_trainer::depthnet::export_depth(&net, &state, &out)?;
+            println!("wrote {} and its card", out.display());
         }
         Command::Export { checkpoint, out } => {
             let (state, _vm, net) = load_checkpoint(&checkpoint)?;

@@ -90,7 +90,7 @@ pub struct Conv {
 
 impl Conv {
     #[allow(clippy::too_many_arguments)]
-    fn new(
+    pub(crate) fn new(
         vb: &mut Params,
         name: &str,
         cin: usize,
@@ -107,7 +107,7 @@ impl Conv {
         Ok(Self { name: name.into(), w, b, stride, pad })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (sy, sx) = self.stride;
         let y = if sy == sx {
             x.conv2d(&self.w, self.pad, sy, 1, 1)?
@@ -123,7 +123,7 @@ impl Conv {
         y.broadcast_add(&self.b.reshape((1, (), 1, 1))?)
     }
 
-    fn export(&self, g: &mut OnnxBuilder, x: &str) -> anyhow::Result<String> {
+    pub(crate) fn export(&self, g: &mut OnnxBuilder, x: &str) -> anyhow::Result<String> {
         g.conv(x, &self.name, &self.w, &self.b, self.stride, self.pad)
     }
 }

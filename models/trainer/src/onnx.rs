@@ -37,6 +37,15 @@ fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
     }
 }
 
+fn attr_string(name: &str, v: &str) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::String as i32,
+        s: v.as_bytes().to_vec(),
+        ..Default::default()
+    }
+}
+
 fn value_info(name: &str, shape: &[i64]) -> pb::ValueInfoProto {
     use pb::tensor_shape_proto::{dimension::Value, Dimension};
     pb::ValueInfoProto {
@@ -155,6 +164,26 @@ impl OnnxBuilder {
         Ok(self.node("Flatten", &[x], vec![attr_int("axis", 1)]))
     }
 
+    /// Nearest-neighbour upsampling by 2 in both axes (pixel (y, x) from (y/2, x/2), as candle's
+    /// `upsample_nearest2d`): Resize with asymmetric coordinates and floor rounding.
+    pub fn upsample2x(&mut self, x: &str) -> Result<String> {
+        let scales = self.name("scales");
+        self.init_values(&scales, vec![4], vec![1.0, 1.0, 2.0, 2.0])?;
+        let attrs = vec![
+            attr_string("mode", "nearest"),
+            attr_string("coordinate_transformation_mode", "asymmetric"),
+            attr_string("nearest_mode", "floor"),
+        ];
+        Ok(self.node("Resize", &[x, "", &scales], attrs))
+    }
+
+    /// Declares `x` a graph output named `name` of `shape` (an Identity node renames it).
+    pub fn output(&mut self, x: &str, name: &str, shape: &[i64]) -> Result<()> {
+        self.node_to("Identity", &[x], vec![], name);
+        self.outputs.push((name.into(), shape.to_vec()));
+        Ok(())
+    }
+
     /// `name` = x * scale, declared a graph output of shape (batch, 3).
     pub fn scale_to_output(&mut self, x: &str, scale: f32, name: &str) -> Result<()> {
         let c = self.name("scale");
@@ -167,9 +196,19 @@ impl OnnxBuilder {
     /// The model: one input `input` of `input_shape`, the outputs declared so far, and the
     /// metadata (key, value) pairs.
     pub fn finish(self, input_shape: &[usize], metadata: &[(String, String)], doc: &str) -> pb::ModelProto {
+        self.finish_named("dstcalib_sb", input_shape, metadata, doc)
+    }
+
+    pub fn finish_named(
+        self,
+        graph_name: &str,
+        input_shape: &[usize],
+        metadata: &[(String, String)],
+        doc: &str,
+    ) -> pb::ModelProto {
         let graph = pb::GraphProto {
             node: self.nodes,
-            name: "dstcalib_sb".into(),
+            name: graph_name.into(),
             initializer: self.inits,
             input: vec![value_info("input", &input_shape.iter().map(|d| *d as i64).collect::<Vec<_>>())],
             output: self.outputs.iter().map(|(n, s)| value_info(n, s)).collect(),
