@@ -167,7 +167,13 @@ fn eval_writes_the_documented_json() {
         .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
         .output()
         .unwrap();
-    assert!(String::from_utf8_lossy(&o.stderr).contains("issue 5"));
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("need --sb-model"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "db"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stderr).contains("expected pe, sb, sb-star or pe-sb-star"));
 }
 
 /// Real KITTI, real PyDNet (depth too poor for the Chamfer estimator), the paper's

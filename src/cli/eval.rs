@@ -126,7 +126,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let mut module = match args.pathway.as_str() {
         "pe" => None,
         "sb" | "sb-star" | "pe-sb-star" => {
-            let path = args.sb_model.as_deref().context("--pathway sb and sb-star need --sb-model FILE.onnx")?;
+            let path = args.sb_model.as_deref().context("the learned pathways (sb, sb-star, pe-sb-star) need --sb-model FILE.onnx, an evaluation module exported by models/trainer")?;
             eprintln!("loading and optimising {} ...", path.display());
             Some(dstcalib::sb::EvalModule::load(path)?)
         }

@@ -55,6 +55,10 @@ pub struct AllArgs {
     /// Where the generated architecture models go (tools/onnx_models.py writes them once).
     #[arg(long)]
     pub models_dir: Option<PathBuf>,
+    /// A trained evaluation module (models/trainer export) to time as `sb` instead of the
+    /// random-weight ResNet-18-style architecture tools/onnx_models.py generates.
+    #[arg(long)]
+    pub sb_model: Option<PathBuf>,
     /// The folder holding onnx_models.py and ort_bench.py.
     #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/tools"))]
     pub tools: PathBuf,

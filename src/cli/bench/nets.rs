@@ -124,12 +124,22 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
         notes.push(format!("PyDNet not found at {} (pass --pydnet): its figures are null", a.pydnet.display()));
     }
     nets.push(Net { key: "depth_dav2s", path: dav2s.clone(), shape: vec![1, 3, 266, 882] });
-    nets.push(Net { key: "sb", path: sb.clone(), shape: vec![1, 3, 256, 512] });
-    notes.push(
-        "sb and depth_dav2s are the architectures with random weights (tools/onnx_models.py): the trained SB \
-         network is issue 5's; inference cost does not depend on the weights"
-            .into(),
-    );
+    match &a.sb_model {
+        Some(m) => {
+            let module = dstcalib::sb::EvalModule::load(m)?;
+            let vc = module.virtual_camera;
+            nets.push(Net { key: "sb", path: m.clone(), shape: vec![1, 3, vc.height as usize, vc.width as usize] });
+            notes.push(format!("sb is the trained evaluation module {}; depth_dav2s the architecture with random weights (tools/onnx_models.py)", m.display()));
+        }
+        None => {
+            nets.push(Net { key: "sb", path: sb.clone(), shape: vec![1, 3, 256, 512] });
+            notes.push(
+                "sb and depth_dav2s are the architectures with random weights (tools/onnx_models.py; --sb-model times a \
+                 trained module); inference cost does not depend on the weights"
+                    .into(),
+            );
+        }
+    }
     notes.push("depth_default is the embedded default's depth, simulated:good (no depth network ships yet, issue 5): no onnxruntime peer".into());
     let peer = if a.no_ort {
         None
