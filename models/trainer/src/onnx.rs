@@ -102,6 +102,11 @@ impl OnnxBuilder {
     }
 
     fn init_values(&mut self, name: &str, dims: Vec<i64>, values: Vec<f32>) -> Result<String> {
+        // A layer used twice (CBAM's shared MLP) names its weights once: ONNX wants unique
+        // initialisers (onnxruntime warned of duplicates and stopped folding them).
+        if self.inits.iter().any(|t| t.name == name) {
+            return Ok(name.into());
+        }
         let raw: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.inits.push(pb::TensorProto {
             dims,

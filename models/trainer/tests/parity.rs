@@ -61,6 +61,12 @@ fn tract_on_the_export_equals_the_trainer_within_1e_4() {
     let got: Vec<f32> = [out[0].values.clone(), out[1].values.clone()].concat();
     let diff = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
     assert!(diff <= 1e-4, "max |candle - tract| = {diff}: {want:?} vs {got:?}");
+    let proto =
+        <tract_onnx::Onnx as tract_onnx::prelude::Framework<_, _>>::proto_model_for_path(&tract_onnx::onnx(), &path)
+            .unwrap();
+    let names: Vec<&str> = proto.graph.as_ref().unwrap().initializer.iter().map(|t| t.name.as_str()).collect();
+    let unique: std::collections::HashSet<&str> = names.iter().copied().collect();
+    assert_eq!(unique.len(), names.len(), "initialisers named twice");
     let meta = dstcalib::nn::onnx_metadata(&path).unwrap();
     for key in ["dstcalib.sb.schema", "dstcalib.sb.virtual_camera", "dstcalib.sb.diffmap", "dstcalib.sb.training"] {
         assert!(meta.iter().any(|(k, _)| k == key), "{key} missing from {meta:?}");
