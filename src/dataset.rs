@@ -24,6 +24,14 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 pub const SHARD_MAGIC: &[u8; 8] = b"DSTCDS01";
+
+/// The camera depth cloud Q the training pairs are rendered from: every `q_stride`-th pixel
+/// (default 2), metric depth up to 80 m. The run-time module ([`crate::sb`]) builds Q the same
+/// way, so the network sees at run time the Q it was trained on.
+pub const DEFAULT_Q_STRIDE: usize = 2;
+pub fn camera_cloud_config(q_stride: usize) -> crate::stages::InferConfig {
+    crate::stages::InferConfig { q_stride, max_depth_m: 80.0 }
+}
 pub const SHARD_VERSION: u32 = 1;
 pub const MANIFEST_SCHEMA: u32 = 1;
 pub const MANIFEST_FILE: &str = "manifest.json";
@@ -143,18 +151,19 @@ impl PairRenderer {
             cdp_m.push(self.cdp.depth_m[p]);
         }
         // L_cloud's points: drawn from those in front of the camera (the loss measures how far
-        // the correction moves what the camera sees).
-        let front: Vec<&PointXYZI> = lidar_in_camera.iter().filter(|p| p.z > 1.0 && p.z.is_finite()).collect();
-        let points = if front.is_empty() {
-            Vec::new()
-        } else {
-            (0..self.points_per_pair)
-                .map(|_| {
-                    let p = front[rng.gen_range(0..front.len())];
-                    [p.x, p.y, p.z]
-                })
-                .collect()
-        };
+        // the correction moves what the camera sees), by rejection: no per-pair pass over the
+        // scan (a 360° scan has about half its points in front; a scan without any gives none).
+        let mut points = Vec::with_capacity(self.points_per_pair);
+        if !lidar_in_camera.is_empty() {
+            let mut tries = 0;
+            while points.len() < self.points_per_pair && tries < 64 * self.points_per_pair {
+                tries += 1;
+                let p = &lidar_in_camera[rng.gen_range(0..lidar_in_camera.len())];
+                if p.z > 1.0 && p.z.is_finite() {
+                    points.push([p.x, p.y, p.z]);
+                }
+            }
+        }
         PairRecord { frame, pair, t_cam: draw.t_cam, t_lidar: draw.t_lidar, pixels, ldp_m, cdp_m, points }
     }
 }

@@ -155,11 +155,11 @@ pub fn calibrate_sb(
     keep_fraction: f64,
 ) -> anyhow::Result<SbReport> {
     use crate::calibrate::{front_stages, SensorFrame};
-    use crate::stages::{DepthStage, InferConfig, InferStage, RefineStage};
+    use crate::stages::{DepthStage, InferStage, RefineStage};
     let start = std::time::Instant::now();
     let mut depth = DepthStage::new(depth);
     let mut refine = RefineStage::new(crate::dar::DarConfig::default());
-    let mut infer = InferStage::new(InferConfig { q_stride: 2, max_depth_m: 80.0 });
+    let mut infer = InferStage::new(crate::dataset::camera_cloud_config(crate::dataset::DEFAULT_Q_STRIDE));
     let (mut per_frame, mut skipped) = (Vec::new(), 0);
     for &i in frames {
         let f = SensorFrame::load(source, i)?;

@@ -8,7 +8,7 @@ use dstcalib::dataset::{DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
 use dstcalib::diffmap::{AugmentConfig, AugmentMode};
 use dstcalib::geometry::{PerturbRange, PinholeCamera};
 use dstcalib::sources::open_source;
-use dstcalib::stages::{DepthStage, InferConfig, InferStage, RefineStage};
+use dstcalib::stages::{DepthStage, InferStage, RefineStage};
 use dstcalib::PointXYZI;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
@@ -53,8 +53,9 @@ pub struct DatasetArgs {
     /// A pair whose LiDAR side fills fewer virtual-camera pixels is left out (counted).
     #[arg(long, default_value_t = 500)]
     pub min_pixels: usize,
-    /// Camera depth cloud stride (every N-th pixel both ways).
-    #[arg(long, default_value_t = 2)]
+    /// Camera depth cloud stride (every N-th pixel both ways; the run-time module uses the
+    /// default).
+    #[arg(long, default_value_t = dstcalib::dataset::DEFAULT_Q_STRIDE)]
     pub q_stride: usize,
 }
 
@@ -88,7 +89,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
     let mut renderer = PairRenderer::new(vc, augment, args.points_per_pair);
     let mut depth_stage = DepthStage::new(&mut depth);
     let mut refine = RefineStage::new(DarConfig::default());
-    let mut infer = InferStage::new(InferConfig { q_stride: args.q_stride, max_depth_m: 80.0 });
+    let mut infer = InferStage::new(dstcalib::dataset::camera_cloud_config(args.q_stride));
     eprintln!(
         "dataset: {} frames x {} pairs of {}, {:?}, c_cam {}, c_lidar {}, camera depth {} refined by DAR at the reference",
         n, args.pairs_per_frame, source.describe(), mode, args.c_cam, args.c_lidar, depth_id
