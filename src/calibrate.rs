@@ -278,6 +278,19 @@ pub fn calibrate(
     Ok(report)
 }
 
+/// The depth-free edge-alignment score (higher = LiDAR edges on image edges) of `a` and of
+/// `b` on up to six frames spread over `frames`: the independent check of a result that
+/// did not come from the pose estimator (SB*).
+pub fn edge_check(source: &dyn Source, frames: &[usize], a: &Se3, b: &Se3) -> anyhow::Result<(f64, f64)> {
+    let n = frames.len().min(COARSE_SEARCH_FRAMES);
+    let mut checks = Vec::with_capacity(n);
+    for k in 0..n {
+        let f = SensorFrame::load(source, frames[k * frames.len() / n])?;
+        checks.push(CheckFrame::new(&f.points, &f.image, &f.camera));
+    }
+    Ok((edge_score(&checks, a).unwrap_or(f64::NAN), edge_score(&checks, b).unwrap_or(f64::NAN)))
+}
+
 /// Frames the coarse search scores, spread over the window.
 const COARSE_SEARCH_FRAMES: usize = 6;
 

@@ -26,9 +26,17 @@ use std::path::{Path, PathBuf};
 pub const SHARD_MAGIC: &[u8; 8] = b"DSTCDS01";
 
 /// The camera depth cloud Q the training pairs are rendered from: every `q_stride`-th pixel
-/// (default 2), metric depth up to 80 m. The run-time module ([`crate::sb`]) builds Q the same
-/// way, so the network sees at run time the Q it was trained on.
-pub const DEFAULT_Q_STRIDE: usize = 2;
+/// (default 1), metric depth up to 80 m. The manifest records the stride, the exported model
+/// carries it (`dstcalib.sb.camera_cloud`), and the run-time module ([`crate::sb`]) builds Q
+/// the same way, so the network sees at run time the Q it was trained on. Stride 2 left ~65 %
+/// of the LiDAR pixels without a camera depth in the 600 px virtual camera (KITTI's f is
+/// 721 px: a stride-2 Q has ~0.36 points per virtual pixel).
+pub const DEFAULT_Q_STRIDE: usize = 1;
+/// What models exported before the stride was recorded were trained with.
+pub const LEGACY_Q_STRIDE: usize = 2;
+fn legacy_q_stride() -> usize {
+    LEGACY_Q_STRIDE
+}
 pub fn camera_cloud_config(q_stride: usize) -> crate::stages::InferConfig {
     crate::stages::InferConfig { q_stride, max_depth_m: 80.0 }
 }
@@ -213,6 +221,9 @@ pub struct Manifest {
     /// Pairs left out because the LiDAR side had too few pixels (fewer than `min_pixels`).
     pub skipped: usize,
     pub min_pixels: usize,
+    /// Q's pixel stride (manifests written before it was recorded used 2).
+    #[serde(default = "legacy_q_stride")]
+    pub q_stride: usize,
     pub shards: Vec<ShardEntry>,
     /// FNV-1a 64 over the shards' hashes in order, hex: the dataset hash a model card names.
     pub hash: String,
@@ -488,6 +499,7 @@ mod tests {
             records: 0,
             skipped: 0,
             min_pixels: 0,
+            q_stride: 1,
             shards: vec![],
             hash: String::new(),
         }

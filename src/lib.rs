@@ -25,6 +25,7 @@ pub mod overlay;
 pub mod pipeline;
 pub mod pose;
 pub mod sb;
+pub mod shipped;
 pub mod sources;
 pub mod stages;
 pub mod synth;

@@ -36,9 +36,21 @@ impl Network {
         if !path.is_file() {
             return Err(NetworkError::Load { path: path.to_path_buf(), detail: "no such file".into() });
         }
-        let plan = tract_onnx::onnx()
-            .model_for_path(path)
-            .map_err(err)?
+        Self::plan(path, tract_onnx::onnx().model_for_path(path).map_err(err)?, input_shape)
+    }
+
+    /// [`Network::load`] of ONNX bytes (a model shipped inside the binary); `label` names it in
+    /// messages.
+    pub fn load_bytes(label: &Path, bytes: &[u8], input_shape: &[usize]) -> Result<Self, NetworkError> {
+        let model = tract_onnx::onnx()
+            .model_for_read(&mut std::io::Cursor::new(bytes))
+            .map_err(|e| NetworkError::Load { path: label.to_path_buf(), detail: format!("{e:#}") })?;
+        Self::plan(label, model, input_shape)
+    }
+
+    fn plan(path: &Path, model: InferenceModel, input_shape: &[usize]) -> Result<Self, NetworkError> {
+        let err = |e: TractError| NetworkError::Load { path: path.to_path_buf(), detail: format!("{e:#}") };
+        let plan = model
             .with_input_fact(0, f32::fact(input_shape).into())
             .map_err(err)?
             .into_optimized()
@@ -79,6 +91,14 @@ pub fn onnx_metadata(path: &Path) -> Result<Vec<(String, String)>, NetworkError>
     let proto = tract_onnx::onnx()
         .proto_model_for_path(path)
         .map_err(|e| NetworkError::Load { path: path.to_path_buf(), detail: format!("{e:#}") })?;
+    Ok(proto.metadata_props.iter().map(|e| (e.key.clone(), e.value.clone())).collect())
+}
+
+/// [`onnx_metadata`] of ONNX bytes.
+pub fn onnx_metadata_bytes(label: &Path, bytes: &[u8]) -> Result<Vec<(String, String)>, NetworkError> {
+    let proto = tract_onnx::onnx()
+        .proto_model_for_read(&mut std::io::Cursor::new(bytes))
+        .map_err(|e| NetworkError::Load { path: label.to_path_buf(), detail: format!("{e:#}") })?;
     Ok(proto.metadata_props.iter().map(|e| (e.key.clone(), e.value.clone())).collect())
 }
 

@@ -6,7 +6,7 @@
 
 use crate::diffmap::{difference_map, DiffMapConfig};
 use crate::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
-use crate::nn::{onnx_metadata, Network, NetworkError};
+use crate::nn::{onnx_metadata, onnx_metadata_bytes, Network, NetworkError};
 use crate::pose::{average, supervised_score, Averaged, FrameEstimate, Weighting};
 use ipc_schemas::PointXYZI;
 use nalgebra::Vector3;
@@ -30,6 +30,9 @@ pub struct EvalModule {
     pub path: PathBuf,
     pub virtual_camera: PinholeCamera,
     pub diffmap: DiffMapConfig,
+    /// How Q is built for this module (`dstcalib.sb.camera_cloud`; models exported before the
+    /// key existed were trained on a stride-2 Q).
+    pub camera_cloud: crate::stages::InferConfig,
     net: Network,
     ldp: ZBuffer,
     cdp: ZBuffer,
@@ -41,6 +44,30 @@ impl EvalModule {
     /// decides the input, never an assumption.
     pub fn load(path: &Path) -> Result<Self, SbError> {
         let meta = onnx_metadata(path)?;
+        Self::with_metadata(path, &meta, |shape| Network::load(path, shape))
+    }
+
+    /// The module dstcalib ships (`models/`, inside the binary): the default of the learned
+    /// pathways.
+    pub fn shipped() -> Result<Self, SbError> {
+        let label = Path::new(crate::shipped::SB_NAME);
+        let meta = onnx_metadata_bytes(label, crate::shipped::SB_ONNX)?;
+        Self::with_metadata(label, &meta, |shape| Network::load_bytes(label, crate::shipped::SB_ONNX, shape))
+    }
+
+    /// The module at `path`, or the shipped one when None.
+    pub fn load_or_shipped(path: Option<&Path>) -> Result<Self, SbError> {
+        match path {
+            Some(p) => Self::load(p),
+            None => Self::shipped(),
+        }
+    }
+
+    fn with_metadata(
+        path: &Path,
+        meta: &[(String, String)],
+        load: impl FnOnce(&[usize]) -> Result<Network, NetworkError>,
+    ) -> Result<Self, SbError> {
         let get = |k: &str| -> Result<&str, SbError> {
             meta.iter().find(|(key, _)| key == k).map(|(_, v)| v.as_str()).ok_or_else(|| SbError::Metadata {
                 path: path.to_path_buf(),
@@ -65,8 +92,27 @@ impl EvalModule {
             .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("virtual camera: {e}") })?;
         let diffmap: DiffMapConfig = serde_json::from_value(parse("dstcalib.sb.diffmap")?)
             .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("difference map: {e}") })?;
+        let camera_cloud = match meta.iter().find(|(k, _)| k == "dstcalib.sb.camera_cloud") {
+            None => crate::dataset::camera_cloud_config(crate::dataset::LEGACY_Q_STRIDE),
+            Some((_, v)) => {
+                let c: crate::stages::InferConfig = serde_json::from_str(v).map_err(|e| SbError::Metadata {
+                    path: path.to_path_buf(),
+                    why: format!("dstcalib.sb.camera_cloud: {e}"),
+                })?;
+                if c.q_stride == 0 || c.q_stride > 64 || c.max_depth_m.is_nan() || c.max_depth_m <= 0.0 {
+                    return Err(SbError::Metadata {
+                        path: path.to_path_buf(),
+                        why: format!(
+                            "dstcalib.sb.camera_cloud: stride {} / depth {} m out of range",
+                            c.q_stride, c.max_depth_m
+                        ),
+                    });
+                }
+                c
+            }
+        };
         let (w, h) = (virtual_camera.width as usize, virtual_camera.height as usize);
-        let net = Network::load(path, &[1, 3, h, w])?;
+        let net = load(&[1, 3, h, w])?;
         Ok(Self {
             path: path.to_path_buf(),
             ldp: ZBuffer::for_camera(&virtual_camera),
@@ -74,6 +120,7 @@ impl EvalModule {
             input: vec![0.0; 3 * w * h],
             virtual_camera,
             diffmap,
+            camera_cloud,
             net,
         })
     }
@@ -141,9 +188,26 @@ pub struct SbReport {
     pub seconds: f64,
 }
 
+/// How the learned pathways run the module.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SbOptions {
+    /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
+    pub iterations: usize,
+    /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
+    pub keep_fraction: f64,
+    /// PE+SB*: the weight of L_eva' (squared; 1° counts as 0.1 m).
+    pub prior_weight: f64,
+}
+
+impl Default for SbOptions {
+    fn default() -> Self {
+        Self { iterations: 3, keep_fraction: 0.3, prior_weight: 1.0 }
+    }
+}
+
 /// SB over `frames` of `source` from `init`: each frame's camera depth refined at `init` (the
-/// front stages, as in the pipeline), then the module per frame with `iterations` rounds. With
-/// one frame the result is that frame's (SB); with more, the top `keep_fraction` by
+/// front stages, as in the pipeline), then the module per frame with `sb.iterations` rounds.
+/// With one frame the result is that frame's (SB); with more, the top `sb.keep_fraction` by
 /// self-consistency averaged (SB*).
 pub fn calibrate_sb(
     source: &dyn crate::sources::Source,
@@ -151,15 +215,15 @@ pub fn calibrate_sb(
     init: &Se3,
     depth: &mut crate::depth::DepthSource,
     module: &mut EvalModule,
-    iterations: usize,
-    keep_fraction: f64,
+    sb: &SbOptions,
 ) -> anyhow::Result<SbReport> {
+    let (iterations, keep_fraction) = (sb.iterations, sb.keep_fraction);
     use crate::calibrate::{front_stages, SensorFrame};
     use crate::stages::{DepthStage, InferStage, RefineStage};
     let start = std::time::Instant::now();
     let mut depth = DepthStage::new(depth);
     let mut refine = RefineStage::new(crate::dar::DarConfig::default());
-    let mut infer = InferStage::new(crate::dataset::camera_cloud_config(crate::dataset::DEFAULT_Q_STRIDE));
+    let mut infer = InferStage::new(module.camera_cloud);
     let (mut per_frame, mut skipped) = (Vec::new(), 0);
     for &i in frames {
         let f = SensorFrame::load(source, i)?;
@@ -191,4 +255,37 @@ pub fn calibrate_sb(
     let averaged = (per_frame.len() > 1).then(|| average(&per_frame, keep_fraction, Weighting::Score)).flatten();
     let estimate = averaged.as_ref().map_or(per_frame[0].camera_from_lidar, |a| a.camera_from_lidar);
     Ok(SbReport { estimate, per_frame, averaged, skipped, seconds: start.elapsed().as_secs_f64() })
+}
+
+/// What PE+SB* found: SB* over the window, then the pose estimator started at SB*'s result
+/// with L_eva' pulling towards it (METHOD §7), with the estimator's checks and verdict.
+pub struct PeSbStarReport {
+    pub sb_star: SbReport,
+    pub calibration: crate::calibrate::CalibrationReport,
+}
+
+/// PE+SB* over `frames` from `init`. `opts` are the pose estimator's; its `eva_prior` is set
+/// here from SB*'s result and `sb.prior_weight`.
+#[allow(clippy::too_many_arguments)]
+pub fn calibrate_pe_sb_star(
+    source: &dyn crate::sources::Source,
+    frames: &[usize],
+    init: &Se3,
+    depth: &mut crate::depth::DepthSource,
+    module: &mut EvalModule,
+    sb: &SbOptions,
+    opts: &crate::calibrate::CalibrateOptions,
+    progress: impl FnMut(usize),
+) -> anyhow::Result<PeSbStarReport> {
+    let sb_star = calibrate_sb(source, frames, init, depth, module, sb)?;
+    let mut o = *opts;
+    o.pe.eva_prior = Some(crate::pose::EvaPrior { target: sb_star.estimate, weight: sb.prior_weight });
+    let mut calibration = crate::calibrate::calibrate(source, frames, &sb_star.estimate, depth, &o, progress)?;
+    // The report's start is the user's, not SB*'s (SB* is reported beside it).
+    calibration.initial_camera_from_lidar = init.into();
+    calibration.initial_error_vs_reference = calibration
+        .initial_error_vs_reference
+        .and(source.frame(frames[0]).ok().and_then(|f| f.reference))
+        .map(|r| crate::metrics::extrinsic_error(init, &r.camera_from_lidar));
+    Ok(PeSbStarReport { sb_star, calibration })
 }

@@ -46,6 +46,47 @@ fn calibrate_improves_a_perturbed_synthetic_window() {
     assert!(image::image_dimensions(out.join("overlay.png")).unwrap() == (1242, 2 * 375 + 6));
 }
 
+/// The learned pathways in `calibrate`: sb-star writes SB*'s block (each frame's estimate and
+/// score, the kept ones) and a verdict from their agreement and the edge check; pe-sb-star
+/// reports the user's start as its start, not SB*'s (bug caught: the initial error silently
+/// becoming SB*'s); an unknown pathway is refused with the accepted ones.
+#[test]
+fn calibrate_runs_the_learned_pathways() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = [
+        "--source",
+        "synth:kitti-left,seed=1",
+        "--init",
+        "reference+perturb2:5,0.5",
+        "--depth",
+        "simulated:good",
+        "--frames",
+        "4",
+    ];
+    let mut initial = None;
+    for pathway in ["sb-star", "pe-sb-star"] {
+        let out = tmp.path().join(pathway);
+        let mut args = base.to_vec();
+        args.extend(["--pathway", pathway, "--out", out.to_str().unwrap()]);
+        let o = calibrate(&args);
+        assert!(o.status.code() == Some(0) || o.status.code() == Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+        let r = report(&out);
+        assert_eq!(r["pathway"], pathway);
+        assert_eq!(r["sb_star"]["per_frame"].as_array().unwrap().len(), 4, "{pathway}");
+        assert!(r["sb_star"]["error_vs_reference"]["e_r_deg"].as_f64().unwrap().is_finite());
+        assert!(!r["verdict"].is_null() && r["reason"].as_str().is_some_and(|s| !s.is_empty()));
+        let init = r["initial_error_vs_reference"]["e_r_deg"].as_f64().unwrap();
+        assert_eq!(*initial.get_or_insert(init), init, "{pathway}: the start is the user's");
+        assert!(out.join("overlay.png").is_file());
+    }
+    let mut args = base.to_vec();
+    let out = tmp.path().join("x");
+    args.extend(["--pathway", "db", "--out", out.to_str().unwrap()]);
+    let o = calibrate(&args);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("expected pe, sb-star or pe-sb-star"));
+}
+
 /// Calibrates a kitti-left rig whose camera looks at the sky (3 frames, `--init reference`).
 fn calibrate_sky(extra: &[&str]) -> (std::process::Output, serde_json::Value) {
     let tmp = tempfile::tempdir().unwrap();
@@ -163,12 +204,39 @@ fn eval_writes_the_documented_json() {
     }
     // Row 0: 0.02 rad yaw etc. -> the initial error is that of the CSV row.
     assert!(v["init_e_r_deg"]["mean"].as_f64().unwrap() > 0.5);
+    // Without --sb-model the learned pathways run the shipped module (bug caught: a default
+    // that names a file a fresh machine does not have).
+    let sb_json = tmp.path().join("sb.json");
     let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
         .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
+        .args(["--trials", "2", "--window", "2", "--json"])
+        .arg(&sb_json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("shipped:sb_kitti_double.onnx"));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sb_json).unwrap()).unwrap();
+    assert!(v["e_r_deg"]["mean"].as_f64().unwrap().is_finite());
+    let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args([
+            "eval",
+            "--source",
+            "synth:kitti-left",
+            "--depth",
+            "simulated",
+            "--pathway",
+            "sb",
+            "--sb-model",
+            "/nonexistent/sb.onnx",
+        ])
         .output()
         .unwrap();
     assert!(!o.status.success());
-    assert!(String::from_utf8_lossy(&o.stderr).contains("need --sb-model"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("/nonexistent/sb.onnx"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
         .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "db"])
         .output()

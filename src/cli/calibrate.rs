@@ -55,7 +55,18 @@ pub struct CalibrateArgs {
     pub pe_threads: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// pe (the self-supervised pose estimator with its checks), sb-star (the learned
+    /// evaluation module on every frame, the top --sb-keep by self-consistency averaged;
+    /// published when the kept estimates agree within 0.5° / 5 cm) or pe-sb-star (SB* first,
+    /// then the pose estimator from SB*'s result with L_eva' pulling towards it, and its checks).
+    #[arg(long, default_value = "pe")]
+    pub pathway: String,
+    #[command(flatten)]
+    pub sb: super::SbArgs,
 }
+
+/// SB*'s spread below which `calibrate --pathway sb-star` publishes its result.
+const SB_STAR_MAX_SPREAD: (f64, f64) = (0.5, 0.05);
 
 /// Parses an init spec against the recording's reference.
 pub fn parse_init(spec: &str, reference: Option<Se3>, seed: u64) -> Result<Se3> {
@@ -85,6 +96,98 @@ pub fn parse_init(spec: &str, reference: Option<Se3>, seed: u64) -> Result<Se3> 
         return Ok(Se3::from_rt(&r, &Vector3::zeros())?);
     }
     bail!("unknown --init {spec:?}: expected file:PATH, reference, reference+perturb:DEG,M, reference+perturb2:DEG,M or identity-axes")
+}
+
+/// The report of `--pathway sb-star`: SB*'s average, published when its kept estimates agree
+/// and it raises the depth-free edge-alignment score over the initial guess (`edges`: the
+/// score at the initial guess and at SB*'s result).
+fn sb_star_report(
+    source: &str,
+    depth: &dstcalib::depth::DepthSource,
+    first: &dstcalib::sources::Frame,
+    init: &Se3,
+    sb: &dstcalib::sb::SbReport,
+    edges: (f64, f64),
+) -> dstcalib::calibrate::CalibrationReport {
+    use dstcalib::pose::Verdict;
+    let spread = sb.averaged.as_ref().map(|a| a.spread).unwrap_or_default();
+    let (max_r, max_t) = SB_STAR_MAX_SPREAD;
+    let (verdict, reason) = if sb.per_frame.len() < 2 {
+        (Verdict::NotEnoughFrames, "one frame: SB* needs several to average and to measure their agreement".to_string())
+    } else if spread.max_rotation_deg() > max_r || spread.max_translation_m() > max_t {
+        (
+            Verdict::SpreadTooLarge,
+            format!(
+                "the kept SB estimates disagree: spread {:.2}° / {:.3} m, above {max_r}° / {max_t} m",
+                spread.max_rotation_deg(),
+                spread.max_translation_m()
+            ),
+        )
+    } else if edges.1.partial_cmp(&edges.0) != Some(std::cmp::Ordering::Greater) {
+        (
+            Verdict::FailedIndependentCheck,
+            format!(
+                "SB*'s result does not raise the edge-alignment score over the initial guess ({:.4} -> {:.4})",
+                edges.0, edges.1
+            ),
+        )
+    } else {
+        (
+            Verdict::Converged,
+            format!(
+                "{} of {} SB estimates kept, spread {:.2}° / {:.3} m; edge score {:.4} -> {:.4}",
+                sb.averaged.as_ref().map_or(0, |a| a.kept.len()),
+                sb.per_frame.len(),
+                spread.max_rotation_deg(),
+                spread.max_translation_m(),
+                edges.0,
+                edges.1
+            ),
+        )
+    };
+    let reference = first.reference.as_ref().map(|r| r.camera_from_lidar);
+    dstcalib::calibrate::CalibrationReport {
+        source: source.to_string(),
+        depth: depth.id(),
+        camera_from_lidar: (&sb.estimate).into(),
+        lidar_from_camera: (&sb.estimate.inverse()).into(),
+        initial_camera_from_lidar: init.into(),
+        verdict,
+        reason,
+        spread,
+        frames_used: sb.per_frame.len(),
+        frames_skipped: sb.skipped,
+        depth_quality_abs_rel: f64::NAN,
+        edge_score_initial: edges.0,
+        edge_score_final: edges.1,
+        mi_initial: f64::NAN,
+        mi_final: f64::NAN,
+        pe_loss_initial: f64::NAN,
+        pe_loss_final: f64::NAN,
+        error_vs_reference: reference.map(|r| dstcalib::metrics::extrinsic_error(&sb.estimate, &r)),
+        initial_error_vs_reference: reference.map(|r| dstcalib::metrics::extrinsic_error(init, &r)),
+        seconds: sb.seconds,
+        translation_updated: true,
+        coarse_search: None,
+        final_se3: sb.estimate,
+    }
+}
+
+/// SB*'s block of result.json: the average, its spread, and each frame's estimate and score.
+fn sb_star_json(sb: &dstcalib::sb::SbReport, reference: Option<&Se3>) -> serde_json::Value {
+    let err = |t: &Se3| reference.map(|r| dstcalib::metrics::extrinsic_error(t, r));
+    serde_json::json!({
+        "camera_from_lidar": dstcalib::calibrate::TransformOut::from(&sb.estimate),
+        "error_vs_reference": err(&sb.estimate),
+        "spread": sb.averaged.as_ref().map(|a| a.spread),
+        "kept": sb.averaged.as_ref().map(|a| a.kept.clone()),
+        "skipped": sb.skipped,
+        "seconds": sb.seconds,
+        "per_frame": sb.per_frame.iter().map(|f| serde_json::json!({
+            "score": f.score,
+            "error_vs_reference": err(&f.camera_from_lidar),
+        })).collect::<Vec<_>>(),
+    })
 }
 
 /// A small YAML writer for the report (maps, lists, numbers, strings, null).
@@ -119,7 +222,9 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     }
     let first = source.frame(args.start)?;
     let init = parse_init(&args.init, first.reference.as_ref().map(|r| r.camera_from_lidar), args.seed)?;
-    let mut depth = args.depth.open(args.seed)?;
+    let mut module = args.sb.module_for(&args.pathway, &["pe", "sb-star", "pe-sb-star"])?;
+    let sb_opts = args.sb.options();
+    let mut depth = args.depth.open(args.seed, &args.source)?;
     let frames: Vec<usize> = (args.start..source.len().min(args.start + args.frames)).collect();
     let bar = ProgressBar::new(frames.len() as u64);
     bar.set_style(
@@ -129,10 +234,38 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
     opts.pe.translation_prior = args.translation_prior;
     opts.pe.threads = args.pe_threads.max(1);
-    bar.set_message("(then the pose estimator runs)");
-    let report = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| bar.inc(1))?;
+    let (report, sb_star) = match (module.as_mut(), args.pathway.as_str()) {
+        (None, _) => {
+            bar.set_message("(then the pose estimator runs)");
+            (calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| bar.inc(1))?, None)
+        }
+        (Some(m), "pe-sb-star") => {
+            bar.set_message("(SB* first, then the pose estimator)");
+            let r = dstcalib::sb::calibrate_pe_sb_star(
+                source.as_ref(),
+                &frames,
+                &init,
+                &mut depth,
+                m,
+                &sb_opts,
+                &opts,
+                |_| bar.inc(1),
+            )?;
+            (r.calibration, Some(r.sb_star))
+        }
+        (Some(m), _) => {
+            bar.set_message("(SB on each frame)");
+            let sb = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &init, &mut depth, m, &sb_opts)?;
+            let edges = dstcalib::calibrate::edge_check(source.as_ref(), &frames, &init, &sb.estimate)?;
+            (sb_star_report(&args.source, &depth, &first, &init, &sb, edges), Some(sb))
+        }
+    };
     bar.finish_and_clear();
-    let json = serde_json::to_value(&report)?;
+    let mut json = serde_json::to_value(&report)?;
+    json["pathway"] = serde_json::json!(args.pathway);
+    if let Some(sb) = &sb_star {
+        json["sb_star"] = sb_star_json(sb, first.reference.as_ref().map(|r| &r.camera_from_lidar));
+    }
     super::write_atomic(&args.out.join("result.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
     let mut yaml = String::from(
         "# dstcalib calibration result; camera_from_lidar maps LiDAR points into the camera (p_c = R p_l + t)\n",

@@ -41,7 +41,7 @@ pub fn run(args: &DarEvalArgs) -> Result<()> {
     let range = PerturbRange::parse(&args.perturb_range).map_err(anyhow::Error::msg).context("--perturb-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
-    let mut depth = args.depth.open(args.seed)?;
+    let mut depth = args.depth.open(args.seed, &args.source)?;
     let n = args.frames.unwrap_or(source.len()).min(source.len());
     if n == 0 {
         bail!("{} has no frames", source.describe());

@@ -76,13 +76,16 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
     if args.pairs_per_frame == 0 {
         bail!("--pairs-per-frame must be at least 1");
     }
+    if args.q_stride == 0 {
+        bail!("--q-stride must be at least 1 (1 = every camera pixel)");
+    }
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
     let n = args.frames.unwrap_or(source.len()).min(source.len());
     if n == 0 {
         bail!("{} has no frames", source.describe());
     }
-    let mut depth = args.depth.open(args.seed)?;
+    let mut depth = args.depth.open(args.seed, &args.source)?;
     let depth_id = depth.id();
     let vc = PinholeCamera::virtual_camera();
     let mut writer = DatasetWriter::create(&args.out, &vc, args.shard_size)?;
@@ -167,6 +170,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         records: 0,
         skipped,
         min_pixels: args.min_pixels,
+        q_stride: args.q_stride,
         shards: vec![],
         hash: String::new(),
     })?;

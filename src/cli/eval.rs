@@ -23,21 +23,11 @@ pub struct EvalArgs {
     /// trial: frame k of the window for trial k) or sb-star (SB on every frame of the window,
     /// the top --sb-keep by self-consistency averaged) or pe-sb-star (SB* first, then the pose
     /// estimator from SB*'s result with L_eva' pulling towards it, --sb-prior). The learned
-    /// pathways need --sb-model.
+    /// pathways run the shipped module unless --sb-model names another.
     #[arg(long, default_value = "pe")]
     pub pathway: String,
-    /// The evaluation module (ONNX exported by models/trainer, with its metadata).
-    #[arg(long)]
-    pub sb_model: Option<PathBuf>,
-    /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
-    #[arg(long, default_value_t = 1)]
-    pub sb_iterations: usize,
-    /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
-    #[arg(long, default_value_t = 0.3)]
-    pub sb_keep: f64,
-    /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
-    #[arg(long, default_value_t = 1.0)]
-    pub sb_prior: f64,
+    #[command(flatten)]
+    pub sb: super::SbArgs,
     /// Initial error range DEG,M (per axis, METHOD §0 weights).
     #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
     pub init_range: String,
@@ -123,15 +113,8 @@ fn stats(v: &[f64]) -> serde_json::Value {
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
-    let mut module = match args.pathway.as_str() {
-        "pe" => None,
-        "sb" | "sb-star" | "pe-sb-star" => {
-            let path = args.sb_model.as_deref().context("the learned pathways (sb, sb-star, pe-sb-star) need --sb-model FILE.onnx, an evaluation module exported by models/trainer")?;
-            eprintln!("loading and optimising {} ...", path.display());
-            Some(dstcalib::sb::EvalModule::load(path)?)
-        }
-        other => bail!("--pathway {other:?}: expected pe, sb, sb-star or pe-sb-star"),
-    };
+    let mut module = args.sb.module_for(&args.pathway, &["pe", "sb", "sb-star", "pe-sb-star"])?;
+    let sb_opts = args.sb.options();
     let range = PerturbRange::parse(&args.init_range).map_err(anyhow::Error::msg).context("--init-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
@@ -151,7 +134,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             );
         }
     }
-    let mut depth = args.depth.open(args.seed)?;
+    let mut depth = args.depth.open(args.seed, &args.source)?;
     let frames: Vec<usize> = (0..source.len().min(args.window)).collect();
     let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
     opts.pe.translation_prior = args.translation_prior;
@@ -187,18 +170,17 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         };
         let init = delta * reference;
         if let (Some(m), "pe-sb-star") = (module.as_mut(), args.pathway.as_str()) {
-            let sb = dstcalib::sb::calibrate_sb(
+            let both = dstcalib::sb::calibrate_pe_sb_star(
                 source.as_ref(),
                 &frames,
                 &init,
                 &mut depth,
                 m,
-                args.sb_iterations,
-                args.sb_keep,
+                &sb_opts,
+                &opts,
+                |_| {},
             )?;
-            let mut o = opts;
-            o.pe.eva_prior = Some(dstcalib::pose::EvaPrior { target: sb.estimate, weight: args.sb_prior });
-            let r = calibrate(source.as_ref(), &frames, &sb.estimate, &mut depth, &o, |_| {})?;
+            let (sb, r) = (both.sb_star, both.calibration);
             seconds += r.seconds + sb.seconds;
             inits.push(dstcalib::metrics::extrinsic_error(&init, &reference));
             let sb_error = dstcalib::metrics::extrinsic_error(&sb.estimate, &reference);
@@ -221,15 +203,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             // The learned pathways have no independent check of their own: every result counts
             // as converged here, and the table shows what they would publish.
             let window: Vec<usize> = if args.pathway == "sb" { vec![frames[k % frames.len()]] } else { frames.clone() };
-            let r = dstcalib::sb::calibrate_sb(
-                source.as_ref(),
-                &window,
-                &init,
-                &mut depth,
-                m,
-                args.sb_iterations,
-                args.sb_keep,
-            )?;
+            let r = dstcalib::sb::calibrate_sb(source.as_ref(), &window, &init, &mut depth, m, &sb_opts)?;
             seconds += r.seconds * frames.len() as f64 / window.len() as f64;
             inits.push(dstcalib::metrics::extrinsic_error(&init, &reference));
             finals.push(dstcalib::metrics::extrinsic_error(&r.estimate, &reference));
@@ -271,6 +245,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let report = json!({
         "trials": args.trials,
         "pathway": args.pathway,
+        "sb_model": module.as_ref().map(|m| m.path.display().to_string()),
+        "sb_iterations": module.as_ref().map(|_| sb_opts.iterations),
+        "sb_keep": module.as_ref().map(|_| sb_opts.keep_fraction),
         "source": source.describe(),
         "init_range": format!("{}[±{}°, ±{} m]", if args.double { "2*" } else { "" }, range.rotation_deg, range.translation_m),
         "e_r_deg": stats(&col(|e| e.e_r_deg)),

@@ -125,18 +125,74 @@ pub fn main() -> ExitCode {
 #[derive(Debug, clap::Args)]
 pub struct DepthArgs {
     /// The depth network (ONNX). Its model card is X.toml or X.card.toml beside it, or --model-card.
-    #[arg(long, required_unless_present = "depth", conflicts_with = "depth")]
+    #[arg(long, conflicts_with = "depth")]
     pub depth_model: Option<std::path::PathBuf>,
     #[arg(long)]
     pub model_card: Option<std::path::PathBuf>,
-    /// `simulated[:PRESET]` (ideal, good, weak; default good): the synthetic world's simulated
-    /// monocular depth instead of a network (synthetic recordings only).
+    /// `shipped` (the depth network dstcalib ships, trained on its synthetic world: the default
+    /// on synth: sources) or `simulated[:PRESET]` (ideal, good, weak; default good: the
+    /// synthetic world's simulated monocular depth instead of a network, synthetic recordings
+    /// only).
     #[arg(long)]
     pub depth: Option<String>,
 }
 
+/// The learned pathways' module and how it runs (shared by calibrate and eval).
+#[derive(Debug, clap::Args)]
+pub struct SbArgs {
+    /// The evaluation module (ONNX exported by models/trainer, with its metadata); default: the
+    /// one dstcalib ships (models/sb_kitti_double.onnx, inside the binary).
+    #[arg(long)]
+    pub sb_model: Option<std::path::PathBuf>,
+    /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
+    #[arg(long, default_value_t = 3)]
+    pub sb_iterations: usize,
+    /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
+    #[arg(long, default_value_t = 0.3)]
+    pub sb_keep: f64,
+    /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
+    #[arg(long, default_value_t = 1.0)]
+    pub sb_prior: f64,
+}
+
+impl SbArgs {
+    /// The module, loaded when `pathway` is a learned one; `accepted` lists the command's
+    /// pathways for the refusal of an unknown one.
+    pub fn module_for(&self, pathway: &str, accepted: &[&str]) -> anyhow::Result<Option<dstcalib::sb::EvalModule>> {
+        if !accepted.contains(&pathway) {
+            let (last, rest) = accepted.split_last().expect("pathways");
+            anyhow::bail!("--pathway {pathway:?}: expected {} or {last}", rest.join(", "));
+        }
+        if !(self.sb_keep > 0.0 && self.sb_keep <= 1.0) {
+            anyhow::bail!("--sb-keep {}: expected a fraction in (0, 1]", self.sb_keep);
+        }
+        if pathway == "pe" {
+            return Ok(None);
+        }
+        let name = self.sb_model.as_deref().map_or(dstcalib::shipped::SB_NAME.into(), |p| p.display().to_string());
+        eprintln!("loading and optimising {name} ...");
+        Ok(Some(dstcalib::sb::EvalModule::load_or_shipped(self.sb_model.as_deref())?))
+    }
+
+    pub fn options(&self) -> dstcalib::sb::SbOptions {
+        dstcalib::sb::SbOptions {
+            iterations: self.sb_iterations.max(1),
+            keep_fraction: self.sb_keep,
+            prior_weight: self.sb_prior,
+        }
+    }
+}
+
+/// Whether a source spec names the synthetic world (where the shipped depth network is the
+/// default depth).
+pub fn is_synthetic(source: &str) -> bool {
+    source.starts_with("synth:") || source == "synth"
+}
+
 impl DepthArgs {
-    pub fn open(&self, seed: u64) -> anyhow::Result<dstcalib::depth::DepthSource> {
+    /// The depth of a command over `source` (its spec): the flags', else the shipped network
+    /// on synthetic sources.
+    pub fn open(&self, seed: u64, source: &str) -> anyhow::Result<dstcalib::depth::DepthSource> {
         use dstcalib::depth::{DepthModel, DepthSource, ModelCard};
         match (&self.depth_model, &self.depth) {
             (Some(onnx), _) => {
@@ -147,10 +203,19 @@ impl DepthArgs {
                 eprintln!("loading and optimising {} ...", onnx.display());
                 Ok(DepthSource::Model(Box::new(DepthModel::load(onnx, card)?)))
             }
+            (None, Some(spec)) if spec == "shipped" => shipped_depth(),
             (None, Some(spec)) => Ok(DepthSource::simulated(spec, seed)?),
-            (None, None) => anyhow::bail!("give --depth-model ONNX or --depth simulated[:PRESET]"),
+            (None, None) if is_synthetic(source) => shipped_depth(),
+            (None, None) => anyhow::bail!(
+                "no depth given for {source}: give its depth network with --depth-model ONNX (the shipped network, the default on synth: sources, is trained on the synthetic world only; --depth shipped forces it)"
+            ),
         }
     }
+}
+
+fn shipped_depth() -> anyhow::Result<dstcalib::depth::DepthSource> {
+    eprintln!("loading and optimising {} ...", dstcalib::shipped::DEPTH_NAME);
+    Ok(dstcalib::depth::DepthSource::Model(Box::new(dstcalib::depth::DepthModel::shipped()?)))
 }
 
 /// A result was written but not published as converged (exit code 3).

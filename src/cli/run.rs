@@ -19,8 +19,9 @@ pub struct RunArgs {
     /// The stream: a synthetic rig (default) or any recording spec.
     #[arg(long, default_value = "synth:kitti-left,frames=60")]
     pub source: String,
-    /// Relative depth: `simulated[:PRESET]` on synthetic streams (no depth network ships yet,
-    /// issue 5), or a network with --depth-model.
+    /// Relative depth: `shipped` (the depth network dstcalib ships for the synthetic world, run
+    /// on tract), `simulated[:PRESET]` (the synthetic world's simulated monocular depth), or a
+    /// network with --depth-model.
     #[arg(long, default_value = "simulated:good")]
     pub depth: String,
     #[arg(long)]
@@ -93,7 +94,7 @@ pub(super) fn embedded_deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
     }
     stages.insert("depth".to_string(), stage(v));
     let mut v = vec!["--rate-hz".into(), a.rate_hz.to_string(), "--loop".into()];
-    if a.depth_model.is_none() {
+    if a.depth_model.is_none() && a.depth.starts_with("simulated") {
         v.push("--truth".into());
     }
     stages.insert("ingest".to_string(), stage(v));
@@ -201,17 +202,17 @@ pub fn run(a: &RunArgs) -> Result<()> {
         print!("{}", super::launch::deploy_toml(&deploy)?);
         return Ok(());
     }
-    let simulated = a.depth_model.is_none();
     let mut sup = Supervisor::start(deploy)?;
     println!(
         "dstcalib run: {} -> depth ({}) -> refine -> infer -> average, 5 processes over iceoryx2 (prefix {})",
         a.source,
-        if simulated { a.depth.as_str() } else { "model" },
+        match &a.depth_model {
+            Some(m) => m.display().to_string(),
+            None if a.depth == "shipped" => dstcalib::shipped::DEPTH_NAME.to_string(),
+            None => a.depth.clone(),
+        },
         sup.prefix
     );
-    if simulated {
-        println!("  depth: the simulated monocular depth (no depth network ships yet: issue 5)");
-    }
     let e0 = sup.truth.map(|t| extrinsic_error(&sup.init, &t));
     if let Some(e) = e0 {
         println!(

@@ -56,12 +56,34 @@ pub struct DepthModel {
 impl DepthModel {
     /// Loads `onnx` with `card`, fixes the input fact and optimises the plan once.
     pub fn load(onnx: &Path, card: ModelCard) -> Result<Self, DepthModelError> {
+        Self::with_network(onnx, card, |shape| Network::load(onnx, shape))
+    }
+
+    /// [`DepthModel::load`] of ONNX bytes (a model shipped inside the binary); `label` names it.
+    pub fn load_bytes(label: &Path, bytes: &[u8], card: ModelCard) -> Result<Self, DepthModelError> {
+        Self::with_network(label, card, |shape| Network::load_bytes(label, bytes, shape))
+    }
+
+    /// The depth network dstcalib ships for synthetic streams (`models/depth_synth.onnx`,
+    /// inside the binary, with its card).
+    pub fn shipped() -> Result<Self, DepthModelError> {
+        let label = Path::new(crate::shipped::DEPTH_NAME);
+        let card = ModelCard::parse(label, crate::shipped::DEPTH_CARD)
+            .map_err(|e| DepthModelError::Load { path: label.to_path_buf(), detail: format!("its model card: {e}") })?;
+        Self::load_bytes(label, crate::shipped::DEPTH_ONNX, card)
+    }
+
+    fn with_network(
+        onnx: &Path,
+        card: ModelCard,
+        load: impl FnOnce(&[usize]) -> Result<Network, NetworkError>,
+    ) -> Result<Self, DepthModelError> {
         let (w, h) = (card.input.width as usize, card.input.height as usize);
         let input_shape = match card.input.layout {
             Layout::Nchw => vec![1, 3, h, w],
             Layout::Nhwc => vec![1, h, w, 3],
         };
-        let net = Network::load(onnx, &input_shape).map_err(DepthModelError::from)?;
+        let net = load(&input_shape).map_err(DepthModelError::from)?;
         let n = input_shape.iter().product();
         Ok(Self {
             card,

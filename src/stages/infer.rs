@@ -6,7 +6,7 @@ use super::{Reject, Seq, Stage};
 use crate::geometry::{backproject_depth, PinholeCamera};
 use ipc_schemas::PointXYZI;
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct InferConfig {
     /// The camera depth cloud takes every `q_stride`-th pixel in both directions.
     pub q_stride: usize,

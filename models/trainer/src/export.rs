@@ -13,6 +13,7 @@ pub const META_DIFFMAP: &str = "dstcalib.sb.diffmap";
 pub const META_OUTPUT: &str = "dstcalib.sb.output";
 pub const META_TRAINING: &str = "dstcalib.sb.training";
 pub const META_DATASETS: &str = "dstcalib.sb.datasets";
+pub const META_CAMERA_CLOUD: &str = "dstcalib.sb.camera_cloud";
 
 /// The ONNX bytes of `net` for a batch of one, with `state`'s metadata.
 pub fn onnx_bytes(net: &SbNet, state: &CheckpointState) -> Result<Vec<u8>> {
@@ -40,6 +41,12 @@ pub fn onnx_bytes(net: &SbNet, state: &CheckpointState) -> Result<Vec<u8>> {
             }))?,
         ),
         (META_DATASETS.to_string(), serde_json::to_string(&state.datasets)?),
+        (
+            META_CAMERA_CLOUD.to_string(),
+            serde_json::to_string(&dstcalib::dataset::camera_cloud_config(
+                state.datasets.first().map_or(dstcalib::dataset::LEGACY_Q_STRIDE, |d| d.q_stride),
+            ))?,
+        ),
     ];
     let doc = "dstcalib single-branch evaluation module (DST-Calib, METHOD section 6): difference map \
                (L, [d]+, [d]-) in the virtual camera -> extrinsic correction";

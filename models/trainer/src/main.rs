@@ -139,7 +139,20 @@ fn main() -> Result<()> {
         }
         Command::Validate { checkpoint, data } => {
             let (state, _vm, net) = load_checkpoint(&checkpoint)?;
-            let (records, vc) = load_records(&open_all(&data)?)?;
+            let sets = open_all(&data)?;
+            let trained = state.datasets.first().map(|d| d.q_stride);
+            for d in &sets {
+                if trained.is_some_and(|s| s != d.manifest.q_stride) {
+                    bail!(
+                        "{}: pairs rendered from a stride-{} camera depth cloud, the model was trained on stride {}: write the set again with --q-stride {}",
+                        d.dir.display(),
+                        d.manifest.q_stride,
+                        trained.unwrap_or_default(),
+                        trained.unwrap_or_default()
+                    );
+                }
+            }
+            let (records, vc) = load_records(&sets)?;
             let v = validate(&net, &records, &vc, &state.config)?;
             println!("{}", serde_json::to_string_pretty(&v)?);
         }

@@ -153,6 +153,13 @@ pub struct DatasetRef {
     pub mode: String,
     pub records: usize,
     pub hash: String,
+    /// The stride of the camera depth cloud the pairs were rendered from.
+    #[serde(default = "legacy_q_stride")]
+    pub q_stride: usize,
+}
+
+fn legacy_q_stride() -> usize {
+    dstcalib::dataset::LEGACY_Q_STRIDE
 }
 
 impl DatasetRef {
@@ -163,6 +170,7 @@ impl DatasetRef {
             mode: format!("{:?}", d.manifest.augment.mode),
             records: d.manifest.records,
             hash: d.manifest.hash.clone(),
+            q_stride: d.manifest.q_stride,
         }
     }
 }
@@ -193,6 +201,15 @@ pub fn load_records(datasets: &[Dataset]) -> Result<(Vec<PairRecord>, PinholeCam
     for d in datasets {
         if d.manifest.virtual_camera != vc {
             bail!("{}: another virtual camera than {}", d.dir.display(), first.dir.display());
+        }
+        if d.manifest.q_stride != first.manifest.q_stride {
+            bail!(
+                "{}: camera depth cloud stride {}, {} has {}: one model is trained on one kind of Q",
+                d.dir.display(),
+                d.manifest.q_stride,
+                first.dir.display(),
+                first.manifest.q_stride
+            );
         }
         for k in 0..d.manifest.shards.len() {
             out.extend(d.read_shard(k)?);

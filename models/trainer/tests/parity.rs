@@ -129,6 +129,7 @@ fn a_few_steps_lower_the_loss_and_the_checkpoint_exports() {
         records: 0,
         skipped: 0,
         min_pixels: 0,
+        q_stride: 1,
         shards: vec![],
         hash: String::new(),
     })

@@ -91,3 +91,52 @@ fn files_that_are_not_evaluation_modules_are_refused() {
         other => panic!("expected a metadata refusal, got {:?}", other.err()),
     }
 }
+
+/// The exported module names the stride of the camera depth cloud its training pairs were
+/// rendered from, and the runtime builds Q that way (bug caught: a model trained on a dense Q
+/// fed a stride-2 one, with two thirds of its CDP pixels empty); a stride out of range is
+/// refused with the key named.
+#[test]
+fn the_camera_cloud_stride_travels_with_the_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let net = net();
+    let mut state = common::state();
+    state.datasets.push(dstcalib_trainer::train::DatasetRef {
+        dir: "kd0".into(),
+        source: "synth:kitti-left".into(),
+        mode: "DoubleSided".into(),
+        records: 1,
+        hash: "0".into(),
+        q_stride: 1,
+    });
+    for stride in [1, 3] {
+        state.datasets[0].q_stride = stride;
+        let path = dir.path().join(format!("sb{stride}.onnx"));
+        dstcalib_trainer::export::export(&net, &state, &path).unwrap();
+        assert_eq!(EvalModule::load(&path).unwrap().camera_cloud.q_stride, stride);
+    }
+    let mut g = OnnxBuilder::new(1);
+    net.export(&mut g).unwrap();
+    let meta = vec![
+        ("dstcalib.sb.schema".to_string(), "1".to_string()),
+        ("dstcalib.sb.virtual_camera".to_string(), serde_json::to_string(&PinholeCamera::virtual_camera()).unwrap()),
+        ("dstcalib.sb.diffmap".to_string(), serde_json::to_string(&TrainConfig::default().diffmap).unwrap()),
+        ("dstcalib.sb.camera_cloud".to_string(), r#"{"q_stride":0,"max_depth_m":80.0}"#.to_string()),
+    ];
+    let path = dir.path().join("bad.onnx");
+    std::fs::write(&path, encode(&g.finish(&[1, 3, 256, 512], &meta, ""))).unwrap();
+    match EvalModule::load(&path) {
+        Err(SbError::Metadata { why, .. }) => assert!(why.contains("dstcalib.sb.camera_cloud"), "{why}"),
+        other => panic!("expected a metadata refusal, got {:?}", other.err()),
+    }
+}
+
+/// The module dstcalib ships loads from inside the binary and reads its own metadata
+/// (bug caught: a shipped file the runtime cannot take, found only on a user's machine).
+#[test]
+fn the_shipped_module_loads() {
+    let m = EvalModule::shipped().unwrap();
+    assert_eq!((m.virtual_camera.width, m.virtual_camera.height), (512, 256));
+    assert!(m.camera_cloud.q_stride >= 1);
+    assert!(m.path.display().to_string().starts_with("shipped:"));
+}

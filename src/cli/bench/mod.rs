@@ -193,7 +193,8 @@ fn print_table(m: &Map<String, Value>) {
     for (label, k, budget) in [
         ("depth: PyDNet 192x640 (network)", "depth_pydnet", "tract <= 1.2x onnxruntime"),
         ("depth: Depth Anything V2-S arch", "depth_dav2s", ""),
-        ("SB network (architecture)", "sb", "< 20 ms, <= 1.2x"),
+        ("SB network (shipped / --sb-model)", "sb", "< 20 ms, <= 1.2x"),
+        ("SB architecture sketch (random)", "sb_arch", ""),
     ] {
         let (t, o) = (f(&format!("{k}_ms")), f(&format!("{k}_ort_ms")));
         let r = t.zip(o).map(|(t, o)| format!("{:.2}x", t / o)).unwrap_or("-".into());

@@ -132,10 +132,16 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
             notes.push(format!("sb is the trained evaluation module {}; depth_dav2s the architecture with random weights (tools/onnx_models.py)", m.display()));
         }
         None => {
-            nets.push(Net { key: "sb", path: sb.clone(), shape: vec![1, 3, 256, 512] });
+            // The shipped module, written out so onnxruntime reads the same bytes.
+            let shipped = dir.join("sb_kitti_double.onnx");
+            std::fs::write(&shipped, dstcalib::shipped::SB_ONNX)
+                .with_context(|| format!("writing {}", shipped.display()))?;
+            nets.push(Net { key: "sb", path: shipped, shape: vec![1, 3, 256, 512] });
+            nets.push(Net { key: "sb_arch", path: sb.clone(), shape: vec![1, 3, 256, 512] });
             notes.push(
-                "sb and depth_dav2s are the architectures with random weights (tools/onnx_models.py; --sb-model times a \
-                 trained module); inference cost does not depend on the weights"
+                "sb is the shipped evaluation module (models/sb_kitti_double.onnx; --sb-model times another); sb_arch the \
+                 issue-8 architecture sketch and depth_dav2s Depth Anything V2-S, both with random weights \
+                 (tools/onnx_models.py)"
                     .into(),
             );
         }

@@ -14,7 +14,7 @@ pub struct DepthStageArgs {
 }
 
 pub fn depth(a: &DepthStageArgs) -> Result<()> {
-    let source = a.depth.open(a.seed)?;
+    let source = a.depth.open(a.seed, "the depth stage's camera stream")?;
     let simulated = matches!(source, dstcalib::depth::DepthSource::Simulated { .. });
     let mut stage = DepthStage::new(source);
     let node = IpcNode::for_process(&a.common.prefix, "depth", &a.common.rig)?;
