@@ -278,6 +278,12 @@ pub fn calibrate(
     Ok(report)
 }
 
+/// The coarse rotation search alone (what `--coarse` runs before the depth stages): the
+/// rotation it found with `init`'s camera centre, or None when it found nothing better.
+pub fn coarse_rotation(source: &dyn Source, frames: &[usize], init: &Se3) -> anyhow::Result<Option<Se3>> {
+    Ok(coarse_search(source, frames, init, &mut Vec::new())?.map(|c| c.found))
+}
+
 /// The depth-free edge-alignment score (higher = LiDAR edges on image edges) of `a` and of
 /// `b` on up to six frames spread over `frames`: the independent check of a result that
 /// did not come from the pose estimator (SB*).

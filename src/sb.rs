@@ -277,8 +277,12 @@ pub fn calibrate_pe_sb_star(
     opts: &crate::calibrate::CalibrateOptions,
     progress: impl FnMut(usize),
 ) -> anyhow::Result<PeSbStarReport> {
-    let sb_star = calibrate_sb(source, frames, init, depth, module, sb)?;
+    // Large initial errors: SB is trained within [±5°, ±0.5 m] of the truth, so the coarse
+    // rotation search runs first and SB* starts from its result.
+    let start = if opts.coarse_search { crate::calibrate::coarse_rotation(source, frames, init)? } else { None };
+    let sb_star = calibrate_sb(source, frames, start.as_ref().unwrap_or(init), depth, module, sb)?;
     let mut o = *opts;
+    o.coarse_search = false;
     o.pe.eva_prior = Some(crate::pose::EvaPrior { target: sb_star.estimate, weight: sb.prior_weight });
     let mut calibration = crate::calibrate::calibrate(source, frames, &sb_star.estimate, depth, &o, progress)?;
     // The report's start is the user's, not SB*'s (SB* is reported beside it).

@@ -103,7 +103,7 @@ fn bench_writes_every_figure_and_the_peers_agree() {
     ] {
         assert!(v.get(k).is_some(), "no {k} in {v:#}");
     }
-    for net in ["depth_pydnet", "depth_dav2s", "sb"] {
+    for net in ["depth_pydnet", "depth_dav2s", "depth_default", "sb"] {
         let t = v[format!("{net}_ms")].as_f64().unwrap();
         let o = v[format!("{net}_ort_ms")].as_f64().unwrap();
         let r = v[format!("{net}_tract_over_ort")].as_f64().unwrap();

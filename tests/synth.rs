@@ -119,6 +119,42 @@ fn dar_on_simulated_depth_meets_targets() {
     }
 }
 
+/// Robust DAR AbsRel limits of the shipped depth network on held-out worlds.
+const SHIPPED_DEPTH_LIMITS: [(&str, f64); 2] = [("kitti-left", 0.12), ("nuscenes-front", 0.15)];
+
+/// The shipped depth network (the default depth on synth: sources) on worlds it never saw
+/// (seed 9) of two of the rigs it trained on: DAR's held-in
+/// AbsRel at the reference stays at its card's figure (bug caught: an export with the wrong
+/// colour order, resize or output sign, a card that does not match the file, or a weaker
+/// retrained model shipped unnoticed). Over 30 frames (models/README.md): robust DAR 0.097 on
+/// kitti-left, 0.123 on nuscenes-front.
+#[test]
+fn the_shipped_depth_network_keeps_its_accuracy() {
+    use dstcalib::depth::DepthModel;
+    for (rig, limit) in SHIPPED_DEPTH_LIMITS {
+        let src = SynthSource::open(&format!("{rig},seed=9"), None).unwrap();
+        let mut depth = DepthSource::Model(Box::new(DepthModel::shipped().unwrap()));
+        let mut eval = DarEvaluator::new(DarConfig::default());
+        let mut rel = RelativeDepth::default();
+        for i in (0..10).map(|i| i * 3) {
+            let f = src.frame(i).unwrap();
+            depth.relative_depth(i, &f.image, f.synthetic.as_ref(), &mut rel).unwrap();
+            let gt = f.reference.as_ref().unwrap().camera_from_lidar;
+            eval.add_frame(&f.name, &f.points, &rel, &f.camera, &gt, &gt);
+        }
+        let (at_ref, _, _) = eval.finish();
+        eprintln!(
+            "{rig}: DAR {:.4}, robust {:.4}, least squares {:.4}",
+            at_ref.dar.abs_rel, at_ref.dar_robust.abs_rel, at_ref.affine.abs_rel
+        );
+        assert!(
+            at_ref.dar_robust.abs_rel < limit,
+            "{rig}: robust DAR AbsRel {} (limit {limit})",
+            at_ref.dar_robust.abs_rel
+        );
+    }
+}
+
 /// `synth` writes a folder the KITTI reader reads unchanged, with the exact depth beside it,
 /// and `dar-eval --depth simulated` runs on it.
 #[test]

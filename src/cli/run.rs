@@ -22,7 +22,7 @@ pub struct RunArgs {
     /// Relative depth: `shipped` (the depth network dstcalib ships for the synthetic world, run
     /// on tract), `simulated[:PRESET]` (the synthetic world's simulated monocular depth), or a
     /// network with --depth-model.
-    #[arg(long, default_value = "simulated:good")]
+    #[arg(long, default_value = "shipped")]
     pub depth: String,
     #[arg(long)]
     pub depth_model: Option<PathBuf>,

@@ -142,6 +142,15 @@ fn softplus(x: &Tensor) -> candle_core::Result<Tensor> {
 /// least squares (s, t in closed form, differentiable), then the mean absolute residual.
 /// `pred` and `target` are (B, N).
 pub fn ssi_loss(pred: &Tensor, target: &Tensor) -> candle_core::Result<Tensor> {
+    let (s, t) = ssi_alignment(pred, target)?;
+    let aligned = pred.broadcast_mul(&s)?.broadcast_add(&t)?;
+    (aligned - target)?.abs()?.mean_all()
+}
+
+/// The least-squares scale s and shift t (each (B, 1)) with s pred + t ≈ target per image.
+/// The loss does not care for the sign of s: a network may learn disparity upside down, and
+/// its card must then say `sign = -1` ([`learned_sign`]).
+pub fn ssi_alignment(pred: &Tensor, target: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
     let n = pred.dim(1)? as f64;
     let sp = pred.sum_keepdim(D::Minus1)?;
     let sg = target.sum_keepdim(D::Minus1)?;
@@ -151,8 +160,25 @@ pub fn ssi_loss(pred: &Tensor, target: &Tensor) -> candle_core::Result<Tensor> {
     let den = (((&spp * n)? - sp.sqr()?)? + 1e-6)?;
     let s = (num / den)?;
     let t = ((sg - (&s * &sp)?)? / n)?;
-    let aligned = pred.broadcast_mul(&s)?.broadcast_add(&t)?;
-    (aligned - target)?.abs()?.mean_all()
+    Ok((s, t))
+}
+
+/// The sign of the network's output against disparity over up to 32 samples (the sign of
+/// the mean least-squares scale): +1 when it rises with disparity, -1 when it learned it
+/// upside down (the first trained model did: DAR's AbsRel 3.3 with the wrong sign, 0.108
+/// with the right one).
+pub fn learned_sign(net: &DepthNet, samples: &[DepthSample]) -> Result<f32> {
+    let (w, h) = (net.config.width, net.config.height);
+    let mut total = 0f32;
+    for chunk in samples.chunks(8).take(4) {
+        let x: Vec<f32> = chunk.iter().flat_map(|s| s.input.iter().copied()).collect();
+        let y: Vec<f32> = chunk.iter().flat_map(|s| s.target.iter().copied()).collect();
+        let x = Tensor::from_vec(x, (chunk.len(), 3, h, w), &Device::Cpu)?;
+        let y = Tensor::from_vec(y, (chunk.len(), w * h), &Device::Cpu)?;
+        let (s, _) = ssi_alignment(&net.forward(&x)?.flatten_from(1)?, &y)?;
+        total += s.sum_all()?.to_scalar::<f32>()?;
+    }
+    Ok(if total < 0.0 { -1.0 } else { 1.0 })
 }
 
 /// One training image: the network input and the target disparity at the network's size
@@ -245,6 +271,13 @@ pub struct DepthTrainState {
     pub seconds: f64,
     /// (step, mean loss over the last 20 steps).
     pub history: Vec<(usize, f32)>,
+    /// The output's sign against disparity (the card's `output.sign`), from [`learned_sign`].
+    #[serde(default = "plus_one")]
+    pub output_sign: f32,
+}
+
+fn plus_one() -> f32 {
+    1.0
 }
 
 /// Trains from scratch and writes `model.safetensors` and `state.json` into `out`.
@@ -277,6 +310,7 @@ pub fn train_depth(
         step: 0,
         seconds: 0.0,
         history: Vec::new(),
+        output_sign: 1.0,
     };
     let (mut acc, mut acc_n) = (0f32, 0usize);
     for step in 0..steps {
@@ -300,6 +334,7 @@ pub fn train_depth(
         on_step(state.step, l);
     }
     state.seconds = started.elapsed().as_secs_f64();
+    state.output_sign = learned_sign(&net, samples)?;
     vm.save(out.join("model.safetensors"))
         .with_context(|| format!("writing {}", out.join("model.safetensors").display()))?;
     dstcalib::checkpoint::write_atomic(&out.join("state.json"), serde_json::to_string_pretty(&state)?.as_bytes())?;
@@ -333,7 +368,9 @@ pub fn export_depth(net: &DepthNet, state: &DepthTrainState, onnx: &Path) -> Res
     dstcalib::checkpoint::write_atomic(onnx, &encode(&model)).with_context(|| format!("writing {}", onnx.display()))?;
     let stem = onnx.file_stem().and_then(|s| s.to_str()).unwrap_or("depth");
     let name = onnx.file_name().and_then(|s| s.to_str()).unwrap_or("depth.onnx");
-    let card = toml::to_string(&c.card(stem, name))?;
+    let mut card = c.card(stem, name);
+    card.output.sign = state.output_sign;
+    let card = toml::to_string(&card)?;
     let card_path = onnx.with_file_name(format!("{stem}.card.toml"));
     dstcalib::checkpoint::write_atomic(&card_path, card.as_bytes())
         .with_context(|| format!("writing {}", card_path.display()))?;

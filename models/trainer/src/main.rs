@@ -201,9 +201,18 @@ fn main() -> Result<()> {
             println!("trained {} steps in {:.0} s: loss {first:.4} -> {last:.4}", state.step, state.seconds);
         }
         Command::DepthExport { checkpoint, out } => {
-            let (state, net) = dstcalib_trainer::depthnet::load_depth(&checkpoint)?;
+            use dstcalib_trainer::depthnet::{learned_sign, load_samples};
+            let (mut state, net) = dstcalib_trainer::depthnet::load_depth(&checkpoint)?;
+            // The output's sign against disparity, measured again on a few training frames
+            // (checkpoints written before the state recorded it say +1 whatever was learned).
+            let samples = load_samples(&state.sources[..state.sources.len().min(2)], 4, &state.config, || {})?;
+            let sign = learned_sign(&net, &samples)?;
+            if sign != state.output_sign {
+                eprintln!("depth-export: the output falls with disparity: the card says sign = {sign}");
+            }
+            state.output_sign = sign;
             dstcalib_trainer::depthnet::export_depth(&net, &state, &out)?;
-            println!("wrote {} and its card", out.display());
+            println!("wrote {} and its card (output sign {sign})", out.display());
         }
         Command::Export { checkpoint, out } => {
             let (state, _vm, net) = load_checkpoint(&checkpoint)?;

@@ -61,6 +61,22 @@ fn ssi_loss_ignores_scale_and_shift() {
     assert!(ssi_loss(&t(&q), &t(&g)).unwrap().to_scalar::<f32>().unwrap() > 0.05);
 }
 
+/// The card's sign follows the scale the loss aligned the output with: a network that learned
+/// disparity upside down (the loss cannot tell) gets `sign = -1` (bug caught: the first
+/// trained model shipped with +1 and DAR's AbsRel was 3.3 instead of 0.11).
+#[test]
+fn the_alignment_scale_keeps_its_sign() {
+    use dstcalib_trainer::depthnet::ssi_alignment;
+    let g: Vec<f32> = (0..50).map(|i| 0.2 + (i as f32 * 0.37).sin().abs()).collect();
+    let t = |v: &[f32]| Tensor::from_slice(v, (1, v.len()), &Device::Cpu).unwrap();
+    for (scale, want) in [(2.5f32, 1.0f32), (-0.8, -1.0)] {
+        let p: Vec<f32> = g.iter().map(|v| scale * v + 4.0).collect();
+        let (s, _) = ssi_alignment(&t(&p), &t(&g)).unwrap();
+        let s: f32 = s.flatten_all().unwrap().to_vec1::<f32>().unwrap()[0];
+        assert!((s - 1.0 / scale).abs() < 1e-3 && s.signum() == want, "{scale}: {s}");
+    }
+}
+
 /// 60 steps on 3 frames lower the loss (catches gradients not reaching the decoder).
 #[test]
 fn a_few_depth_steps_lower_the_loss() {

@@ -193,6 +193,7 @@ fn print_table(m: &Map<String, Value>) {
     for (label, k, budget) in [
         ("depth: PyDNet 192x640 (network)", "depth_pydnet", "tract <= 1.2x onnxruntime"),
         ("depth: Depth Anything V2-S arch", "depth_dav2s", ""),
+        ("depth: shipped synthetic 96x320", "depth_default", ""),
         ("SB network (shipped / --sb-model)", "sb", "< 20 ms, <= 1.2x"),
         ("SB architecture sketch (random)", "sb_arch", ""),
     ] {
@@ -204,7 +205,7 @@ fn print_table(m: &Map<String, Value>) {
     for (label, k, budget) in [
         ("depth stage: PyDNet, 1242x375 in/out", "depth_pydnet_stage_ms", ""),
         ("depth stage: DAv2-S arch, 1242x375", "depth_dav2s_stage_ms", ""),
-        ("depth stage: embedded default", "depth_default_ms", ""),
+        ("depth stage: embedded default", "depth_default_stage_ms", ""),
         ("DAR (robust, refine stage)", "dar_ms", "< 5 ms"),
         ("camera depth cloud Q (infer)", "cloud_ms", ""),
         ("difference map (LDP + CDP + D)", "diffmap_ms", "< 3 ms"),

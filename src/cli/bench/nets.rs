@@ -146,7 +146,12 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
             );
         }
     }
-    notes.push("depth_default is the embedded default's depth, simulated:good (no depth network ships yet, issue 5): no onnxruntime peer".into());
+    // The embedded default's depth network, written out so onnxruntime reads the same bytes.
+    let shipped_depth = dir.join("depth_synth.onnx");
+    std::fs::write(&shipped_depth, dstcalib::shipped::DEPTH_ONNX)
+        .with_context(|| format!("writing {}", shipped_depth.display()))?;
+    nets.push(Net { key: "depth_default", path: shipped_depth, shape: vec![1, 3, 96, 320] });
+    notes.push("depth_default is the shipped synthetic-world depth network (models/depth_synth.onnx, 320x96); depth_default_stage_ms the depth stage with it on a 1242x375 frame".into());
     let peer = if a.no_ort {
         None
     } else {
@@ -167,7 +172,6 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
             out.insert(format!("{}_ort_ms", net.key), Value::Null);
         }
     }
-    out.insert("depth_default_ort_ms".into(), Value::Null);
 
     // The depth stage as the pipeline runs it, on a synthetic KITTI-sized image.
     let source = dstcalib::sources::open_source("synth:kitti-left,frames=1", None)?;

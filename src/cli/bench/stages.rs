@@ -32,7 +32,7 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     let source = dstcalib::sources::open_source(&format!("synth:kitti-left,frames={frames}"), None)?;
     let mut opts = CalibrateOptions::default();
     opts.pe.threads = threads;
-    let mut depth = DepthStage::new(DepthSource::simulated("simulated:good", 0)?);
+    let mut depth = DepthStage::new(DepthSource::Model(Box::new(dstcalib::depth::DepthModel::shipped()?)));
     let mut refine = RefineStage::new(DarConfig::default());
     let mut infer = InferStage::new(opts.infer_config());
     let vc = PinholeCamera::virtual_camera();
@@ -87,7 +87,7 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     bar.finish_and_clear();
     let mut out = Map::new();
     for (key, v) in [
-        ("depth_default_ms", &mut t_depth),
+        ("depth_default_stage_ms", &mut t_depth),
         ("dar_ms", &mut t_dar),
         ("cloud_ms", &mut t_cloud),
         ("diffmap_ms", &mut t_diff),
@@ -98,7 +98,7 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
         out.insert(key.into(), json!(m));
         out.insert(key.replace("_ms", "_p90_ms"), json!(p90));
     }
-    out.insert("depth_default".into(), json!("simulated:good"));
+    out.insert("depth_default".into(), json!(dstcalib::shipped::DEPTH_NAME));
 
     // The window: the pose estimator over all frames, then per-frame refinements from its
     // result (what the average stage does), then the top-x average.
