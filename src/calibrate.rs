@@ -284,17 +284,17 @@ pub fn coarse_rotation(source: &dyn Source, frames: &[usize], init: &Se3) -> any
     Ok(coarse_search(source, frames, init, &mut Vec::new())?.map(|c| c.found))
 }
 
-/// The depth-free edge-alignment score (higher = LiDAR edges on image edges) of `a` and of
-/// `b` on up to six frames spread over `frames`: the independent check of a result that
-/// did not come from the pose estimator (SB*).
-pub fn edge_check(source: &dyn Source, frames: &[usize], a: &Se3, b: &Se3) -> anyhow::Result<(f64, f64)> {
+/// The depth-free edge-alignment scores (higher = LiDAR edges on image edges) of `a` and of
+/// `b` on `checks`: the independent check of a result that did not come from the pose
+/// estimator (SB*, whose report carries the check frames of its window).
+pub fn edge_check(checks: &[CheckFrame], a: &Se3, b: &Se3) -> (f64, f64) {
+    (edge_score(checks, a).unwrap_or(f64::NAN), edge_score(checks, b).unwrap_or(f64::NAN))
+}
+
+/// The frames of `frames` the depth-free checks score: up to six, spread over the window.
+pub fn check_frame_indices(frames: &[usize]) -> Vec<usize> {
     let n = frames.len().min(COARSE_SEARCH_FRAMES);
-    let mut checks = Vec::with_capacity(n);
-    for k in 0..n {
-        let f = SensorFrame::load(source, frames[k * frames.len() / n])?;
-        checks.push(CheckFrame::new(&f.points, &f.image, &f.camera));
-    }
-    Ok((edge_score(&checks, a).unwrap_or(f64::NAN), edge_score(&checks, b).unwrap_or(f64::NAN)))
+    (0..n).map(|k| frames[k * frames.len() / n]).collect()
 }
 
 /// Frames the coarse search scores, spread over the window.
@@ -360,10 +360,9 @@ fn coarse_search(
     loaded: &mut Vec<SensorFrame>,
 ) -> anyhow::Result<Option<CoarseRun>> {
     let t = std::time::Instant::now();
-    let n = frames.len().min(COARSE_SEARCH_FRAMES);
-    let mut checks = Vec::with_capacity(n);
-    for k in 0..n {
-        let f = SensorFrame::load(source, frames[k * frames.len() / n])?;
+    let mut checks = Vec::new();
+    for i in check_frame_indices(frames) {
+        let f = SensorFrame::load(source, i)?;
         checks.push(CheckFrame::new(&f.points, &f.image, &f.camera));
         loaded.push(f);
     }

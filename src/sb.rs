@@ -176,7 +176,6 @@ impl EvalModule {
 }
 
 /// What SB or SB* found over a window.
-#[derive(Debug, Clone)]
 pub struct SbReport {
     pub estimate: Se3,
     /// Each frame's SB estimate and its self-consistency score.
@@ -186,6 +185,11 @@ pub struct SbReport {
     /// Frames the front stages could not prepare (no camera depth).
     pub skipped: usize,
     pub seconds: f64,
+    /// The recording's reference extrinsic, where it has one (from the first frame).
+    pub reference: Option<Se3>,
+    /// The depth-free check frames of the window ([`crate::calibrate::check_frame_indices`]),
+    /// built while the frames were loaded, for [`crate::calibrate::edge_check`].
+    pub checks: Vec<crate::pose::CheckFrame>,
 }
 
 /// How the learned pathways run the module.
@@ -217,16 +221,22 @@ pub fn calibrate_sb(
     module: &mut EvalModule,
     sb: &SbOptions,
 ) -> anyhow::Result<SbReport> {
-    let (iterations, keep_fraction) = (sb.iterations, sb.keep_fraction);
-    use crate::calibrate::{front_stages, SensorFrame};
+    use crate::calibrate::{check_frame_indices, front_stages, SensorFrame};
     use crate::stages::{DepthStage, InferStage, RefineStage};
+    let (iterations, keep_fraction) = (sb.iterations, sb.keep_fraction);
     let start = std::time::Instant::now();
+    let check_at = check_frame_indices(frames);
+    let (mut checks, mut reference) = (Vec::new(), None);
     let mut depth = DepthStage::new(depth);
     let mut refine = RefineStage::new(crate::dar::DarConfig::default());
     let mut infer = InferStage::new(module.camera_cloud);
     let (mut per_frame, mut skipped) = (Vec::new(), 0);
     for &i in frames {
         let f = SensorFrame::load(source, i)?;
+        reference = reference.or(f.reference);
+        if check_at.contains(&i) {
+            checks.push(crate::pose::CheckFrame::new(&f.points, &f.image, &f.camera));
+        }
         let q = match front_stages(&f, init, &mut depth, &mut refine, &mut infer).map(|c| c.cloud) {
             Ok(Ok(q)) if !q.is_empty() => q,
             Ok(Ok(_)) => {
@@ -254,7 +264,7 @@ pub fn calibrate_sb(
     }
     let averaged = (per_frame.len() > 1).then(|| average(&per_frame, keep_fraction, Weighting::Score)).flatten();
     let estimate = averaged.as_ref().map_or(per_frame[0].camera_from_lidar, |a| a.camera_from_lidar);
-    Ok(SbReport { estimate, per_frame, averaged, skipped, seconds: start.elapsed().as_secs_f64() })
+    Ok(SbReport { estimate, per_frame, averaged, skipped, seconds: start.elapsed().as_secs_f64(), reference, checks })
 }
 
 /// What PE+SB* found: SB* over the window, then the pose estimator started at SB*'s result
@@ -287,9 +297,6 @@ pub fn calibrate_pe_sb_star(
     let mut calibration = crate::calibrate::calibrate(source, frames, &sb_star.estimate, depth, &o, progress)?;
     // The report's start is the user's, not SB*'s (SB* is reported beside it).
     calibration.initial_camera_from_lidar = init.into();
-    calibration.initial_error_vs_reference = calibration
-        .initial_error_vs_reference
-        .and(source.frame(frames[0]).ok().and_then(|f| f.reference))
-        .map(|r| crate::metrics::extrinsic_error(init, &r.camera_from_lidar));
+    calibration.initial_error_vs_reference = sb_star.reference.map(|r| crate::metrics::extrinsic_error(init, &r));
     Ok(PeSbStarReport { sb_star, calibration })
 }

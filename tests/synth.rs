@@ -90,6 +90,30 @@ fn simulated_depth_presets_stay_in_their_bands() {
     }
 }
 
+/// DAR against the baselines on `frames` of `src` with `depth`, fitted and scored at the
+/// reference extrinsic (printed under `label`).
+fn dar_at_the_reference(
+    src: &SynthSource,
+    depth: &mut DepthSource,
+    frames: &[usize],
+    label: &str,
+) -> dstcalib::dar_eval::ConditionResult {
+    let mut eval = DarEvaluator::new(DarConfig::default());
+    let mut rel = RelativeDepth::default();
+    for &i in frames {
+        let f = src.frame(i).unwrap();
+        depth.relative_depth(i, &f.image, f.synthetic.as_ref(), &mut rel).unwrap();
+        let gt = f.reference.as_ref().unwrap().camera_from_lidar;
+        eval.add_frame(&f.name, &f.points, &rel, &f.camera, &gt, &gt);
+    }
+    let (at_ref, _, _) = eval.finish();
+    eprintln!(
+        "{label}: DAR {:.4}, robust {:.4}, least squares {:.4}",
+        at_ref.dar.abs_rel, at_ref.dar_robust.abs_rel, at_ref.affine.abs_rel
+    );
+    at_ref
+}
+
 /// At the ground truth, DAR on `ideal` reaches AbsRel < 0.02 and on `good` <= 0.10.
 #[test]
 fn dar_on_simulated_depth_meets_targets() {
@@ -101,19 +125,7 @@ fn dar_on_simulated_depth_meets_targets() {
         [("ideal", 0.02, vec![0, 5, 10, 15, 20]), ("good", 0.10, (0..10).map(|i| i * 3).collect())]
     {
         let mut depth = DepthSource::simulated(&format!("simulated:{preset}"), 3).unwrap();
-        let mut eval = DarEvaluator::new(DarConfig::default());
-        let mut rel = RelativeDepth::default();
-        for i in frames {
-            let f = src.frame(i).unwrap();
-            depth.relative_depth(i, &f.image, f.synthetic.as_ref(), &mut rel).unwrap();
-            let gt = f.reference.as_ref().unwrap().camera_from_lidar;
-            eval.add_frame(&f.name, &f.points, &rel, &f.camera, &gt, &gt);
-        }
-        let (at_ref, _, _) = eval.finish();
-        eprintln!(
-            "{preset}: DAR {:.4}, robust {:.4}, least squares {:.4}",
-            at_ref.dar.abs_rel, at_ref.dar_robust.abs_rel, at_ref.affine.abs_rel
-        );
+        let at_ref = dar_at_the_reference(&src, &mut depth, &frames, preset);
         assert!(at_ref.dar.abs_rel < limit, "{preset}: DAR AbsRel {}", at_ref.dar.abs_rel);
         assert!(at_ref.dar_robust.abs_rel < limit, "{preset}: robust AbsRel {}", at_ref.dar_robust.abs_rel);
     }
@@ -134,19 +146,8 @@ fn the_shipped_depth_network_keeps_its_accuracy() {
     for (rig, limit) in SHIPPED_DEPTH_LIMITS {
         let src = SynthSource::open(&format!("{rig},seed=9"), None).unwrap();
         let mut depth = DepthSource::Model(Box::new(DepthModel::shipped().unwrap()));
-        let mut eval = DarEvaluator::new(DarConfig::default());
-        let mut rel = RelativeDepth::default();
-        for i in (0..10).map(|i| i * 3) {
-            let f = src.frame(i).unwrap();
-            depth.relative_depth(i, &f.image, f.synthetic.as_ref(), &mut rel).unwrap();
-            let gt = f.reference.as_ref().unwrap().camera_from_lidar;
-            eval.add_frame(&f.name, &f.points, &rel, &f.camera, &gt, &gt);
-        }
-        let (at_ref, _, _) = eval.finish();
-        eprintln!(
-            "{rig}: DAR {:.4}, robust {:.4}, least squares {:.4}",
-            at_ref.dar.abs_rel, at_ref.dar_robust.abs_rel, at_ref.affine.abs_rel
-        );
+        let frames: Vec<usize> = (0..10).map(|i| i * 3).collect();
+        let at_ref = dar_at_the_reference(&src, &mut depth, &frames, rig);
         assert!(
             at_ref.dar_robust.abs_rel < limit,
             "{rig}: robust DAR AbsRel {} (limit {limit})",

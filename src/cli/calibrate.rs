@@ -256,7 +256,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
         (Some(m), _) => {
             bar.set_message("(SB on each frame)");
             let sb = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &init, &mut depth, m, &sb_opts)?;
-            let edges = dstcalib::calibrate::edge_check(source.as_ref(), &frames, &init, &sb.estimate)?;
+            let edges = dstcalib::calibrate::edge_check(&sb.checks, &init, &sb.estimate);
             (sb_star_report(&args.source, &depth, &first, &init, &sb, edges), Some(sb))
         }
     };
