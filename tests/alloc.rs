@@ -96,8 +96,8 @@ fn the_difference_map_path_does_not_allocate_once_warm() {
     }
 }
 
-/// Catches: new per-frame allocations in refine (robust DAR) or infer. Today: refine's folds,
-/// maps and its owned metric-depth output; infer's owned cloud.
+/// Catches: new per-frame allocations in refine (robust DAR) or infer. Today: refine's maps
+/// and its owned metric-depth output; infer's owned cloud.
 #[test]
 fn refine_and_infer_allocate_no_more_than_today_per_frame() {
     let p = prepared(3);
@@ -127,8 +127,9 @@ fn refine_and_infer_allocate_no_more_than_today_per_frame() {
     assert!(worst.1 <= INFER_ALLOCS, "infer allocated {} times in a frame (limit {INFER_ALLOCS})", worst.1);
 }
 
-/// Measured on these frames (2026-12-14): robust DAR's five folds and their maps, the refit,
-/// and the metric-depth output.
-const REFINE_ALLOCS: usize = 62;
+/// Measured on these frames (2026-12-14): the maps robust DAR keeps (five folds' chains and
+/// the refit's, the blend's boxes) and the metric-depth output; its buffers live in the stage
+/// (`DarScratch`; 62 before they did).
+const REFINE_ALLOCS: usize = 8;
 /// The cloud (the stage's owned output), allocated once at its full size.
 const INFER_ALLOCS: usize = 1;

@@ -99,18 +99,16 @@ impl DepthMapping {
     }
 
     fn table(&self) -> Lut {
-        let mut base = [0.0f32; LUT_BINS + 1];
-        let mut slope = [0.0f32; LUT_BINS + 1];
+        let mut bins = [[0.0f32; 2]; LUT_BINS + 1];
         let mut prev = self.eval(0.0);
-        for i in 0..LUT_BINS {
+        for (i, bin) in bins.iter_mut().take(LUT_BINS).enumerate() {
             let next = self.eval((i + 1) as f32 / LUT_BINS as f32);
-            base[i] = prev;
-            slope[i] = next - prev;
+            *bin = [prev, next - prev];
             prev = next;
         }
         // x = 1 exactly lands in the last bin's end: base = f(1), slope 0.
-        base[LUT_BINS] = prev;
-        Lut { base, slope }
+        bins[LUT_BINS] = [prev, 0.0];
+        Lut { bins }
     }
 
     /// Mean |f(x) - y| / y over anchors (AbsRel on anchors).
@@ -124,19 +122,23 @@ impl DepthMapping {
 
 const LUT_BINS: usize = 4096;
 
-/// The map tabulated at 4097 knots: value and slope per bin.
+/// The map tabulated at 4097 knots: value and slope per bin, side by side (one cache line
+/// holds both for eight bins; the image's neighbouring pixels mostly share bins).
 struct Lut {
-    base: [f32; LUT_BINS + 1],
-    slope: [f32; LUT_BINS + 1],
+    bins: [[f32; 2]; LUT_BINS + 1],
 }
 
 impl Lut {
     #[inline(always)]
     fn lookup(&self, x: f32) -> f32 {
-        // NaN.clamp is NaN, and NaN as usize is 0: the select below zeroes it.
+        // NaN.clamp is NaN, and NaN as i32 is 0: the select below zeroes it. The index goes
+        // through i32 (f32 -> u64 has no single instruction before AVX-512; f32 -> i32 has:
+        // the refine stage went 6.3 -> 5.8 ms with it). An AVX2 version with gathers was 5 %
+        // faster still on this Intel (its gathers are slow), not worth its unsafe code.
         let f = (x * LUT_BINS as f32).clamp(0.0, LUT_BINS as f32);
-        let i = (f as usize).min(LUT_BINS);
-        let v = self.base[i] + self.slope[i] * (f - i as f32);
+        let i = (f as i32 as usize).min(LUT_BINS);
+        let [base, slope] = self.bins[i];
+        let v = base + slope * (f - i as f32);
         if x.is_nan() {
             0.0
         } else {
@@ -180,17 +182,34 @@ pub fn collect_anchors(relative: &[f32], ldp: &ZBuffer, keep: impl Fn(u32) -> bo
 /// DAR Stage I: coverage-aware thinning into `bins` equal bins of the d^C range. Output is
 /// sorted by x.
 pub fn thin_stage1(anchors: &[Anchor], bins: usize, out: &mut Vec<Anchor>) {
+    thin_stage1_with(anchors, bins, &mut Stage1Scratch::default(), out);
+}
+
+/// Reusable buffers of Stage I (per anchor: its bin; per bin: sums, line, best anchor).
+#[derive(Debug, Default, Clone)]
+pub(crate) struct Stage1Scratch {
+    bin: Vec<u32>,
+    sums: Vec<[f64; 5]>,
+    lines: Vec<(f64, f64)>,
+    best: Vec<(f64, Option<Anchor>)>,
+}
+
+pub(crate) fn thin_stage1_with(anchors: &[Anchor], bins: usize, scratch: &mut Stage1Scratch, out: &mut Vec<Anchor>) {
     out.clear();
     if anchors.is_empty() || bins == 0 {
         return;
     }
     let (lo, hi) = anchors.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), a| (lo.min(a.x), hi.max(a.x)));
     let width = (hi - lo) / bins as f32;
-    let bin_of = |x: f32| if width > 0.0 { (((x - lo) / width) as usize).min(bins - 1) } else { 0 };
+    let bin_of = |x: f32| if width > 0.0 { (((x - lo) / width) as i32 as usize).min(bins - 1) } else { 0 };
+    let Stage1Scratch { bin, sums, lines, best } = scratch;
     // Per bin: n, Σx, Σy, Σxx, Σxy (first pass), then the closest anchor (second pass).
-    let mut sums = vec![[0.0f64; 5]; bins];
-    for a in anchors {
-        let s = &mut sums[bin_of(a.x)];
+    bin.clear();
+    bin.extend(anchors.iter().map(|a| bin_of(a.x) as u32));
+    sums.clear();
+    sums.resize(bins, [0.0; 5]);
+    for (a, &b) in anchors.iter().zip(bin.iter()) {
+        let s = &mut sums[b as usize];
         let (x, y) = (f64::from(a.x), f64::from(a.y));
         s[0] += 1.0;
         s[1] += x;
@@ -198,32 +217,48 @@ pub fn thin_stage1(anchors: &[Anchor], bins: usize, out: &mut Vec<Anchor>) {
         s[3] += x * x;
         s[4] += x * y;
     }
-    let lines: Vec<(f64, f64)> = sums
-        .iter()
-        .map(|s| {
-            let n = s[0];
-            if n == 0.0 {
-                return (0.0, 0.0);
-            }
-            let var = s[3] - s[1] * s[1] / n;
-            if var <= 1e-18 * n {
-                (0.0, s[2] / n)
-            } else {
-                let a = (s[4] - s[1] * s[2] / n) / var;
-                (a, (s[2] - a * s[1]) / n)
-            }
-        })
-        .collect();
-    let mut best: Vec<Option<(f64, Anchor)>> = vec![None; bins];
-    for a in anchors {
-        let b = bin_of(a.x);
-        let (slope, icpt) = lines[b];
+    lines.clear();
+    lines.extend(sums.iter().map(|s| {
+        let n = s[0];
+        if n == 0.0 {
+            return (0.0, 0.0);
+        }
+        let var = s[3] - s[1] * s[1] / n;
+        if var <= 1e-18 * n {
+            (0.0, s[2] / n)
+        } else {
+            let a = (s[4] - s[1] * s[2] / n) / var;
+            (a, (s[2] - a * s[1]) / n)
+        }
+    }));
+    // Per bin: the smallest residual and the anchor that has it (ties: the lower pixel).
+    best.clear();
+    best.resize(bins, (f64::INFINITY, None));
+    for (a, &b) in anchors.iter().zip(bin.iter()) {
+        let (slope, icpt) = lines[b as usize];
         let r = (f64::from(a.y) - (slope * f64::from(a.x) + icpt)).abs();
-        if best[b].is_none_or(|(br, ba)| r < br || (r == br && a.pixel < ba.pixel)) {
-            best[b] = Some((r, *a));
+        let slot = &mut best[b as usize];
+        if r < slot.0 || slot.1.is_none_or(|ba| r == slot.0 && a.pixel < ba.pixel) {
+            *slot = (r, Some(*a));
         }
     }
-    out.extend(best.into_iter().flatten().map(|(_, a)| a));
+    out.extend(best.iter().filter_map(|&(_, a)| a));
+}
+
+/// Reusable buffers of a DAR fit, so that the refine stage's steady state allocates only the
+/// maps it keeps (robust DAR fits six times per frame).
+#[derive(Debug, Default, Clone)]
+pub struct DarScratch {
+    stage1: Stage1Scratch,
+    cands: Vec<Anchor>,
+    chain: Vec<usize>,
+    chain_dp: ChainScratch,
+    kept: Vec<usize>,
+    /// The robust mode's fold of each anchor and its training and held-out sets.
+    pub(crate) folds: Vec<u32>,
+    pub(crate) train: Vec<Anchor>,
+    pub(crate) held: Vec<Anchor>,
+    pub(crate) fold_sums: Vec<DisparitySums>,
 }
 
 /// What DAR did on a frame.
@@ -247,6 +282,16 @@ pub struct DarFit {
 
 /// Paper-exact DAR on raw anchors (METHOD §3, steps 2-5), with the exact chain DP.
 pub fn fit_dar(anchors: &[Anchor], config: &DarConfig) -> DarFit {
+    let mut fit = fit_dar_map(anchors, config, &mut DarScratch::default());
+    if let Some(m) = &fit.mapping {
+        fit.diagnostics.fit_abs_rel = m.abs_rel_on(anchors);
+    }
+    fit
+}
+
+/// [`fit_dar`] without the map's AbsRel on all anchors (a map evaluation per anchor; the
+/// robust mode's folds score their maps on the held-out anchors instead): `fit_abs_rel` is 0.
+pub(crate) fn fit_dar_map(anchors: &[Anchor], config: &DarConfig, scratch: &mut DarScratch) -> DarFit {
     let mut diag = DarDiagnostics { raw_anchors: anchors.len(), ..Default::default() };
     let degenerate = |mut diag: DarDiagnostics, reason| {
         diag.reason = Some(reason);
@@ -259,32 +304,31 @@ pub fn fit_dar(anchors: &[Anchor], config: &DarConfig) -> DarFit {
         return degenerate(diag, DegenerateReason::TooFewAnchors);
     }
     let t = config.target_anchors.max(2);
-    let mut cands = Vec::with_capacity(2 * t);
-    thin_stage1(anchors, 2 * t, &mut cands);
+    let DarScratch { stage1, cands, chain, chain_dp, kept, .. } = scratch;
+    thin_stage1_with(anchors, 2 * t, stage1, cands);
     diag.candidates = cands.len();
     if cands.len() < 2 {
         return degenerate(diag, DegenerateReason::SingleBin);
     }
-    let mut chain = Vec::with_capacity(cands.len());
-    longest_convex_chain(&cands, &mut ChainScratch::default(), &mut chain);
+    longest_convex_chain(cands, chain_dp, chain);
     diag.chain_length = chain.len();
     if chain.len() < 2 {
         return degenerate(diag, DegenerateReason::ChainTooShort);
     }
-    let kept = subsample_uniform_x(&cands, &chain, t);
+    subsample_uniform_x(cands, chain, t, kept);
     diag.kept_anchors = kept.len();
     let mapping = DepthMapping::Piecewise(kept.iter().map(|&i| (cands[i].x, cands[i].y)).collect());
-    diag.fit_abs_rel = mapping.abs_rel_on(anchors);
     DarFit { mapping: Some(mapping), diagnostics: diag }
 }
 
 /// Step 4: at most `t` chain points, spread uniformly in x, both end points kept.
-fn subsample_uniform_x(cands: &[Anchor], chain: &[usize], t: usize) -> Vec<usize> {
+fn subsample_uniform_x(cands: &[Anchor], chain: &[usize], t: usize, kept: &mut Vec<usize>) {
+    kept.clear();
     if chain.len() <= t {
-        return chain.to_vec();
+        kept.extend_from_slice(chain);
+        return;
     }
     let (x0, x1) = (cands[chain[0]].x, cands[chain[chain.len() - 1]].x);
-    let mut kept: Vec<usize> = Vec::with_capacity(t);
     let mut pos = 0;
     for k in 0..t {
         let target = x0 + (x1 - x0) * k as f32 / (t - 1) as f32;
@@ -299,40 +343,85 @@ fn subsample_uniform_x(cands: &[Anchor], chain: &[usize], t: usize) -> Vec<usize
         kept.push(chain[best]);
         pos = best + 1;
     }
-    kept
 }
 
 /// Baseline (a): least-squares scale + shift in disparity space, 1/y ≈ s (1 - x) + b.
 pub fn fit_disparity_lsq(anchors: &[Anchor]) -> Result<DepthMapping, DegenerateReason> {
-    if anchors.is_empty() {
-        return Err(DegenerateReason::NoLidarInView);
+    let mut sums = DisparitySums::default();
+    anchors.iter().for_each(|a| sums.add(a));
+    sums.fit()
+}
+
+/// The sufficient statistics of [`fit_disparity_lsq`]: additive, so the robust mode's folds
+/// get their training sets' sums as the whole minus the held-out fold.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct DisparitySums {
+    n: f64,
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+    min_m: f32,
+    max_m: f32,
+}
+
+impl Default for DisparitySums {
+    fn default() -> Self {
+        Self { n: 0.0, sx: 0.0, sy: 0.0, sxx: 0.0, sxy: 0.0, min_m: f32::INFINITY, max_m: 0.0 }
     }
-    if anchors.len() < 2 {
-        return Err(DegenerateReason::TooFewAnchors);
-    }
-    let (mut n, mut sx, mut sy, mut sxx, mut sxy) = (0.0f64, 0.0, 0.0, 0.0, 0.0);
-    let (mut min_m, mut max_m) = (f32::INFINITY, 0.0f32);
-    for a in anchors {
+}
+
+impl DisparitySums {
+    #[inline]
+    pub(crate) fn add(&mut self, a: &Anchor) {
         let x = 1.0 - f64::from(a.x);
         let y = 1.0 / f64::from(a.y);
-        n += 1.0;
-        sx += x;
-        sy += y;
-        sxx += x * x;
-        sxy += x * y;
-        min_m = min_m.min(a.y);
-        max_m = max_m.max(a.y);
+        self.n += 1.0;
+        self.sx += x;
+        self.sy += y;
+        self.sxx += x * x;
+        self.sxy += x * y;
+        self.min_m = self.min_m.min(a.y);
+        self.max_m = self.max_m.max(a.y);
     }
-    let var = sxx - sx * sx / n;
-    if var <= 1e-12 * n {
-        return Err(DegenerateReason::SingleBin);
+
+    /// The sums of all minus those of `part` (a subset); the depth range from `range`, the
+    /// sums of the remaining parts merged.
+    pub(crate) fn without(&self, part: &Self, range: (f32, f32)) -> Self {
+        Self {
+            n: self.n - part.n,
+            sx: self.sx - part.sx,
+            sy: self.sy - part.sy,
+            sxx: self.sxx - part.sxx,
+            sxy: self.sxy - part.sxy,
+            min_m: range.0,
+            max_m: range.1,
+        }
     }
-    let scale = (sxy - sx * sy / n) / var;
-    if scale <= 0.0 {
-        return Err(DegenerateReason::NonIncreasingFit);
+
+    pub(crate) fn range(&self) -> (f32, f32) {
+        (self.min_m, self.max_m)
     }
-    let shift = (sy - scale * sx) / n;
-    Ok(DepthMapping::Disparity { scale, shift, min_m, max_m })
+
+    pub(crate) fn fit(&self) -> Result<DepthMapping, DegenerateReason> {
+        let n = self.n;
+        if n < 0.5 {
+            return Err(DegenerateReason::NoLidarInView);
+        }
+        if n < 1.5 {
+            return Err(DegenerateReason::TooFewAnchors);
+        }
+        let var = self.sxx - self.sx * self.sx / n;
+        if var <= 1e-12 * n {
+            return Err(DegenerateReason::SingleBin);
+        }
+        let scale = (self.sxy - self.sx * self.sy / n) / var;
+        if scale <= 0.0 {
+            return Err(DegenerateReason::NonIncreasingFit);
+        }
+        let shift = (self.sy - scale * self.sx) / n;
+        Ok(DepthMapping::Disparity { scale, shift, min_m: self.min_m, max_m: self.max_m })
+    }
 }
 
 /// Baseline (b): median scaling, depth = (median y / median x) * x.

@@ -10,9 +10,9 @@ mod robust;
 pub use chain::{is_convex_chain, longest_convex_chain, longest_convex_chain_brute, paper_convex_chain, ChainScratch};
 pub use fit::{
     collect_anchors, fit_dar, fit_disparity_lsq, fit_median_scale, thin_stage1, DarConfig, DarDiagnostics, DarFit,
-    DegenerateReason, DepthMapping,
+    DarScratch, DegenerateReason, DepthMapping,
 };
-pub use robust::{fit_robust, RobustChoice, RobustFit, ROBUST_CHAIN_WEIGHTS};
+pub use robust::{fit_robust, fit_robust_with, RobustChoice, RobustFit, ROBUST_CHAIN_WEIGHTS};
 
 /// A raw anchor: camera relative depth `x` = d^C in [0, 1], LiDAR depth `y` in metres, and
 /// the pixel (row-major index) it came from.

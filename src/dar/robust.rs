@@ -1,7 +1,7 @@
 //! Robust DAR (METHOD §3, beyond): the per-frame choice between the convex chain, the
 //! least-squares disparity map and their blends by k-fold cross-validation on the anchors.
 
-use super::fit::{fit_dar, fit_disparity_lsq, DarConfig, DarDiagnostics, DegenerateReason, DepthMapping};
+use super::fit::{fit_dar_map, DarConfig, DarDiagnostics, DarScratch, DegenerateReason, DepthMapping, DisparitySums};
 use super::Anchor;
 use serde::{Deserialize, Serialize};
 
@@ -49,14 +49,31 @@ fn blend_of(chain: Option<DepthMapping>, lsq: Option<DepthMapping>, chain_weight
 /// candidate with the lowest held-out AbsRel is refitted on all anchors. Its held-out AbsRel
 /// is the frame's depth-quality score.
 pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
+    fit_robust_with(anchors, config, &mut DarScratch::default())
+}
+
+/// [`fit_robust`] with buffers kept between frames (the refine stage's).
+pub fn fit_robust_with(anchors: &[Anchor], config: &DarConfig, scratch: &mut DarScratch) -> RobustFit {
     let k = config.holdout_every.max(2);
     let n_cand = ROBUST_CHAIN_WEIGHTS.len();
     let mut err_sum = [0.0f64; 5];
     let mut err_n = [0usize; 5];
     let mut valid = [true; 5];
-    let mut train = Vec::with_capacity(anchors.len());
-    let mut held = Vec::with_capacity(anchors.len() / k as usize + 1);
-    let folds: Vec<u32> = anchors.iter().map(|a| splitmix(a.pixel) % k).collect();
+    let mut folds = std::mem::take(&mut scratch.folds);
+    let mut train = std::mem::take(&mut scratch.train);
+    let mut held = std::mem::take(&mut scratch.held);
+    folds.clear();
+    folds.extend(anchors.iter().map(|a| splitmix(a.pixel) % k));
+    // Least squares is a sum over anchors: each fold's training sums are the whole minus the
+    // fold's, from one pass (the depth range from the other folds' ranges).
+    let mut fold_sums = std::mem::take(&mut scratch.fold_sums);
+    fold_sums.clear();
+    fold_sums.resize(k as usize, DisparitySums::default());
+    let mut all_sums = DisparitySums::default();
+    for (a, &f) in anchors.iter().zip(&folds) {
+        fold_sums[f as usize].add(a);
+        all_sums.add(a);
+    }
     for fold in 0..k {
         train.clear();
         held.clear();
@@ -70,8 +87,15 @@ pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
         if held.is_empty() {
             continue;
         }
-        let chain = fit_dar(&train, config).mapping;
-        let lsq = fit_disparity_lsq(&train).ok();
+        let range = fold_sums.iter().enumerate().filter(|&(f, _)| f as u32 != fold).fold(
+            (f32::INFINITY, 0.0f32),
+            |(lo, hi), (_, s)| {
+                let (l, h) = s.range();
+                (lo.min(l), hi.max(h))
+            },
+        );
+        let chain = fit_dar_map(&train, config, scratch).mapping;
+        let lsq = all_sums.without(&fold_sums[fold as usize], range).fit().ok();
         // Each held anchor's depth under the chain and under least squares once; a blend's is
         // their weighted mean (exactly `DepthMapping::Blend::eval`), so the five candidates
         // cost two map evaluations per anchor, not eight.
@@ -112,7 +136,11 @@ pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
             .iter()
             .enumerate()
             .fold((usize::MAX, f64::INFINITY), |acc, (i, &s)| if s < acc.1 { (i, s) } else { acc });
-    let full_dar = fit_dar(anchors, config);
+    (scratch.folds, scratch.train, scratch.held, scratch.fold_sums) = (folds, train, held, fold_sums);
+    let mut full_dar = fit_dar_map(anchors, config, scratch);
+    if let Some(m) = &full_dar.mapping {
+        full_dar.diagnostics.fit_abs_rel = m.abs_rel_on(anchors);
+    }
     if best == usize::MAX {
         let reason = full_dar.diagnostics.reason.or(Some(DegenerateReason::TooFewAnchors));
         return RobustFit {
@@ -126,7 +154,7 @@ pub fn fit_robust(anchors: &[Anchor], config: &DarConfig) -> RobustFit {
         };
     }
     let w = ROBUST_CHAIN_WEIGHTS[best];
-    let mapping = blend_of(full_dar.mapping.clone(), fit_disparity_lsq(anchors).ok(), w);
+    let mapping = blend_of(full_dar.mapping.clone(), all_sums.fit().ok(), w);
     let choice = if w >= 1.0 {
         RobustChoice::Chain
     } else if w <= 0.0 {
@@ -157,6 +185,7 @@ pub(crate) fn splitmix(x: u32) -> u32 {
 mod tests {
     use super::*;
     use crate::dar::fit::tests::synthetic;
+    use crate::dar::{fit_dar, fit_disparity_lsq};
 
     /// The robust mode picks least squares when the chain is fooled by outliers, and the
     /// chain when the relation is convex but not an affine disparity.

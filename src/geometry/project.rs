@@ -88,12 +88,17 @@ impl ZBuffer {
 
     /// Iterates over non-empty pixels as (pixel index, depth, point index).
     pub fn iter_filled(&self) -> impl Iterator<Item = (usize, f32, u32)> + '_ {
+        // A projection fills a few percent of the pixels: skip 16 at a time where all are
+        // empty (the OR of their bits vectorises; depths are >= 0, so empty is all-zero bits).
+        const CHUNK: usize = 16;
         self.depth_m
-            .iter()
-            .zip(self.index.iter())
+            .chunks(CHUNK)
             .enumerate()
-            .filter(|(_, (d, _))| **d > 0.0)
-            .map(|(i, (d, idx))| (i, *d, *idx))
+            .filter(|(_, c)| c.iter().fold(0u32, |acc, d| acc | d.to_bits()) != 0)
+            .flat_map(move |(k, c)| {
+                let base = k * CHUNK;
+                c.iter().enumerate().filter(|(_, d)| **d > 0.0).map(move |(j, d)| (base + j, *d, self.index[base + j]))
+            })
     }
 }
 
@@ -129,7 +134,9 @@ impl PixelRounding {
     pub fn nearest(&self, x: f32, y: f32, inv_z: f32) -> Option<(usize, usize)> {
         let u = self.fx * x * inv_z + self.cx;
         let v = self.fy * y * inv_z + self.cy;
-        (u >= 0.0 && v >= 0.0 && u < self.w && v < self.h).then_some((u as usize, v as usize))
+        // Through i32: f32 -> u64 has no single instruction before AVX-512 (and u, v are
+        // below the image size here).
+        (u >= 0.0 && v >= 0.0 && u < self.w && v < self.h).then_some((u as i32 as usize, v as i32 as usize))
     }
 }
 
@@ -281,6 +288,24 @@ mod tests {
                 "projection {k} ({n} points) left stale pixels"
             );
         }
+    }
+
+    /// `iter_filled` (which skips empty runs of 16 pixels) lists exactly the pixels a plain
+    /// scan finds, in order, on a buffer whose size is not a multiple of 16 and whose filled
+    /// pixels sit at chunk borders and at the very end: catches a chunk's offset applied
+    /// wrongly or a short last chunk dropped.
+    #[test]
+    fn iter_filled_lists_every_filled_pixel_in_order() {
+        let mut zb = ZBuffer::new(37, 5);
+        let n = zb.depth_m.len();
+        for (k, pix) in [0usize, 15, 16, 17, 31, 32, 100, n - 2, n - 1].into_iter().enumerate() {
+            zb.depth_m[pix] = 1.0 + k as f32;
+            zb.index[pix] = 1000 + k as u32;
+        }
+        let plain: Vec<(usize, f32, u32)> =
+            (0..n).filter(|&i| zb.depth_m[i] > 0.0).map(|i| (i, zb.depth_m[i], zb.index[i])).collect();
+        assert_eq!(zb.iter_filled().collect::<Vec<_>>(), plain);
+        assert_eq!(plain.len(), 9);
     }
 
     /// Back-projecting a rendered depth image and projecting again gives the same image.

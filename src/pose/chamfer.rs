@@ -3,12 +3,18 @@
 
 use crate::geometry::{PinholeCamera, Se3};
 use ipc_schemas::PointXYZI;
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use kiddo::{Eytzinger, FlatVec, KdTree, SquaredEuclidean};
+
+/// The k-d tree of the pose estimator's clouds: kiddo's immutable tree with flat leaves of
+/// 32 points. Nearest-neighbour queries into a KITTI-sized Q were ~30 % faster than with
+/// kiddo's default `ImmutableKdTree` (arena leaves), build time the same
+/// (`cargo run --release --example push_timing`), results identical (exact search either way).
+pub type PointTree = KdTree<f32, u32, Eytzinger, FlatVec<f32, u32, 3, 32>, 3, 32>;
 
 /// One frame's camera depth cloud Q, with its k-d tree built once.
 pub struct CameraCloud {
     pub points: Vec<[f32; 3]>,
-    tree: ImmutableKdTree<f32, 3>,
+    tree: PointTree,
 }
 
 impl CameraCloud {
@@ -17,7 +23,7 @@ impl CameraCloud {
         if points.is_empty() {
             return None;
         }
-        let tree = ImmutableKdTree::new_from_slice(&points).ok()?;
+        let tree = PointTree::new_from_slice(&points).ok()?;
         Some(Self { points, tree })
     }
 
@@ -74,7 +80,7 @@ pub fn chamfer(p_hat: &[[f32; 3]], q: &CameraCloud, alpha: f64, beta: f64, trunc
     }
     let cap = truncate_m.map_or(f32::INFINITY, |t| t * t);
     let forward: f64 = p_hat.iter().map(|p| f64::from(q.nearest_sq(p).min(cap))).sum::<f64>() / p_hat.len() as f64;
-    let p_tree: ImmutableKdTree<f32, 3> = ImmutableKdTree::new_from_slice(p_hat).ok()?;
+    let p_tree = PointTree::new_from_slice(p_hat).ok()?;
     let backward: f64 = q
         .points
         .iter()
@@ -114,6 +120,25 @@ mod tests {
             let fast = chamfer(&p, &cloud, 0.5, 0.5, None).unwrap();
             let slow = chamfer_brute(&p, &q, 0.5, 0.5);
             assert!((fast - slow).abs() < 1e-6 * slow.max(1.0), "seed {seed}: {fast} vs {slow}");
+        }
+    }
+
+    /// A cloud with many identical points (more than a leaf holds) still builds and answers
+    /// exactly: catches a tree layout that refuses an unsplittable leaf (kiddo's array leaves
+    /// do: `UnsplittableBucket`), which would drop the frame from the estimator.
+    #[test]
+    fn the_point_tree_takes_duplicate_points() {
+        let mut q = vec![[1.0f32, 2.0, 3.0]; 200];
+        q.extend((0..500).map(|i| [i as f32 * 0.1, 0.0, 1.0]));
+        let cloud = CameraCloud::new(q.clone()).expect("a cloud with 200 duplicates builds");
+        for p in [[1.0f32, 2.0, 3.1], [7.33, 0.2, 1.0], [-4.0, 0.0, 0.0]] {
+            let (k, d) = cloud.nearest_one(&p);
+            let best =
+                q.iter().map(|x| (0..3).map(|i| (x[i] - p[i]).powi(2)).sum::<f32>()).fold(f32::INFINITY, f32::min);
+            assert!(
+                (d - best).abs() <= 1e-6 * best.max(1.0)
+                    && (d - (0..3).map(|i| (q[k][i] - p[i]).powi(2)).sum::<f32>()).abs() < 1e-5
+            );
         }
     }
 

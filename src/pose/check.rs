@@ -2,7 +2,7 @@
 //! edge-alignment score (LiDAR range discontinuities against image gradients) and mutual
 //! information between LiDAR reflectance and image intensity (Pandey et al.).
 
-use crate::geometry::{PinholeCamera, Se3};
+use crate::geometry::{PinholeCamera, PixelRounding, Se3};
 use ipc_schemas::PointXYZI;
 
 /// Per-frame data of the checks: the image's smoothed edge map and grey levels, and the
@@ -30,31 +30,37 @@ impl CheckFrame {
         camera: &PinholeCamera,
     ) -> Self {
         let (w, h) = (image.width() as usize, image.height() as usize);
-        let grey: Vec<u8> = image
-            .pixels()
+        let raw: &[u8] = image.as_raw();
+        let grey: Vec<u8> = raw[..3 * w * h]
+            .chunks_exact(3)
             .map(|p| ((u32::from(p[0]) * 77 + u32::from(p[1]) * 150 + u32::from(p[2]) * 29) >> 8) as u8)
             .collect();
         // Sobel magnitude, then two box blurs (radius 2) so the score is smooth in the pose.
+        // Row slices of known length, so the inner loop has no bounds checks and vectorises
+        // (the sums are of small integers: exact in f32 in any order).
         let mut edges = vec![0.0f32; w * h];
         for y in 1..h.saturating_sub(1) {
-            for x in 1..w.saturating_sub(1) {
-                let g =
-                    |dx: isize, dy: isize| f32::from(grey[(y as isize + dy) as usize * w + (x as isize + dx) as usize]);
-                let gx = g(1, -1) + 2.0 * g(1, 0) + g(1, 1) - g(-1, -1) - 2.0 * g(-1, 0) - g(-1, 1);
-                let gy = g(-1, 1) + 2.0 * g(0, 1) + g(1, 1) - g(-1, -1) - 2.0 * g(0, -1) - g(1, -1);
-                edges[y * w + x] = (gx * gx + gy * gy).sqrt();
+            let (a, b, c) = (&grey[(y - 1) * w..y * w], &grey[y * w..(y + 1) * w], &grey[(y + 1) * w..(y + 2) * w]);
+            let out = &mut edges[y * w + 1..(y + 1) * w - 1];
+            for (x, o) in out.iter_mut().enumerate() {
+                // Pixel x + 1 of the row: its left neighbour is at x, its right at x + 2.
+                let f = |r: &[u8], i: usize| f32::from(r[i]);
+                let gx = f(a, x + 2) + 2.0 * f(b, x + 2) + f(c, x + 2) - f(a, x) - 2.0 * f(b, x) - f(c, x);
+                let gy = f(c, x) + 2.0 * f(c, x + 1) + f(c, x + 2) - f(a, x) - 2.0 * f(a, x + 1) - f(a, x + 2);
+                *o = (gx * gx + gy * gy).sqrt();
             }
         }
+        let mut tmp = vec![0.0f32; w * h];
         for _ in 0..2 {
-            box_blur(&mut edges, w, h, 2);
+            box_blur(&mut edges, &mut tmp, w, h, 2);
         }
         let max = edges.iter().copied().fold(0.0f32, f32::max).max(1e-6);
         edges.iter_mut().for_each(|e| *e /= max);
-        let range = |p: &PointXYZI| (p.x * p.x + p.y * p.y + p.z * p.z).sqrt();
+        let range: Vec<f32> = points.iter().map(|p| (p.x * p.x + p.y * p.y + p.z * p.z).sqrt()).collect();
         let mut edge_points = Vec::new();
         for i in 1..points.len().saturating_sub(1) {
-            let r = range(&points[i]);
-            let jump = (range(&points[i - 1]) - r).max(range(&points[i + 1]) - r);
+            let r = range[i];
+            let jump = (range[i - 1] - r).max(range[i + 1] - r);
             // The nearer side of a discontinuity is the object's edge.
             if jump > EDGE_JUMP_M {
                 edge_points.push((points[i], jump.min(10.0).sqrt()));
@@ -70,51 +76,66 @@ impl CheckFrame {
     }
 }
 
-fn box_blur(v: &mut [f32], w: usize, h: usize, r: usize) {
-    let mut tmp = vec![0.0f32; v.len()];
-    for y in 0..h {
-        let row = &v[y * w..(y + 1) * w];
-        let mut acc: f32 = row[..(r + 1).min(w)].iter().sum();
+/// Box blur of radius `r` (a window of 2r + 1, shrunk at the borders), rows then columns;
+/// `tmp` is scratch of the image's size. The column pass runs along rows, one running sum per
+/// column, in the same order of additions per column as a column-by-column pass.
+fn box_blur(v: &mut [f32], tmp: &mut [f32], w: usize, h: usize, r: usize) {
+    // The row pass is a running sum along each row: a chain of dependent additions. Eight rows
+    // advance side by side so that their chains overlap in the CPU (each row's additions
+    // stay in their order: the same values to the bit).
+    const ROWS: usize = 8;
+    for y0 in (0..h).step_by(ROWS) {
+        let rows = ROWS.min(h - y0);
+        let mut acc = [0.0f32; ROWS];
+        for (k, acc) in acc.iter_mut().enumerate().take(rows) {
+            let row = &v[(y0 + k) * w..(y0 + k + 1) * w];
+            *acc = row[..(r + 1).min(w)].iter().sum();
+        }
         for x in 0..w {
             let (a, b) = (x.saturating_sub(r), (x + r).min(w - 1));
-            tmp[y * w + x] = acc / (b - a + 1) as f32;
-            if x + r + 1 < w {
-                acc += row[x + r + 1];
-            }
-            if x >= r {
-                acc -= row[x - r];
+            let n = (b - a + 1) as f32;
+            for (k, acc) in acc.iter_mut().enumerate().take(rows) {
+                let at = (y0 + k) * w;
+                tmp[at + x] = *acc / n;
+                if x + r + 1 < w {
+                    *acc += v[at + x + r + 1];
+                }
+                if x >= r {
+                    *acc -= v[at + x - r];
+                }
             }
         }
     }
-    for x in 0..w {
-        let mut acc = 0.0f32;
-        for y in 0..(r + 1).min(h) {
-            acc += tmp[y * w + x];
+    let mut acc = vec![0.0f32; w];
+    for y in 0..(r + 1).min(h) {
+        acc.iter_mut().zip(&tmp[y * w..(y + 1) * w]).for_each(|(a, t)| *a += t);
+    }
+    for y in 0..h {
+        let (a, b) = (y.saturating_sub(r), (y + r).min(h - 1));
+        let n = (b - a + 1) as f32;
+        v[y * w..(y + 1) * w].iter_mut().zip(&acc).for_each(|(o, a)| *o = a / n);
+        if y + r + 1 < h {
+            let add = &tmp[(y + r + 1) * w..(y + r + 2) * w];
+            acc.iter_mut().zip(add).for_each(|(a, t)| *a += t);
         }
-        for y in 0..h {
-            let (a, b) = (y.saturating_sub(r), (y + r).min(h - 1));
-            v[y * w + x] = acc / (b - a + 1) as f32;
-            if y + r + 1 < h {
-                acc += tmp[(y + r + 1) * w + x];
-            }
-            if y >= r {
-                acc -= tmp[(y - r) * w + x];
-            }
+        if y >= r {
+            let sub = &tmp[(y - r) * w..(y - r + 1) * w];
+            acc.iter_mut().zip(sub).for_each(|(a, t)| *a -= t);
         }
     }
 }
 
-fn project(cam: &PinholeCamera, m: &[f32; 12], p: &PointXYZI) -> Option<usize> {
+/// The pixel (row-major index) a LiDAR point lands in, as [`crate::geometry::project_zbuffer`]
+/// rounds it (no libm `round` per point: x86-64 without SSE4.1 has no inline one).
+#[inline(always)]
+fn project(px: &PixelRounding, width: usize, m: &[f32; 12], p: &PointXYZI) -> Option<usize> {
     let z = m[8] * p.x + m[9] * p.y + m[10] * p.z + m[11];
     if z < 0.5 {
         return None;
     }
     let x = m[0] * p.x + m[1] * p.y + m[2] * p.z + m[3];
     let y = m[4] * p.x + m[5] * p.y + m[6] * p.z + m[7];
-    let u = (cam.fx as f32 * x / z + cam.cx as f32).round();
-    let v = (cam.fy as f32 * y / z + cam.cy as f32).round();
-    (u >= 0.0 && v >= 0.0 && u < cam.width as f32 && v < cam.height as f32)
-        .then(|| v as usize * cam.width as usize + u as usize)
+    px.nearest(x, y, 1.0 / z).map(|(u, v)| v * width + u)
 }
 
 /// The edge-alignment score over a window: mean over frames of the weighted mean edge
@@ -126,8 +147,9 @@ pub fn edge_score(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64>
     let mut used = 0;
     for f in frames {
         let (mut s, mut wsum, mut n) = (0.0f64, 0.0f64, 0usize);
+        let (px, width) = (PixelRounding::new(&f.camera), f.camera.width as usize);
         for (p, w) in &f.edge_points {
-            if let Some(pix) = project(&f.camera, &m, p) {
+            if let Some(pix) = project(&px, width, &m, p) {
                 s += f64::from(w * f.edges[pix]);
                 wsum += f64::from(*w);
                 n += 1;
@@ -169,9 +191,11 @@ fn mi_histogram(frames: &[CheckFrame], camera_from_lidar: &Se3, max_points: usiz
     let mut n = 0u32;
     for f in frames {
         let stride = f.points.len().div_ceil(max_points.max(1)).max(1);
+        let (px, width) = (PixelRounding::new(&f.camera), f.camera.width as usize);
         for p in f.points.iter().step_by(stride) {
-            if let Some(pix) = project(&f.camera, &m, p) {
-                let a = ((p.intensity / max_i).clamp(0.0, 1.0) * (BINS as f32 - 1.0)).round() as usize;
+            if let Some(pix) = project(&px, width, &m, p) {
+                // Rounded as floor(a + 0.5) (a >= 0 here), without a libm call.
+                let a = ((p.intensity / max_i).clamp(0.0, 1.0) * (BINS as f32 - 1.0) + 0.5) as i32 as usize;
                 let b = usize::from(f.grey[pix]) * BINS / 256;
                 joint[a * BINS + b] += 1;
                 n += 1;
@@ -319,4 +343,81 @@ pub fn refine_rotation_bounded(
     max_deg: f64,
 ) -> Se3 {
     coordinate_search(frames, init, score, start_step_deg, None, min_step_deg, max_deg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The edge map as first written (3x3 Sobel by pixel, a column-by-column blur): the
+    /// reference the row-wise version must equal to the bit.
+    fn edges_reference(grey: &[u8], w: usize, h: usize) -> Vec<f32> {
+        let mut edges = vec![0.0f32; w * h];
+        for y in 1..h.saturating_sub(1) {
+            for x in 1..w.saturating_sub(1) {
+                let g =
+                    |dx: isize, dy: isize| f32::from(grey[(y as isize + dy) as usize * w + (x as isize + dx) as usize]);
+                let gx = g(1, -1) + 2.0 * g(1, 0) + g(1, 1) - g(-1, -1) - 2.0 * g(-1, 0) - g(-1, 1);
+                let gy = g(-1, 1) + 2.0 * g(0, 1) + g(1, 1) - g(-1, -1) - 2.0 * g(0, -1) - g(1, -1);
+                edges[y * w + x] = (gx * gx + gy * gy).sqrt();
+            }
+        }
+        let r = 2;
+        for _ in 0..2 {
+            let mut tmp = vec![0.0f32; edges.len()];
+            for y in 0..h {
+                let row = &edges[y * w..(y + 1) * w];
+                let mut acc: f32 = row[..(r + 1).min(w)].iter().sum();
+                for x in 0..w {
+                    let (a, b) = (x.saturating_sub(r), (x + r).min(w - 1));
+                    tmp[y * w + x] = acc / (b - a + 1) as f32;
+                    if x + r + 1 < w {
+                        acc += row[x + r + 1];
+                    }
+                    if x >= r {
+                        acc -= row[x - r];
+                    }
+                }
+            }
+            for x in 0..w {
+                let mut acc = 0.0f32;
+                for y in 0..(r + 1).min(h) {
+                    acc += tmp[y * w + x];
+                }
+                for y in 0..h {
+                    let (a, b) = (y.saturating_sub(r), (y + r).min(h - 1));
+                    edges[y * w + x] = acc / (b - a + 1) as f32;
+                    if y + r + 1 < h {
+                        acc += tmp[(y + r + 1) * w + x];
+                    }
+                    if y >= r {
+                        acc -= tmp[(y - r) * w + x];
+                    }
+                }
+            }
+        }
+        let max = edges.iter().copied().fold(0.0f32, f32::max).max(1e-6);
+        edges.iter_mut().for_each(|e| *e /= max);
+        edges
+    }
+
+    /// Differential: the check frame's edge map equals the pixel-by-pixel reference to the bit
+    /// on random images of awkward sizes (catches a Sobel tap off by one, a row pass that
+    /// drops the last column, or a column pass that adds rows in another order).
+    #[test]
+    fn the_edge_map_equals_the_pixel_by_pixel_reference() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for (w, h) in [(37u32, 23u32), (64, 3), (5, 40), (2, 2)] {
+            let raw: Vec<u8> = (0..3 * w * h).map(|_| rng.gen()).collect();
+            let image = image::RgbImage::from_raw(w, h, raw).unwrap();
+            let cam = PinholeCamera::new(w, h, 30.0, 30.0, w as f64 / 2.0, h as f64 / 2.0);
+            let f = CheckFrame::new(&[], &image, &cam);
+            let expected = edges_reference(&f.grey, w as usize, h as usize);
+            assert_eq!(f.edges.len(), expected.len());
+            for (i, (a, b)) in f.edges.iter().zip(&expected).enumerate() {
+                assert_eq!(a.to_bits(), b.to_bits(), "{w}x{h} pixel {i}: {a} vs {b}");
+            }
+        }
+    }
 }

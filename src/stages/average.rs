@@ -9,9 +9,8 @@ use crate::geometry::PinholeCamera;
 use crate::geometry::Se3;
 use crate::pose::Spread;
 use crate::pose::{
-    average, coarse_rotation_search, decide, edge_score, estimate, mutual_information, per_frame_estimates,
-    refine_pose, refine_rotation_bounded, CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits,
-    Weighting,
+    average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information, refine_pose,
+    refine_rotation_bounded, CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
 };
 use ipc_schemas::PointXYZI;
 
@@ -268,11 +267,15 @@ impl AverageStage {
             } else {
                 init
             };
-            window = if pe_frames.is_empty() { None } else { Some(estimate(&pe_frames, &start_pose, &opts.pe)) };
-            // Per-frame refinements from the window's result, scored by exp(-L_CD).
-            let estimates = window
-                .as_ref()
-                .map_or_else(Vec::new, |w| per_frame_estimates(&pe_frames, &w.camera_from_lidar, &opts.pe));
+            // The window's estimate, then per-frame refinements from its result, scored by
+            // exp(-L_CD).
+            let (w, estimates) = if pe_frames.is_empty() {
+                (None, Vec::new())
+            } else {
+                let (w, e) = estimate_window(&pe_frames, &start_pose, &opts.pe);
+                (Some(w), e)
+            };
+            window = w;
             frames_used = estimates.len();
             let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
             let chamfer = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);

@@ -2,7 +2,7 @@
 //! the LiDAR points projected at the current extrinsic as anchors.
 
 use super::{Reject, Seq, Stage};
-use crate::dar::{collect_anchors, fit_robust, Anchor, DarConfig, RobustChoice};
+use crate::dar::{collect_anchors, fit_robust_with, Anchor, DarConfig, DarScratch, RobustChoice};
 use crate::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
 use ipc_schemas::PointXYZI;
 
@@ -10,6 +10,7 @@ pub struct RefineStage {
     pub config: DarConfig,
     zb: ZBuffer,
     anchors: Vec<Anchor>,
+    scratch: DarScratch,
 }
 
 pub struct RefineInput<'a> {
@@ -43,7 +44,7 @@ pub struct MetricDepth {
 
 impl RefineStage {
     pub fn new(config: DarConfig) -> Self {
-        Self { config, zb: ZBuffer::new(1, 1), anchors: Vec::new() }
+        Self { config, zb: ZBuffer::new(1, 1), anchors: Vec::new(), scratch: DarScratch::default() }
     }
 }
 
@@ -76,7 +77,7 @@ impl Stage for RefineStage {
         }
         let landed = project_zbuffer(input.points, &input.camera_from_lidar, cam, &mut self.zb);
         collect_anchors(rel, &self.zb, |_| true, &mut self.anchors);
-        let fit = fit_robust(&self.anchors, &self.config);
+        let fit = fit_robust_with(&self.anchors, &self.config, &mut self.scratch);
         let metres = match &fit.mapping {
             Some(mapping) => {
                 // One allocation: this frame's output (tests/alloc.rs counts it).

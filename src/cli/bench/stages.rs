@@ -11,7 +11,7 @@ use dstcalib::depth::DepthSource;
 use dstcalib::diffmap::{difference_map, DiffMapConfig};
 use dstcalib::geometry::{project_zbuffer, Perturbation, PinholeCamera, Se3, ZBuffer};
 use dstcalib::metrics::extrinsic_error;
-use dstcalib::pose::{average, estimate, per_frame_estimates, PeConfig, PeFrame, PeResult, Weighting};
+use dstcalib::pose::{average, estimate, estimate_window, PeConfig, PeFrame, PeResult, Weighting};
 use dstcalib::stages::{AverageStage, DepthStage, InferStage, RefineStage};
 use ipc_schemas::PointXYZI;
 use serde_json::{json, Map, Value};
@@ -106,7 +106,7 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     let pe: PeConfig = opts.pe;
     let cold = timed_update(&pe_frames, &init, &pe, opts.keep_fraction);
     let window = cold.window;
-    out.insert("pe_update_ms".into(), json!(cold.window_ms + cold.per_frame_ms));
+    out.insert("pe_update_ms".into(), json!(cold.update_ms));
     out.insert("pe_window_ms".into(), json!(cold.window_ms));
     out.insert("pe_window_iterations".into(), json!(window.iterations));
     out.insert("pe_window_passes".into(), json!(window.passes));
@@ -117,11 +117,11 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     out.insert("pe_window_init_e_t_m".into(), json!(e0.e_t_m));
     out.insert("pe_window_e_r_deg".into(), json!(e1.e_r_deg));
     out.insert("pe_window_e_t_m".into(), json!(e1.e_t_m));
-    out.insert("pe_per_frame_refinements_ms".into(), json!(cold.per_frame_ms));
+    out.insert("pe_per_frame_refinements_ms".into(), json!(cold.update_ms - cold.window_ms));
     // The stream's case: each window starts from the previous window's result, near the
     // estimator's optimum. Same frames, started from the cold solve's result.
     let warm = timed_update(&pe_frames, &window.camera_from_lidar, &pe, opts.keep_fraction);
-    out.insert("pe_update_warm_ms".into(), json!(warm.window_ms + warm.per_frame_ms));
+    out.insert("pe_update_warm_ms".into(), json!(warm.update_ms));
     out.insert("pe_window_warm_passes".into(), json!(warm.window.passes));
     let averaging = cold.averaging_ms;
     out.insert("averaging_ms".into(), json!(averaging));
@@ -136,35 +136,37 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
 }
 
 /// The window update as the average stage runs it, timed: the estimator over the frames from
-/// `from`, the per-frame refinements from its result, the top-x average.
+/// `from` and the per-frame refinements from its result (`estimate_window`), the top-x average.
 struct TimedUpdate {
     window: PeResult,
+    /// The estimator and the refinements together.
+    update_ms: f64,
+    /// The estimator alone (timed in a separate call).
     window_ms: f64,
-    per_frame_ms: f64,
     averaging_ms: f64,
 }
 
 /// [`TimedUpdate`], medians of three runs (the estimator is deterministic; this machine's
 /// timing is not).
 fn timed_update(frames: &[PeFrame], from: &Se3, pe: &PeConfig, keep_fraction: f64) -> TimedUpdate {
-    let (mut tw, mut tf, mut ta) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut tu, mut tw, mut ta) = (Vec::new(), Vec::new(), Vec::new());
     let mut window = None;
     for _ in 0..3 {
         let t = Instant::now();
-        let w = estimate(frames, from, pe);
-        tw.push(ms(t));
-        let t = Instant::now();
-        let estimates = per_frame_estimates(frames, &w.camera_from_lidar, pe);
-        tf.push(ms(t));
+        let (w, estimates) = estimate_window(frames, from, pe);
+        tu.push(ms(t));
         let t = Instant::now();
         std::hint::black_box(average(&estimates, keep_fraction, Weighting::Score));
         ta.push(ms(t));
+        let t = Instant::now();
+        std::hint::black_box(estimate(frames, from, pe));
+        tw.push(ms(t));
         window = Some(w);
     }
     TimedUpdate {
         window: window.expect("three runs"),
+        update_ms: median_p90(&mut tu).0,
         window_ms: median_p90(&mut tw).0,
-        per_frame_ms: median_p90(&mut tf).0,
         averaging_ms: median_p90(&mut ta).0,
     }
 }

@@ -7,8 +7,9 @@
 use super::chamfer::{chamfer, points_in_view, CameraCloud};
 use super::normals::grid_normals;
 use crate::geometry::{PinholeCamera, Se3};
+use crate::pose::chamfer::PointTree;
 use ipc_schemas::PointXYZI;
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use kiddo::SquaredEuclidean;
 use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
 
 /// One frame of the window: LiDAR points (LiDAR frame) and the camera depth cloud Q.
@@ -240,14 +241,27 @@ struct Linearised {
     h: Matrix6<f64>,
     g: Vector6<f64>,
     used: usize,
+    /// Each frame's own terms at this pose.
+    each: Vec<Option<FrameTerms>>,
 }
 
-/// Chamfer sums of a run of frames: (loss total, h, g, frames used).
+/// One frame's Chamfer terms at a pose: its loss and Gauss-Newton system (before the window
+/// mean and the priors), None where no LiDAR point is in view.
+#[derive(Debug, Clone, Copy)]
+struct FrameTerms {
+    loss: f64,
+    h: Matrix6<f64>,
+    g: Vector6<f64>,
+}
+
+/// Chamfer sums of a run of frames: (loss total, h, g, frames used), and each frame's own
+/// terms (what its refinement in [`per_frame_estimates`] starts from at this pose).
 fn frames_terms(
     frames: &[PeFrame],
     t: &Se3,
     cfg: &PeConfig,
     buf: &mut Vec<[f32; 3]>,
+    each: &mut Vec<Option<FrameTerms>>,
 ) -> (f64, Matrix6<f64>, Vector6<f64>, usize) {
     let cap32 = cfg.truncate_m.map_or(f32::INFINITY, |v| v * v);
     let mut h = Matrix6::<f64>::zeros();
@@ -256,10 +270,10 @@ fn frames_terms(
     let mut used = 0usize;
     for f in frames {
         points_in_view(&f.lidar, t, &f.camera, cfg.max_depth_m, buf);
-        if buf.is_empty() {
+        let Some(tree) = (!buf.is_empty()).then(|| PointTree::new_from_slice(buf).ok()).flatten() else {
+            each.push(None);
             continue;
-        }
-        let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(buf) else { continue };
+        };
         used += 1;
         // Forward: each p in P̂ to its nearest q; backward: each q to its nearest p (strided
         // down to the correspondence budget).
@@ -303,11 +317,15 @@ fn frames_terms(
                 }
             };
         }
-        total += wf * fwd_loss + wb * bwd_loss;
-        fwd.add_to(wf, &mut h, &mut g);
-        bwd.add_to(wb, &mut h, &mut g);
-        h += plane.h;
-        g += plane.g;
+        let mut one = FrameTerms { loss: wf * fwd_loss + wb * bwd_loss, h: Matrix6::zeros(), g: Vector6::zeros() };
+        fwd.add_to(wf, &mut one.h, &mut one.g);
+        bwd.add_to(wb, &mut one.h, &mut one.g);
+        one.h += plane.h;
+        one.g += plane.g;
+        total += one.loss;
+        h += one.h;
+        g += one.g;
+        each.push(Some(one));
     }
     (total, h, g, used)
 }
@@ -322,17 +340,38 @@ fn linearise(
     buf: &mut Vec<[f32; 3]>,
 ) -> Linearised {
     let threads = cfg.threads.clamp(1, frames.len().max(1));
-    let (total, mut h, mut g, used) = if threads == 1 {
-        frames_terms(frames, t, cfg, buf)
+    let mut each = Vec::with_capacity(frames.len());
+    let (total, h, g, used) = if threads == 1 {
+        frames_terms(frames, t, cfg, buf, &mut each)
     } else {
-        on_threads(frames, threads, |run| frames_terms(run, t, cfg, &mut Vec::new()))
-            .into_iter()
-            .fold((0.0, Matrix6::zeros(), Vector6::zeros(), 0), |acc, x| {
-                (acc.0 + x.0, acc.1 + x.1, acc.2 + x.2, acc.3 + x.3)
-            })
+        on_threads(frames, threads, |_, run| {
+            let mut each = Vec::with_capacity(run.len());
+            let sums = frames_terms(run, t, cfg, &mut Vec::new(), &mut each);
+            (sums, each)
+        })
+        .into_iter()
+        .fold((0.0, Matrix6::zeros(), Vector6::zeros(), 0), |acc, (x, e)| {
+            each.extend(e);
+            (acc.0 + x.0, acc.1 + x.1, acc.2 + x.2, acc.3 + x.3)
+        })
     };
+    with_priors(total, h, g, used, t, t_init, cfg, each)
+}
+
+/// The window's mean Chamfer terms plus the translation prior and L_eva' at `t`.
+#[allow(clippy::too_many_arguments)]
+fn with_priors(
+    total: f64,
+    mut h: Matrix6<f64>,
+    mut g: Vector6<f64>,
+    used: usize,
+    t: &Se3,
+    t_init: &Vector3<f64>,
+    cfg: &PeConfig,
+    each: Vec<Option<FrameTerms>>,
+) -> Linearised {
     if used == 0 {
-        return Linearised { loss: f64::INFINITY, h, g, used };
+        return Linearised { loss: f64::INFINITY, h, g, used, each };
     }
     let n = used as f64;
     h /= n;
@@ -344,7 +383,7 @@ fn linearise(
         gp += ge;
     }
     let loss = total / n + cfg.translation_prior * (t.translation() - t_init).norm_squared() + eva_loss(cfg, t);
-    Linearised { loss, h: h + hp, g: g + gp, used }
+    Linearised { loss, h: h + hp, g: g + gp, used, each }
 }
 
 /// The Gauss-Newton terms (H, g) of the translation prior λ|t - t0|² at `t`: t' = t + v +
@@ -362,23 +401,37 @@ fn translation_prior_terms(t: &Se3, t_init: &Vector3<f64>, lambda: f64) -> (Matr
 /// an accepted step needs no second pass. The losses in the result are on the estimator's
 /// correspondence sample ([`PeConfig::max_correspondences`]); [`window_loss`] uses all.
 pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
+    estimate_from(frames, init, cfg, None).0
+}
+
+/// The window estimate and the per-frame refinements from its result
+/// ([`per_frame_estimates`]): the same results as calling the two one after the other, with
+/// one pass over the window fewer (each frame's refinement starts from its terms of the
+/// window's last pass, at the same pose).
+pub fn estimate_window(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> (PeResult, Vec<super::FrameEstimate>) {
+    let (window, at) = estimate_from(frames, init, cfg, None);
+    let estimates = per_frame_from(frames, &window.camera_from_lidar, cfg, Some(&at.each));
+    (window, estimates)
+}
+
+/// [`estimate`] from `start`, the linearisation at `init` when the caller has it; also returns
+/// the linearisation at the result.
+fn estimate_from(frames: &[PeFrame], init: &Se3, cfg: &PeConfig, start: Option<Linearised>) -> (PeResult, Linearised) {
     let t_init = init.translation();
     let mut t = *init;
     let mut buf = Vec::new();
-    let mut at = linearise(frames, &t, &t_init, cfg, &mut buf);
+    let (mut at, mut passes) = match start {
+        Some(at) => (at, 0),
+        None => (linearise(frames, &t, &t_init, cfg, &mut buf), 1),
+    };
     let loss_initial = at.loss;
-    let mut passes = 1;
     let mut mu = 1e-3;
     let mut iterations = 0;
     // The last accepted step and the extrapolation factor (see `PeConfig::extrapolate`).
     let mut prev: Option<Vector6<f64>> = None;
     let mut boost = 2.0f64;
-    let done = |t: Se3, at: &Linearised, iterations, passes| PeResult {
-        camera_from_lidar: t,
-        loss_initial,
-        loss_final: at.loss,
-        iterations,
-        passes,
+    let done = |t: Se3, at: Linearised, iterations, passes| {
+        (PeResult { camera_from_lidar: t, loss_initial, loss_final: at.loss, iterations, passes }, at)
     };
     for _ in 0..cfg.max_iterations {
         iterations += 1;
@@ -441,14 +494,14 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
                 mu = (mu * 0.3).max(1e-7);
                 accepted = true;
                 if small {
-                    return done(t, &at, iterations, passes);
+                    return done(t, at, iterations, passes);
                 }
                 break;
             }
             // Rejected, but by less than the tolerance: the loss is flat here (at its minimum, a
             // damped retry would only repeat that; at the optimum 8 retries were 8 wasted passes).
             if next.loss - at.loss < cfg.loss_tolerance * at.loss {
-                return done(t, &at, iterations, passes);
+                return done(t, at, iterations, passes);
             }
             prev = None;
             mu *= 10.0;
@@ -457,16 +510,17 @@ pub fn estimate(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
             break;
         }
     }
-    done(t, &at, iterations, passes)
+    done(t, at, iterations, passes)
 }
 
-/// `work` on contiguous runs of the window's frames (they are independent), one scoped thread
-/// per run; the results in frame order.
-fn on_threads<T: Send>(frames: &[PeFrame], threads: usize, work: impl Fn(&[PeFrame]) -> T + Sync) -> Vec<T> {
+/// `work(offset, run)` on contiguous runs of the window's frames (they are independent), one
+/// scoped thread per run; the results in frame order.
+fn on_threads<T: Send>(frames: &[PeFrame], threads: usize, work: impl Fn(usize, &[PeFrame]) -> T + Sync) -> Vec<T> {
     let chunk = frames.len().div_ceil(threads.max(1)).max(1);
     let work = &work;
     std::thread::scope(|s| {
-        let handles: Vec<_> = frames.chunks(chunk).map(|run| s.spawn(move || work(run))).collect();
+        let handles: Vec<_> =
+            frames.chunks(chunk).enumerate().map(|(k, run)| s.spawn(move || work(k * chunk, run))).collect();
         handles.into_iter().map(|j| j.join().expect("a pose-estimator thread panicked")).collect()
     })
 }
@@ -488,17 +542,40 @@ fn aligned(a: &Vector6<f64>, b: &Vector6<f64>) -> bool {
 /// when set, on the correspondence sample; the translation prior taken out), so no extra pass
 /// scores it. A frame whose refined pose sees no LiDAR point gives none.
 pub fn per_frame_estimates(frames: &[PeFrame], from: &Se3, cfg: &PeConfig) -> Vec<super::FrameEstimate> {
+    per_frame_from(frames, from, cfg, None)
+}
+
+/// [`per_frame_estimates`], each frame's refinement starting from its terms at `from` where
+/// given (`each[i]` for `frames[i]`).
+fn per_frame_from(
+    frames: &[PeFrame],
+    from: &Se3,
+    cfg: &PeConfig,
+    each: Option<&[Option<FrameTerms>]>,
+) -> Vec<super::FrameEstimate> {
     let threads = cfg.threads.clamp(1, frames.len().max(1));
     if threads > 1 {
         // Concatenated in frame order: the same estimates as on one thread.
         let one = PeConfig { threads: 1, ..*cfg };
-        return on_threads(frames, threads, |run| per_frame_estimates(run, from, &one)).into_iter().flatten().collect();
+        return on_threads(frames, threads, |at, run| {
+            per_frame_from(run, from, &one, each.map(|e| &e[at..at + run.len()]))
+        })
+        .into_iter()
+        .flatten()
+        .collect();
     }
     let per_frame = PeConfig { max_iterations: cfg.frame_iterations, ..*cfg };
+    let t_init = from.translation();
     frames
         .iter()
-        .filter_map(|f| {
-            let r = estimate(std::slice::from_ref(f), from, &per_frame);
+        .enumerate()
+        .filter_map(|(i, f)| {
+            // The frame's linearisation at `from`, as `linearise` over this frame alone gives it.
+            let start = each.map(|e| match e[i] {
+                Some(one) => with_priors(one.loss, one.h, one.g, 1, from, &t_init, &per_frame, vec![Some(one)]),
+                None => with_priors(0.0, Matrix6::zeros(), Vector6::zeros(), 0, from, &t_init, &per_frame, vec![None]),
+            });
+            let r = estimate_from(std::slice::from_ref(f), from, &per_frame, start).0;
             let prior = cfg.translation_prior * (r.camera_from_lidar.translation() - from.translation()).norm_squared()
                 + eva_loss(cfg, &r.camera_from_lidar);
             let c = r.loss_final - prior;

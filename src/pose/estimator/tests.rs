@@ -44,7 +44,7 @@ fn estimate_two_pass(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult
                 let nn = f.cloud.nearest(p);
                 add(p, &f.cloud.points[nn], wf);
             }
-            let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(&buf) else { continue };
+            let Ok(tree) = PointTree::new_from_slice(&buf) else { continue };
             let wb = cfg.beta / f.cloud.points.len() as f64;
             for q in &f.cloud.points {
                 let nn = tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute().item as usize;
@@ -168,6 +168,16 @@ fn one_pass_estimator_matches_the_two_pass_reference() {
         let two = per_frame_estimates(&fr, &a.camera_from_lidar, &PeConfig { threads: 2, ..cfg });
         assert_eq!(one.len(), fr.len());
         assert_eq!(one, two, "seed {seed}");
+        // The window and its refinements in one call (each refinement starting from the
+        // window's last pass): the same window result and estimates to the bit, on one thread
+        // and on two (catches a frame's terms handed to another frame's refinement, or a
+        // start that leaves out the priors).
+        for threads in [1, 2] {
+            let c = PeConfig { threads, ..cfg };
+            let (w, est) = estimate_window(&fr, &init, &c);
+            assert_eq!(w.camera_from_lidar, estimate(&fr, &init, &c).camera_from_lidar, "seed {seed}");
+            assert_eq!(est, one, "seed {seed}, {threads} threads");
+        }
     }
 }
 
