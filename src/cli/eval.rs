@@ -80,6 +80,9 @@ pub struct EvalArgs {
     /// Iterations of each frame's own refinement before the top-x averaging.
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().frame_iterations)]
     pub pe_frame_iterations: usize,
+    /// Damped retries of a rejected step in each frame's own refinement.
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().frame_attempts)]
+    pub pe_frame_attempts: usize,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -144,6 +147,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     opts.pe.extrapolate = args.pe_extrapolate;
     opts.pe.loss_tolerance = args.pe_loss_tolerance;
     opts.pe.frame_iterations = args.pe_frame_iterations;
+    opts.pe.frame_attempts = args.pe_frame_attempts;
     opts.pe.step_tolerance = args.pe_tolerance;
     let bar = ProgressBar::new(args.trials as u64);
     bar.set_style(

@@ -132,6 +132,9 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     let report = avg.solve();
     out.insert("window_solve_ms".into(), json!(ms(t)));
     out.insert("window_solve_verdict".into(), json!(format!("{:?}", report.verdict)));
+    out.insert("window_solve_reason".into(), json!(report.reason));
+    out.insert("window_solve_spread".into(), json!(report.spread));
+    out.insert("window_solve_error".into(), json!(report.error_vs_reference));
     Ok(out)
 }
 

@@ -70,6 +70,16 @@ pub struct PeConfig {
     pub loss_tolerance: f64,
     /// Iterations of each frame's own refinement ([`per_frame_estimates`]).
     pub frame_iterations: usize,
+    /// Damped retries of a rejected step (Levenberg-Marquardt: each one is a pass) before the
+    /// estimator gives up.
+    pub max_attempts: usize,
+    /// [`PeConfig::max_attempts`] of each frame's own refinement. 4: a frame already near its
+    /// optimum (it starts from the window's result) spent up to 12 passes on 3 iterations with
+    /// 8. `eval --source synth:kitti-left,seed=1 --depth simulated:good --init-range 5,0.5
+    /// --double --trials 16 --window 10 --seed 10`: mean 1.034° / 0.322 m with 8 and with 3,
+    /// 1.044° / 0.364 m with 2; `bench`'s window: the kept estimates' spread 0.454° with 8 and
+    /// 4, 0.518° with 3 (over the 0.5° limit), per-frame refinements 264 -> 205 ms.
+    pub frame_attempts: usize,
     /// L_eva' (METHOD §7): a pull towards the evaluation module's estimate (PE+SB*).
     pub eva_prior: Option<EvaPrior>,
 }
@@ -128,6 +138,8 @@ impl Default for PeConfig {
             extrapolate: true,
             loss_tolerance: 1e-3,
             frame_iterations: 3,
+            max_attempts: 8,
+            frame_attempts: 4,
             eva_prior: None,
         }
     }
@@ -441,7 +453,7 @@ fn estimate_from(frames: &[PeFrame], init: &Se3, cfg: &PeConfig, start: Option<L
         let (h, g) = (at.h, at.g);
         // Levenberg-Marquardt: damp, accept only a decrease.
         let mut accepted = false;
-        for attempt in 0..8 {
+        for attempt in 0..cfg.max_attempts.max(1) {
             let mut damped = h;
             for k in 0..6 {
                 damped[(k, k)] += mu * h[(k, k)].max(1e-9);
@@ -564,7 +576,7 @@ fn per_frame_from(
         .flatten()
         .collect();
     }
-    let per_frame = PeConfig { max_iterations: cfg.frame_iterations, ..*cfg };
+    let per_frame = PeConfig { max_iterations: cfg.frame_iterations, max_attempts: cfg.frame_attempts, ..*cfg };
     let t_init = from.translation();
     frames
         .iter()
