@@ -108,31 +108,26 @@ pub fn tract_cpu_isa() -> Option<String> {
     std::env::var("TRACT_CPU_ISA").ok()
 }
 
-/// On AMD Zen 3/4 (CPU family 0x19) tract's AVX-512 kernels are slower than its AVX2+FMA ones:
-/// Zen 4 executes 512-bit FMAs as two 256-bit halves, and tract's 16x12 AVX-512 tile packs
-/// more for the same work. Measured here (EPYC family 25 model 17, one thread): the SB
-/// architecture 50.4 -> 37.4 ms, PyDNet 183 -> 147 ms, Depth Anything V2-S 2020 -> 1792 ms
-/// with `TRACT_CPU_ISA=-avx512f`. Sets that unless the user set `TRACT_CPU_ISA` (an empty
-/// value keeps every kernel). Call at the start of `main`, before any thread exists and before
-/// tract runs (it reads the knob once).
+/// tract's AVX-512 kernels were slower than its AVX2+FMA ones on both CPUs this project has
+/// been measured on, so they are switched off on every x86-64 CPU unless the user set
+/// `TRACT_CPU_ISA` (an empty value keeps every kernel):
+/// - AMD EPYC Zen 4 (family 25 model 17, one thread; Zen 4 executes 512-bit FMAs as two
+///   256-bit halves, and tract's 16x12 AVX-512 tile packs more for the same work): the SB
+///   architecture 50.4 -> 37.4 ms, PyDNet 183 -> 147 ms, Depth Anything V2-S 2020 -> 1792 ms;
+/// - Intel Xeon @ 2.60 GHz (family 6, AVX-512 with VNNI; `cargo run --release --example
+///   net_timing`, one thread, two interleaved rounds): the shipped SB module 5.35 -> 5.02 ms,
+///   PyDNet 171 -> 160 ms, the shipped depth network 10.2 -> 9.8 ms.
+///
+/// Call at the start of `main`, before any thread exists and before tract runs (it reads the
+/// knob once).
 pub fn tune_tract_for_cpu() {
     if std::env::var_os("TRACT_CPU_ISA").is_some() {
         return;
     }
     #[cfg(target_arch = "x86_64")]
     {
-        let (vendor, family) = {
-            let v = std::arch::x86_64::__cpuid(0);
-            let f = std::arch::x86_64::__cpuid(1).eax;
-            let base = (f >> 8) & 0xf;
-            let family = if base == 0xf { base + ((f >> 20) & 0xff) } else { base };
-            ([v.ebx, v.edx, v.ecx], family)
-        };
-        let amd = vendor == [0x6874_7541, 0x6974_6e65, 0x444d_4163]; // "AuthenticAMD"
-        if amd && family == 0x19 {
-            // Edition 2021: set_var is safe; this runs before any other thread (see above).
-            std::env::set_var("TRACT_CPU_ISA", "-avx512f");
-        }
+        // Edition 2021: set_var is safe; this runs before any other thread (see above).
+        std::env::set_var("TRACT_CPU_ISA", "-avx512f");
     }
 }
 

@@ -2,8 +2,8 @@
 //! global allocator on this thread only (so parallel tests never mix their counts).
 //! The single-branch network's input path (projection of P and Q into the virtual camera, then
 //! the difference map) must not allocate once warm. The stages that still return owned buffers
-//! (refine, infer) are held to the counts they have today, so a change that adds allocations
-//! per frame fails here and says how many.
+//! (refine, infer, depth with tract, the average stage's intake) are held to the counts they
+//! have today, so a change that adds allocations per frame fails here and says how many.
 
 use dstcalib::calibrate::{CalibrateOptions, SensorFrame};
 use dstcalib::dar::DarConfig;
@@ -133,3 +133,52 @@ fn refine_and_infer_allocate_no_more_than_today_per_frame() {
 const REFINE_ALLOCS: usize = 8;
 /// The cloud (the stage's owned output), allocated once at its full size.
 const INFER_ALLOCS: usize = 1;
+
+/// Catches: new per-frame allocations in the depth stage running the shipped network on
+/// tract (resample, inference, percentiles, upsample) or in the average stage's intake
+/// (the window's frame: Q's k-d tree and normals, the check frame's grey and edge maps).
+#[test]
+fn depth_and_window_intake_allocate_no_more_than_today_per_frame() {
+    let p = prepared(3);
+    let mut depth = DepthStage::new(DepthSource::Model(Box::new(dstcalib::depth::DepthModel::shipped().unwrap())));
+    let opts = CalibrateOptions::default();
+    let mut refine = RefineStage::new(DarConfig::default());
+    let mut infer = InferStage::new(opts.infer_config());
+    let init = p.frames[0].reference.unwrap();
+    let mut avg = dstcalib::stages::AverageStage::new(opts.window_config(100), init, "test".into(), "shipped".into());
+    let mut worst = (0usize, 0usize);
+    for round in 0..2 {
+        for f in &p.frames {
+            let input = DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() };
+            let (rel, n_depth) = allocations(|| depth.process(input).unwrap().unwrap());
+            let metric = refine
+                .process(RefineInput {
+                    seq: f.seq,
+                    points: &f.points,
+                    camera: &f.camera,
+                    relative: &rel.values,
+                    camera_from_lidar: init,
+                })
+                .unwrap()
+                .unwrap();
+            let cloud = infer.process(InferInput::of(&metric, &f.camera)).unwrap().unwrap();
+            let ((), n_push) = allocations(|| avg.push(f.average_input(&cloud)).unwrap());
+            if round == 1 {
+                worst = (worst.0.max(n_depth), worst.1.max(n_push));
+            }
+        }
+    }
+    eprintln!("allocations per frame, steady state: depth {}, window intake {}", worst.0, worst.1);
+    assert!(worst.0 <= DEPTH_ALLOCS, "the depth stage allocated {} times in a frame (limit {DEPTH_ALLOCS})", worst.0);
+    assert!(worst.1 <= PUSH_ALLOCS, "the window intake allocated {} times in a frame (limit {PUSH_ALLOCS})", worst.1);
+}
+
+/// Measured on these frames (2026-12-14): almost all tract's (each run builds its state and
+/// allocates every node's output tensor; an allocation-free tract run would need tract's own
+/// buffer reuse, which 0.23 does not offer for plain plans); ours are the resampled input, the
+/// output and the upsampled map.
+const DEPTH_ALLOCS: usize = 121;
+/// Measured on these frames (2026-12-14): the window frame's owned buffers, kept until the
+/// window is solved (the scan's stride, Q and its k-d tree, Q's normals, the check frame's
+/// grey and edge maps, LiDAR ranges and edge points, the scan copy for MI).
+const PUSH_ALLOCS: usize = 46;
