@@ -11,6 +11,9 @@ use crate::pose::chamfer::PointTree;
 use ipc_schemas::PointXYZI;
 use kiddo::SquaredEuclidean;
 use nalgebra::{Matrix3, Matrix6, UnitQuaternion, Vector3, Vector6};
+use sums::{NormalSums, PlaneSums};
+
+mod sums;
 
 /// One frame of the window: LiDAR points (LiDAR frame) and the camera depth cloud Q.
 pub struct PeFrame {
@@ -184,70 +187,6 @@ pub fn window_loss(frames: &[PeFrame], t: &Se3, t_init: &Vector3<f64>, cfg: &PeC
     total / used as f64 + cfg.translation_prior * (t.translation() - t_init).norm_squared() + eva_loss(cfg, t)
 }
 
-/// Sums of one side's correspondences (p, q) with weights w, e = p - q, from which the
-/// Gauss-Newton system of `Σ w |exp(ξ) p - q|²` follows in closed form: with
-/// J = [I | -[p]x], JᵀJ = [[I, -[p]x], [[p]x, |p|²I - ppᵀ]] and Jᵀe = [e; p x e]. Thirty
-/// multiply-adds per correspondence instead of the 3x6 matrix products.
-#[derive(Debug, Clone, Copy, Default)]
-struct NormalSums {
-    w: f64,
-    p: Vector3<f64>,
-    ppt: Matrix3<f64>,
-    pp: f64,
-    e: Vector3<f64>,
-    pxe: Vector3<f64>,
-}
-
-impl NormalSums {
-    #[inline]
-    fn add(&mut self, p: &[f32; 3], q: &[f32; 3], w: f64) {
-        let p = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-        let e = p - Vector3::new(f64::from(q[0]), f64::from(q[1]), f64::from(q[2]));
-        self.w += w;
-        self.p += w * p;
-        self.ppt += w * p * p.transpose();
-        self.pp += w * p.norm_squared();
-        self.e += w * e;
-        self.pxe += w * p.cross(&e);
-    }
-
-    /// Adds this side's system, scaled by `s`, to (h, g).
-    fn add_to(&self, s: f64, h: &mut Matrix6<f64>, g: &mut Vector6<f64>) {
-        let px = skew(&self.p);
-        let mut blk = Matrix6::<f64>::zeros();
-        blk.fixed_view_mut::<3, 3>(0, 0).copy_from(&(Matrix3::identity() * self.w));
-        blk.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-px));
-        blk.fixed_view_mut::<3, 3>(3, 0).copy_from(&px);
-        blk.fixed_view_mut::<3, 3>(3, 3).copy_from(&(Matrix3::identity() * self.pp - self.ppt));
-        *h += s * blk;
-        g.fixed_rows_mut::<3>(0).axpy(s, &self.e, 1.0);
-        g.fixed_rows_mut::<3>(3).axpy(s, &self.pxe, 1.0);
-    }
-}
-
-/// The Gauss-Newton system of point-to-plane residuals `r = n · (exp(ξ) p - q)`:
-/// J = [n; p x n].
-#[derive(Debug, Clone, Copy, Default)]
-struct PlaneSums {
-    h: Matrix6<f64>,
-    g: Vector6<f64>,
-}
-
-impl PlaneSums {
-    /// Adds one correspondence with weight `w`; returns its squared residual r².
-    #[inline]
-    fn add(&mut self, p: &[f32; 3], q: &[f32; 3], n: &[f32; 3], w: f64) -> f64 {
-        let v = |a: &[f32; 3]| Vector3::new(f64::from(a[0]), f64::from(a[1]), f64::from(a[2]));
-        let (p, n) = (v(p), v(n));
-        let r = n.dot(&(p - v(q)));
-        let c = p.cross(&n);
-        let j = Vector6::new(n.x, n.y, n.z, c.x, c.y, c.z);
-        self.h.ger(w, &j, &j, 1.0);
-        self.g.axpy(w * r, &j, 1.0);
-        r * r
-    }
-}
-
 struct Linearised {
     loss: f64,
     h: Matrix6<f64>,
@@ -367,16 +306,13 @@ fn linearise(
             (acc.0 + x.0, acc.1 + x.1, acc.2 + x.2, acc.3 + x.3)
         })
     };
-    with_priors(total, h, g, used, t, t_init, cfg, each)
+    with_priors((total, h, g, used), t, t_init, cfg, each)
 }
 
-/// The window's mean Chamfer terms plus the translation prior and L_eva' at `t`.
-#[allow(clippy::too_many_arguments)]
+/// The window's mean Chamfer terms (the sums of [`frames_terms`]) plus the translation prior
+/// and L_eva' at `t`.
 fn with_priors(
-    total: f64,
-    mut h: Matrix6<f64>,
-    mut g: Vector6<f64>,
-    used: usize,
+    (total, mut h, mut g, used): (f64, Matrix6<f64>, Vector6<f64>, usize),
     t: &Se3,
     t_init: &Vector3<f64>,
     cfg: &PeConfig,
@@ -584,8 +520,10 @@ fn per_frame_from(
         .filter_map(|(i, f)| {
             // The frame's linearisation at `from`, as `linearise` over this frame alone gives it.
             let start = each.map(|e| match e[i] {
-                Some(one) => with_priors(one.loss, one.h, one.g, 1, from, &t_init, &per_frame, vec![Some(one)]),
-                None => with_priors(0.0, Matrix6::zeros(), Vector6::zeros(), 0, from, &t_init, &per_frame, vec![None]),
+                Some(one) => with_priors((one.loss, one.h, one.g, 1), from, &t_init, &per_frame, vec![Some(one)]),
+                None => {
+                    with_priors((0.0, Matrix6::zeros(), Vector6::zeros(), 0), from, &t_init, &per_frame, vec![None])
+                }
             });
             let r = estimate_from(std::slice::from_ref(f), from, &per_frame, start).0;
             let prior = cfg.translation_prior * (r.camera_from_lidar.translation() - from.translation()).norm_squared()
