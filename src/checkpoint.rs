@@ -61,6 +61,10 @@ pub struct AverageCheckpoint {
     /// The last published estimate's stamp (monotonic ns), so a republished one is known.
     pub published_stamp_ns: i64,
     pub translation_candidate: Option<[f64; 3]>,
+    /// The last windows' MI translations (oldest first), the stream's translation consensus.
+    /// Left out when empty, so a checkpoint without it reads (and checksums) as before.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub mi_translations: Vec<[f64; 3]>,
     /// FNV-1a 64 of this record serialised with `checksum` empty, as 16 hex digits.
     pub checksum: String,
 }
@@ -90,6 +94,7 @@ impl AverageCheckpoint {
             recent_converged: Vec::new(),
             published_stamp_ns: stamp_ns,
             translation_candidate: None,
+            mi_translations: Vec::new(),
             checksum: String::new(),
         }
     }
@@ -136,6 +141,9 @@ impl AverageCheckpoint {
         }
         if c.translation_candidate.is_some_and(|t| t.iter().any(|v| !v.is_finite())) {
             return Err("translation_candidate is not finite".into());
+        }
+        if c.mi_translations.iter().flatten().any(|v| !v.is_finite()) {
+            return Err("mi_translations holds a value that is not finite".into());
         }
         Ok(c)
     }
@@ -206,6 +214,7 @@ mod tests {
             Se3::from_rotation_vector(nalgebra::Vector3::new(0.01, -0.02, 0.03), nalgebra::Vector3::new(0.1, 0.2, 0.3));
         let mut c = AverageCheckpoint::new("truck-front", 7, &t, Some(&t), 123);
         c.translation_candidate = Some([0.1, 0.2, 0.31]);
+        c.mi_translations = vec![[0.05, -0.08, -0.27], [0.06, -0.07, -0.28]];
         c
     }
 
@@ -214,6 +223,21 @@ mod tests {
         let c = sample();
         let back = AverageCheckpoint::parse(&c.to_text(), "truck-front").unwrap();
         assert_eq!(AverageCheckpoint { checksum: String::new(), ..back }, c);
+    }
+
+    /// Bug caught: a field added in a later release that changes the text (and so the
+    /// checksum) of a checkpoint without it, so a running rig's checkpoint is set aside as
+    /// "altered" after an upgrade.
+    #[test]
+    fn a_checkpoint_without_mi_translations_reads_as_before() {
+        let mut c = sample();
+        c.mi_translations.clear();
+        let text = c.to_text();
+        assert!(!text.contains("mi_translations"), "{text}");
+        assert!(AverageCheckpoint::parse(&text, "truck-front").unwrap().mi_translations.is_empty());
+        let mut nan = sample();
+        nan.mi_translations[1][2] = f64::INFINITY;
+        assert!(AverageCheckpoint::parse(&nan.to_text(), "truck-front").is_err());
     }
 
     #[test]

@@ -58,6 +58,10 @@ pub struct RunArgs {
     /// this-many seconds (runs shorter than three times this report no growth).
     #[arg(long, default_value_t = 60.0)]
     pub warmup: f64,
+    /// The average stage takes translations from the Chamfer estimator and the edge vote only
+    /// (see `average --no-mi-translation`).
+    #[arg(long)]
+    pub no_mi_translation: bool,
     /// Print the deploy file this run is equivalent to and exit.
     #[arg(long)]
     pub print_deploy: bool,
@@ -84,7 +88,11 @@ fn stage(args: Vec<String>) -> StageSection {
 /// The deploy `run` stands for (`--print-deploy` shows it as TOML).
 pub(super) fn embedded_deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
     let mut stages = BTreeMap::new();
-    stages.insert("average".to_string(), stage(vec!["--window".into(), a.window.to_string()]));
+    let mut v = vec!["--window".into(), a.window.to_string()];
+    if a.no_mi_translation {
+        v.push("--no-mi-translation".into());
+    }
+    stages.insert("average".to_string(), stage(v));
     stages.insert("infer".to_string(), stage(vec![]));
     stages.insert("refine".to_string(), stage(vec![]));
     let mut v = vec!["--seed".into(), a.seed.to_string()];

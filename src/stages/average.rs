@@ -57,6 +57,54 @@ pub struct WindowConfig {
 /// Two windows' translations confirm each other when they are this close, metres.
 pub const TRANSLATION_CONFIRM_M: f64 = 0.02;
 
+/// Streaming with `mi_translation`: the MI translations of the last windows (one a window)
+/// that [`translation_consensus`] looks at ...
+pub const MI_HISTORY: usize = 8;
+/// ... of which at least this many, and two thirds, ...
+pub const MI_MIN_AGREEING: usize = 4;
+/// ... must lie this close to their per-axis median, metres (single windows' MI translations
+/// were up to ~8 cm off).
+pub const MI_AGREE_M: f64 = 0.06;
+/// A consensus this close to the current translation confirms it rather than moving it.
+pub const MI_MOVE_M: f64 = 0.005;
+
+/// What the recent windows' MI translations say (see [`translation_consensus`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Consensus {
+    /// Per-axis median of the history.
+    pub median: nalgebra::Vector3<f64>,
+    /// Entries within [`MI_AGREE_M`] of the median, of `total`.
+    pub agreeing: usize,
+    pub total: usize,
+    /// The entries' robust standard deviation per axis (1.4826 median absolute deviations
+    /// from the median), metres: the published translation spread.
+    pub deviation_m: [f64; 3],
+}
+
+impl Consensus {
+    /// At least [`MI_MIN_AGREEING`] entries and two thirds of them agree.
+    pub fn agreed(&self) -> bool {
+        self.agreeing >= MI_MIN_AGREEING && self.agreeing * 3 >= self.total * 2
+    }
+}
+
+/// The translation the recent windows' MI searches agree on: the per-axis median of
+/// `history`, trusted when [`Consensus::agreed`]. On synthetic kitti-left the single windows'
+/// MI translations were 1-8 cm from the reference, while the Chamfer estimator's were 10-40 cm
+/// off and the per-frame edge vote passed those and refused the MI ones (BENCHMARKS.md,
+/// session 12). `None` for an empty history.
+pub fn translation_consensus(history: &[nalgebra::Vector3<f64>]) -> Option<Consensus> {
+    if history.is_empty() {
+        return None;
+    }
+    let axis_median = |k: usize| median(history.iter().map(|t| t[k]).collect());
+    let m = nalgebra::Vector3::new(axis_median(0), axis_median(1), axis_median(2));
+    let agreeing: Vec<&nalgebra::Vector3<f64>> = history.iter().filter(|t| (*t - m).norm() <= MI_AGREE_M).collect();
+    // The entries' robust standard deviation per axis (1.4826 median absolute deviations).
+    let dev = |k: usize| 1.4826 * median(history.iter().map(|t| (t[k] - m[k]).abs()).collect());
+    Some(Consensus { median: m, agreeing: agreeing.len(), total: history.len(), deviation_m: [dev(0), dev(1), dev(2)] })
+}
+
 /// Trust regions of the rotation polish: MI at most this far from the estimate, degrees ...
 pub const POLISH_MI_DEG: f64 = 2.0;
 /// ... then the edge score at most this far from MI's result.
@@ -85,6 +133,8 @@ pub struct AverageStage {
     window: Window,
     /// A translation one window voted for, awaiting the next window's confirmation.
     translation_candidate: Option<nalgebra::Vector3<f64>>,
+    /// Streaming with `mi_translation`: the last windows' MI translations, oldest first.
+    mi_history: Vec<nalgebra::Vector3<f64>>,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -118,7 +168,20 @@ impl AverageStage {
             depth,
             window: Window::new(),
             translation_candidate: None,
+            mi_history: Vec::new(),
         }
+    }
+
+    /// The last windows' MI translations (streaming with `mi_translation`; kept in the
+    /// checkpoint).
+    pub fn mi_history(&self) -> &[nalgebra::Vector3<f64>] {
+        &self.mi_history
+    }
+
+    /// Restores the MI translations from a checkpoint (at most [`MI_HISTORY`], the newest).
+    pub fn set_mi_history(&mut self, h: Vec<nalgebra::Vector3<f64>>) {
+        let skip = h.len().saturating_sub(MI_HISTORY);
+        self.mi_history = h.into_iter().skip(skip).collect();
     }
 
     /// The translation one window voted for, awaiting the next window's confirmation (kept
@@ -223,6 +286,10 @@ impl AverageStage {
         let mut frames_used;
         let (final_se3, spread, translation_updated, check_gain, edge_i, edge_f, mi_i, mi_f);
         let mut awaiting: Option<f64> = None;
+        // Streaming with MI translations: the translation comes from the recent windows'
+        // consensus, not from one window's vote (see `translation_consensus`).
+        let consensus = opts.mi_translation && opts.confirm_translation;
+        let mut consensus_note: Option<String> = None;
         if checks_only {
             // No translation is estimated on this pathway: nothing to confirm later.
             self.translation_candidate = None;
@@ -306,7 +373,15 @@ impl AverageStage {
             let (estimated, votes) = match opts.mi_translation && averaged.is_some() {
                 true => {
                     let mut candidates = vec![(chamfer, votes_for(&chamfer), None)];
-                    for from in [chamfer, keep_t(&chamfer)] {
+                    // Streaming, the second search starts from the recent windows' median
+                    // translation rather than the current one: each window's search then
+                    // starts closer, and the searches gather (from 0.51 m off, those from the
+                    // current translation scattered 3-20 cm around the reference).
+                    let second = match (consensus, translation_consensus(&self.mi_history)) {
+                        (true, Some(c)) if c.total >= 2 => Se3::from_parts(chamfer.rotation(), c.median),
+                        _ => keep_t(&chamfer),
+                    };
+                    for from in [chamfer, second] {
                         let mi = refine_pose(&checks, &from, mutual_information, 0.8, 0.2, 0.05);
                         let v = votes_for(&mi);
                         candidates.push((mi, v, Some(from)));
@@ -316,11 +391,22 @@ impl AverageStage {
                             candidate = k,
                             votes = count(v),
                             of = v.len(),
+                            t = ?t.translation().as_slice(),
+                            mi = mutual_information(&checks, t),
                             e_t = self.reference.map(|r| crate::metrics::extrinsic_error(t, &r).e_t_m),
                             "translation candidates (0: Chamfer, 1-2: MI)"
                         );
                     }
                     let mi_of = |t: &Se3| mutual_information(&checks, t).unwrap_or(f64::NEG_INFINITY);
+                    if consensus {
+                        // The window's better MI search (the greedy search stops in local
+                        // optima: from the recent median it stayed 3-5 cm off while the other
+                        // landed within 1 cm, with the higher MI).
+                        let best = candidates[1..].iter().max_by(|a, b| mi_of(&a.0).total_cmp(&mi_of(&b.0)));
+                        self.mi_history.extend(best.map(|(t, _, _)| t.translation()));
+                        let skip = self.mi_history.len().saturating_sub(MI_HISTORY);
+                        self.mi_history.drain(..skip);
+                    }
                     let (t, v, from) = candidates
                         .iter()
                         .filter(|(_, v, _)| passes(v))
@@ -330,7 +416,7 @@ impl AverageStage {
                     // An MI pose's confidence: how far the same search from the same start lands
                     // on the window's even and odd frames (the Chamfer per-frame spread says
                     // nothing of it).
-                    if let (Some(from), true) = (from, split) {
+                    if let (Some(from), true, false) = (from, split, consensus) {
                         let on = |half: &[CheckFrame]| refine_pose(half, &from, mutual_information, 0.8, 0.2, 0.05);
                         mi_spread = Some(Spread::between(&on(even), &on(odd)));
                     }
@@ -338,13 +424,54 @@ impl AverageStage {
                 }
                 false => (chamfer, votes_for(&chamfer)),
             };
+            let mut estimated = estimated;
             let rotation_only = keep_t(&estimated);
             let voted = passes(&votes);
             // In a stream, one window's vote is not enough: a biased Chamfer translation
             // passed it once in ten minutes and each later window started from it
             // (BENCHMARKS.md, "10 minutes"); the next window must agree.
             let t_new = estimated.translation();
-            translation_updated = if !voted {
+            translation_updated = if consensus {
+                self.translation_candidate = None;
+                match translation_consensus(&self.mi_history) {
+                    Some(c) if c.agreed() => {
+                        let (t, dev, n) = (c.median, c.deviation_m, c.total);
+                        let moved = (t - init.translation()).norm() > MI_MOVE_M;
+                        consensus_note = Some(if moved {
+                            format!(
+                                "translation: median of {n} MI searches, {:.1} cm moved",
+                                (t - init.translation()).norm() * 100.0
+                            )
+                        } else {
+                            format!("translation confirmed by the median of {n} MI searches")
+                        });
+                        // This window's held-out frames must agree: MI with the new
+                        // translation at least as high as with the current one.
+                        let held = if split { odd } else { even };
+                        let candidate = Se3::from_parts(rotation_only.rotation(), t);
+                        let mi_held = |p: &Se3| mutual_information(held, p).unwrap_or(f64::NEG_INFINITY);
+                        let held_agrees = mi_held(&candidate) >= mi_held(&rotation_only);
+                        let moved = moved && held_agrees;
+                        if !held_agrees {
+                            consensus_note = Some(format!("translation as given: the median of {n} MI searches lowers MI on this window's held-out frames"));
+                        }
+                        if moved {
+                            estimated = candidate;
+                            let s = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
+                            mi_spread = Some(Spread { x_m: dev[0], y_m: dev[1], z_m: dev[2], ..s });
+                        }
+                        moved
+                    }
+                    c => {
+                        let (a, n) = c.map_or((0, 0), |c| (c.agreeing, c.total));
+                        consensus_note = Some(format!(
+                            "translation as given: {a} of {n} recent MI searches agree within {:.0} cm",
+                            MI_AGREE_M * 100.0
+                        ));
+                        false
+                    }
+                }
+            } else if !voted {
                 self.translation_candidate = None;
                 false
             } else if !opts.confirm_translation {
@@ -374,7 +501,17 @@ impl AverageStage {
             spread = mi_spread.unwrap_or_else(|| averaged.as_ref().map(|a| a.spread).unwrap_or_default());
             edge_i = edge_score(held_out, &init).unwrap_or(f64::NAN);
             edge_f = edge_score(held_out, &final_se3).unwrap_or(f64::NAN);
-            check_gain = if edge_i.is_finite() && edge_f.is_finite() { edge_f - edge_i } else { f64::NEG_INFINITY };
+            // A translation from the MI consensus has passed MI on the held-out frames; the edge
+            // score, too weakly sensitive to translation to vote on it (it preferred 0.2-0.4 m
+            // Chamfer translations to 2-cm MI ones), checks the rotation: the initial rotation about the new camera centre against the
+            // result.
+            let baseline = if consensus && translation_updated {
+                let centre = -(final_se3.rotation().inverse() * final_se3.translation());
+                edge_score(held_out, &Se3::from_parts(init.rotation(), -(init.rotation() * centre))).unwrap_or(f64::NAN)
+            } else {
+                edge_i
+            };
+            check_gain = if baseline.is_finite() && edge_f.is_finite() { edge_f - baseline } else { f64::NEG_INFINITY };
             mi_i = mutual_information(held_out, &init).unwrap_or(f64::NAN);
             mi_f = mutual_information(held_out, &final_se3).unwrap_or(f64::NAN);
             if averaged.is_none() {
@@ -402,6 +539,14 @@ impl AverageStage {
                 // Short: the wire's reason field holds 160 bytes.
                 &format!("(a new one {:.1} cm away awaits the next window's confirmation)", d * 100.0),
             );
+        }
+        if let (Some(note), Verdict::Converged) = (&consensus_note, verdict) {
+            // The edge vote plays no part on this path: say what decided the translation.
+            reason = reason.replace(
+                "; the translation is returned as given (the edge check did not support the estimated one)",
+                "",
+            );
+            reason = format!("{reason}; {note}");
         }
         if checks_only && verdict == Verdict::Converged {
             reason = format!(
@@ -543,5 +688,66 @@ mod converged_windows_tests {
         // 10 cm away in translation: also a change.
         assert!(w.push(yaw(2.4, 0.23)));
         assert_eq!(ConvergedWindows::from_windows(vec![yaw(0.0, 0.0); 5]).windows().len(), 3);
+    }
+}
+
+#[cfg(test)]
+mod consensus_tests {
+    use super::*;
+    use nalgebra::Vector3;
+
+    fn around(c: Vector3<f64>, offsets_cm: &[[f64; 3]]) -> Vec<Vector3<f64>> {
+        offsets_cm.iter().map(|o| c + Vector3::new(o[0], o[1], o[2]) / 100.0).collect()
+    }
+
+    /// Bugs caught: a translation published on too few searches, on searches that scatter
+    /// (the greedy MI search from a far start lands 10-50 cm apart), or pulled by the outliers
+    /// a mean would follow (a median must not).
+    #[test]
+    fn the_consensus_needs_enough_agreeing_searches_and_ignores_outliers() {
+        let truth = Vector3::new(0.06, -0.08, -0.27);
+        let close = [[1.0, -1.0, 0.5], [-1.0, 0.5, 0.0], [0.5, 1.0, -1.0], [-0.5, -0.5, 1.0], [0.0, 0.0, -0.5]];
+        // Three agreeing searches are not enough.
+        assert!(!translation_consensus(&around(truth, &close[..3])).unwrap().agreed());
+        // Scattered: every pair 20+ cm apart.
+        let scattered = [
+            [20.0, 0.0, 0.0],
+            [-20.0, 0.0, 0.0],
+            [0.0, 20.0, 0.0],
+            [0.0, -20.0, 0.0],
+            [0.0, 0.0, 20.0],
+            [0.0, 0.0, -20.0],
+        ];
+        assert!(!translation_consensus(&around(truth, &scattered)).unwrap().agreed());
+        // Five close, two 30 cm off in x: agreed, the median within a centimetre of the truth.
+        let mut h = around(truth, &close);
+        h.extend(around(truth, &[[30.0, 0.0, 0.0], [31.0, 1.0, 0.0]]));
+        let c = translation_consensus(&h).unwrap();
+        assert!(c.agreed(), "{c:?}");
+        assert_eq!((c.agreeing, c.total), (5, 7));
+        assert!((c.median - truth).norm() < 0.01, "{c:?}");
+        // The robust spread ignores the outliers too: about a centimetre, not 10+.
+        assert!(c.deviation_m.iter().all(|&d| d < 0.02), "{c:?}");
+        // Half of them outliers: not two thirds agreeing.
+        let mut h = around(truth, &close[..4]);
+        h.extend(around(truth, &[[30.0, 0.0, 0.0], [31.0, 1.0, 0.0], [-30.0, 0.0, 0.0], [0.0, 30.0, 0.0]]));
+        assert!(!translation_consensus(&h).unwrap().agreed());
+        assert!(translation_consensus(&[]).is_none());
+    }
+
+    /// Bug caught: a restored history longer than the stage keeps (an old checkpoint, another
+    /// release's constant) that would outvote the new windows for ever.
+    #[test]
+    fn a_restored_history_keeps_only_the_newest_entries() {
+        let mut s = AverageStage::new(
+            crate::calibrate::CalibrateOptions::default().window_config(10),
+            Se3::identity(),
+            "test".into(),
+            "test".into(),
+        );
+        let h: Vec<Vector3<f64>> = (0..MI_HISTORY + 3).map(|k| Vector3::new(k as f64, 0.0, 0.0)).collect();
+        s.set_mi_history(h);
+        assert_eq!(s.mi_history().len(), MI_HISTORY);
+        assert_eq!(s.mi_history()[0].x, 3.0);
     }
 }

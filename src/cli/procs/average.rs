@@ -25,6 +25,13 @@ pub struct AverageArgs {
     /// waiting for the next window to confirm it.
     #[arg(long)]
     pub single_window_translation: bool,
+    /// Take translations from the Chamfer estimator only, published on the per-frame edge vote
+    /// and the next window's confirmation (before session 12: from 0.2-0.5 m off it never
+    /// published one). By default each window runs two six-degree-of-freedom MI searches and
+    /// the translation is the median of the last windows' best ones once they agree
+    /// (`stages::translation_consensus`).
+    #[arg(long)]
+    pub no_mi_translation: bool,
     /// Threads of the window solver's pose estimator (over the window's frames; the solver
     /// runs 10 nicer than its process, so extra threads only take what the sensor-rate stages leave).
     #[arg(long, default_value_t = 1)]
@@ -80,11 +87,14 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     };
     let current = resumed.as_ref().map_or(init, |c| c.current.se3());
     let candidate = resumed.as_ref().and_then(|c| c.translation_candidate).map(nalgebra::Vector3::from);
+    let mi_history: Vec<nalgebra::Vector3<f64>> =
+        resumed.as_ref().map_or(Vec::new(), |c| c.mi_translations.iter().map(|&t| t.into()).collect());
     let mut opts = CalibrateOptions::default();
     opts.pe.threads = a.pe_threads.max(1);
     let config = WindowConfig {
         chamfer_grid: a.coarse_search,
         confirm_translation: !a.single_window_translation,
+        mi_translation: !a.no_mi_translation,
         ..opts.window_config(a.window)
     };
     // Frames are collected here (the stage's `push`: the zero-copy samples are read in place
@@ -99,6 +109,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
         lower_this_threads_priority(SOLVER_NICER_BY);
         let mut stage = AverageStage::new(config, current, format!("ipc:{rig}"), "ipc".into());
         stage.set_translation_candidate(candidate);
+        stage.set_mi_history(mi_history);
         for w in job_rx {
             let t0 = Instant::now();
             stage.put_window(w);
@@ -108,6 +119,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
                 secs: t0.elapsed().as_secs_f64(),
                 current: stage.current,
                 candidate: stage.translation_candidate(),
+                mi_history: stage.mi_history().iter().map(|t| [t.x, t.y, t.z]).collect(),
             };
             if report_tx.send(solved).is_err() {
                 break;
@@ -260,7 +272,7 @@ impl Results<'_> {
 
     /// Publishes one solved window (its solve time counted as busy), then checkpoints.
     fn publish(&mut self, solved: Solved, status: &mut Status) -> Result<()> {
-        let Solved { report, secs, current, candidate } = solved;
+        let Solved { report, secs, current, candidate, mi_history } = solved;
         status.stats.busy_s += secs;
         self.windows += 1;
         let converged = report.verdict == Verdict::Converged;
@@ -301,6 +313,7 @@ impl Results<'_> {
             let mut c =
                 AverageCheckpoint::new(self.rig, self.windows, &current, self.last_converged.as_ref(), e.stamp_ns);
             c.translation_candidate = candidate.map(|t| [t.x, t.y, t.z]);
+            c.mi_translations = mi_history;
             c.recent_converged = self.recent.windows().iter().map(StoredPose::of).collect();
             // A full disk or a read-only folder: logged, the stage goes on (the next window
             // tries again); the old checkpoint stays whole.
@@ -326,6 +339,7 @@ struct Solved {
     secs: f64,
     current: Se3,
     candidate: Option<nalgebra::Vector3<f64>>,
+    mi_history: Vec<[f64; 3]>,
 }
 
 /// Adds a frame to the collecting window (timed; a reject is counted and logged); Some when
