@@ -87,8 +87,12 @@ fn stage_processes_match_single_process_calibrate() {
     };
     let mut procs = Procs(Vec::new());
     procs.0.push(spawn("average", &|c| {
-        // One window, decided as `calibrate` decides it (no cross-window confirmation).
-        c.args(["--window", "6", "--single-window-translation", "--init"]).arg(&init_path).arg("--out").arg(&result);
+        // One window, decided as `calibrate` decides it (no cross-window confirmation, no
+        // MI translation consensus).
+        c.args(["--window", "6", "--single-window-translation", "--no-mi-translation", "--init"])
+            .arg(&init_path)
+            .arg("--out")
+            .arg(&result);
     }));
     procs.0.push(spawn("infer", &|_| {}));
     procs.0.push(spawn("refine", &|c| {
