@@ -465,7 +465,7 @@ impl AverageStage {
                     c => {
                         let (a, n) = c.map_or((0, 0), |c| (c.agreeing, c.total));
                         consensus_note = Some(format!(
-                            "translation as given: {a} of {n} recent MI searches agree within {:.0} cm",
+                            "translation as given: {a} of {n} MI searches agree within {:.0} cm, {MI_MIN_AGREEING} needed",
                             MI_AGREE_M * 100.0
                         ));
                         false
