@@ -23,6 +23,9 @@ pub struct PipelineConfig {
     pub policy: Policy,
     /// Queue length between stages.
     pub capacity: usize,
+    /// Decide each window as the streaming average stage does (`WindowConfig::streaming`: the
+    /// translation from the MI consensus over windows) instead of as `calibrate` does.
+    pub streaming: bool,
 }
 
 /// What a threaded run produced.
@@ -57,7 +60,9 @@ pub fn run_threads(
     let mut depth_stage = DepthStage::new(depth);
     let mut refine = RefineStage::new(DarConfig::default());
     let mut infer = InferStage::new(opts.infer_config());
-    let mut avg = AverageStage::new(opts.window_config(cfg.window_frames), *init, source.describe(), depth_id);
+    let window = opts.window_config(cfg.window_frames);
+    let window = if cfg.streaming { window.streaming() } else { window };
+    let mut avg = AverageStage::new(window, *init, source.describe(), depth_id);
     avg.reference = reference.map(|r| r.camera_from_lidar);
     let feedback = current.clone();
     std::thread::scope(|s| {

@@ -26,7 +26,7 @@ fn threaded_pipeline_matches_sequential_calibrate_exactly() {
     let opts = CalibrateOptions::default();
     let mut depth = DepthSource::simulated("simulated:good", 7).unwrap();
     let seq = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {}).unwrap();
-    let cfg = PipelineConfig { window_frames: frames.len(), policy: Policy::Lossless, capacity: 2 };
+    let cfg = PipelineConfig { window_frames: frames.len(), policy: Policy::Lossless, capacity: 2, streaming: false };
     let depth = DepthSource::simulated("simulated:good", 7).unwrap();
     let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| {}).unwrap();
     assert_eq!(run.reports.len(), 1);
@@ -57,7 +57,7 @@ fn each_window_starts_from_the_fed_back_estimate() {
         limits: dstcalib::pose::VerdictLimits { min_frames: 2, ..Default::default() },
         ..Default::default()
     };
-    let cfg = PipelineConfig { window_frames: 4, policy: Policy::Lossless, capacity: 2 };
+    let cfg = PipelineConfig { window_frames: 4, policy: Policy::Lossless, capacity: 2, streaming: false };
     let depth = DepthSource::simulated("simulated:ideal", 1).unwrap();
     let mut seen = 0;
     let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| seen += 1).unwrap();
@@ -67,6 +67,42 @@ fn each_window_starts_from_the_fed_back_estimate() {
     assert_eq!(a_init, init.to_rows());
     let expected_b_init = if a.verdict == dstcalib::pose::Verdict::Converged { a.final_se3 } else { init };
     assert_eq!(b.initial_camera_from_lidar.matrix, expected_b_init.to_rows(), "window 1: {:?} {}", a.verdict, a.reason);
+}
+
+/// Bug caught: a stream that never moves a translation 20 cm off (session 11: the per-frame
+/// edge vote refused every MI translation and passed only biased Chamfer ones, which the next
+/// window never confirmed), or one that moves it the wrong way.
+#[test]
+fn the_stream_calibrates_a_translation_20_cm_off() {
+    let source = open_source("synth:kitti-left", None).unwrap();
+    let reference = source.frame(0).unwrap().reference.unwrap().camera_from_lidar;
+    let init = Se3::from_euler_zyx_deg([1.0, -0.5, 0.5], nalgebra::Vector3::new(0.14, -0.10, 0.10)) * reference;
+    let frames: Vec<usize> = (0..80).collect();
+    let opts = CalibrateOptions::default();
+    let cfg = PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true };
+    let depth = DepthSource::simulated("simulated:good", 1).unwrap();
+    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| {}).unwrap();
+    let before = dstcalib::metrics::extrinsic_error(&init, &reference);
+    let lines: Vec<String> = run
+        .reports
+        .iter()
+        .map(|r| {
+            let e = r.error_vs_reference.unwrap();
+            format!("{:?} {:.3}° {:.3} m: {}", r.verdict, e.e_r_deg, e.e_t_m, r.reason)
+        })
+        .collect();
+    eprintln!("{}", lines.join("\n"));
+    assert_eq!(run.reports.len(), 8);
+    assert!(run.reports.iter().any(|r| r.translation_updated), "no translation published:\n{}", lines.join("\n"));
+    let last = run.reports.iter().rev().find(|r| r.verdict == dstcalib::pose::Verdict::Converged).unwrap();
+    let after = last.error_vs_reference.unwrap();
+    assert!(
+        after.e_t_m < 0.05 && after.e_r_deg < before.e_r_deg,
+        "{:.3}° / {:.3} m ->\n{}",
+        before.e_r_deg,
+        before.e_t_m,
+        lines.join("\n")
+    );
 }
 
 struct Halver;

@@ -54,6 +54,15 @@ pub struct WindowConfig {
     pub confirm_translation: bool,
 }
 
+impl WindowConfig {
+    /// As the stream's average stage decides (`dstcalib average` without
+    /// `--single-window-translation` / `--no-mi-translation`): translations from the MI
+    /// consensus over windows ([`translation_consensus`]).
+    pub fn streaming(self) -> Self {
+        Self { mi_translation: true, confirm_translation: true, ..self }
+    }
+}
+
 /// Two windows' translations confirm each other when they are this close, metres.
 pub const TRANSLATION_CONFIRM_M: f64 = 0.02;
 
@@ -290,6 +299,7 @@ impl AverageStage {
         // consensus, not from one window's vote (see `translation_consensus`).
         let consensus = opts.mi_translation && opts.confirm_translation;
         let mut consensus_note: Option<String> = None;
+        let mut history = self.mi_history.clone();
         if checks_only {
             // No translation is estimated on this pathway: nothing to confirm later.
             self.translation_candidate = None;
@@ -403,9 +413,10 @@ impl AverageStage {
                         // optima: from the recent median it stayed 3-5 cm off while the other
                         // landed within 1 cm, with the higher MI).
                         let best = candidates[1..].iter().max_by(|a, b| mi_of(&a.0).total_cmp(&mi_of(&b.0)));
-                        self.mi_history.extend(best.map(|(t, _, _)| t.translation()));
-                        let skip = self.mi_history.len().saturating_sub(MI_HISTORY);
-                        self.mi_history.drain(..skip);
+                        // Kept unless the window had nothing to measure (below).
+                        history.extend(best.map(|(t, _, _)| t.translation()));
+                        let skip = history.len().saturating_sub(MI_HISTORY);
+                        history.drain(..skip);
                     }
                     let (t, v, from) = candidates
                         .iter()
@@ -433,7 +444,7 @@ impl AverageStage {
             let t_new = estimated.translation();
             translation_updated = if consensus {
                 self.translation_candidate = None;
-                match translation_consensus(&self.mi_history) {
+                match translation_consensus(&history) {
                     Some(c) if c.agreed() => {
                         let (t, dev, n) = (c.median, c.deviation_m, c.total);
                         let moved = (t - init.translation()).norm() > MI_MOVE_M;
@@ -528,6 +539,14 @@ impl AverageStage {
             translation_published: translation_updated,
         };
         let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
+        // A window with nothing to measure (no structure, too few frames, depth too poor) does
+        // not vote; one refused for its spread or its check does (the spread is the Chamfer
+        // estimator's, large while the translation is far off: the MI search is its own).
+        let no_evidence =
+            matches!(verdict, Verdict::DegenerateScene | Verdict::NotEnoughFrames | Verdict::DepthTooPoor);
+        if consensus && !no_evidence {
+            self.mi_history = history;
+        }
         if verdict != Verdict::Converged {
             // Only a proposal from a trusted window may be confirmed by the next one.
             self.translation_candidate = None;
