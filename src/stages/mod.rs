@@ -14,7 +14,10 @@ mod depth;
 mod infer;
 mod refine;
 
-pub use average::{AverageInput, AverageStage, ConvergedWindows, Window, WindowConfig};
+pub use average::{
+    translation_consensus, AverageInput, AverageStage, Consensus, ConvergedWindows, MiHistory, Window, WindowConfig,
+    MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M,
+};
 pub use depth::{DepthInput, DepthStage};
 pub use infer::{FrameCloud, InferConfig, InferInput, InferStage};
 pub use refine::{MetricDepth, RefineInput, RefineStage};

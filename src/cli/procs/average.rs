@@ -29,7 +29,7 @@ pub struct AverageArgs {
     /// and the next window's confirmation (before session 12: from 0.2-0.5 m off it never
     /// published one). By default each window runs two six-degree-of-freedom MI searches and
     /// the translation is the median of the last windows' best ones once they agree
-    /// (`stages::translation_consensus`).
+    /// (`dstcalib::stages::translation_consensus`).
     #[arg(long)]
     pub no_mi_translation: bool,
     /// Threads of the window solver's pose estimator (over the window's frames; the solver

@@ -14,6 +14,12 @@ use crate::pose::{
 };
 use ipc_schemas::PointXYZI;
 
+mod consensus;
+mod converged;
+
+pub use consensus::{translation_consensus, Consensus, MiHistory, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M};
+pub use converged::ConvergedWindows;
+
 /// One frame for the window: its camera depth cloud (from infer), the scan and the image.
 pub struct AverageInput<'a> {
     pub seq: Seq,
@@ -66,54 +72,6 @@ impl WindowConfig {
 /// Two windows' translations confirm each other when they are this close, metres.
 pub const TRANSLATION_CONFIRM_M: f64 = 0.02;
 
-/// Streaming with `mi_translation`: the MI translations of the last windows (one a window)
-/// that [`translation_consensus`] looks at ...
-pub const MI_HISTORY: usize = 8;
-/// ... of which at least this many, and two thirds, ...
-pub const MI_MIN_AGREEING: usize = 4;
-/// ... must lie this close to their per-axis median, metres (single windows' MI translations
-/// were up to ~8 cm off).
-pub const MI_AGREE_M: f64 = 0.06;
-/// A consensus this close to the current translation confirms it rather than moving it.
-pub const MI_MOVE_M: f64 = 0.005;
-
-/// What the recent windows' MI translations say (see [`translation_consensus`]).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Consensus {
-    /// Per-axis median of the history.
-    pub median: nalgebra::Vector3<f64>,
-    /// Entries within [`MI_AGREE_M`] of the median, of `total`.
-    pub agreeing: usize,
-    pub total: usize,
-    /// The entries' robust standard deviation per axis (1.4826 median absolute deviations
-    /// from the median), metres: the published translation spread.
-    pub deviation_m: [f64; 3],
-}
-
-impl Consensus {
-    /// At least [`MI_MIN_AGREEING`] entries and two thirds of them agree.
-    pub fn agreed(&self) -> bool {
-        self.agreeing >= MI_MIN_AGREEING && self.agreeing * 3 >= self.total * 2
-    }
-}
-
-/// The translation the recent windows' MI searches agree on: the per-axis median of
-/// `history`, trusted when [`Consensus::agreed`]. On synthetic kitti-left the single windows'
-/// MI translations were 1-8 cm from the reference, while the Chamfer estimator's were 10-40 cm
-/// off and the per-frame edge vote passed those and refused the MI ones (BENCHMARKS.md,
-/// session 12). `None` for an empty history.
-pub fn translation_consensus(history: &[nalgebra::Vector3<f64>]) -> Option<Consensus> {
-    if history.is_empty() {
-        return None;
-    }
-    let axis_median = |k: usize| median(history.iter().map(|t| t[k]).collect());
-    let m = nalgebra::Vector3::new(axis_median(0), axis_median(1), axis_median(2));
-    let agreeing: Vec<&nalgebra::Vector3<f64>> = history.iter().filter(|t| (*t - m).norm() <= MI_AGREE_M).collect();
-    // The entries' robust standard deviation per axis (1.4826 median absolute deviations).
-    let dev = |k: usize| 1.4826 * median(history.iter().map(|t| (t[k] - m[k]).abs()).collect());
-    Some(Consensus { median: m, agreeing: agreeing.len(), total: history.len(), deviation_m: [dev(0), dev(1), dev(2)] })
-}
-
 /// Trust regions of the rotation polish: MI at most this far from the estimate, degrees ...
 pub const POLISH_MI_DEG: f64 = 2.0;
 /// ... then the edge score at most this far from MI's result.
@@ -143,7 +101,7 @@ pub struct AverageStage {
     /// A translation one window voted for, awaiting the next window's confirmation.
     translation_candidate: Option<nalgebra::Vector3<f64>>,
     /// Streaming with `mi_translation`: the last windows' MI translations, oldest first.
-    mi_history: Vec<nalgebra::Vector3<f64>>,
+    mi_history: MiHistory,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -177,20 +135,19 @@ impl AverageStage {
             depth,
             window: Window::new(),
             translation_candidate: None,
-            mi_history: Vec::new(),
+            mi_history: MiHistory::default(),
         }
     }
 
     /// The last windows' MI translations (streaming with `mi_translation`; kept in the
     /// checkpoint).
     pub fn mi_history(&self) -> &[nalgebra::Vector3<f64>] {
-        &self.mi_history
+        self.mi_history.entries()
     }
 
     /// Restores the MI translations from a checkpoint (at most [`MI_HISTORY`], the newest).
     pub fn set_mi_history(&mut self, h: Vec<nalgebra::Vector3<f64>>) {
-        let skip = h.len().saturating_sub(MI_HISTORY);
-        self.mi_history = h.into_iter().skip(skip).collect();
+        self.mi_history = MiHistory::from_entries(h);
     }
 
     /// The translation one window voted for, awaiting the next window's confirmation (kept
@@ -387,7 +344,7 @@ impl AverageStage {
                     // translation rather than the current one: each window's search then
                     // starts closer, and the searches gather (from 0.51 m off, those from the
                     // current translation scattered 3-20 cm around the reference).
-                    let second = match (consensus, translation_consensus(&self.mi_history)) {
+                    let second = match (consensus, self.mi_history.consensus()) {
                         (true, Some(c)) if c.total >= 2 => Se3::from_parts(chamfer.rotation(), c.median),
                         _ => keep_t(&chamfer),
                     };
@@ -414,9 +371,9 @@ impl AverageStage {
                         // landed within 1 cm, with the higher MI).
                         let best = candidates[1..].iter().max_by(|a, b| mi_of(&a.0).total_cmp(&mi_of(&b.0)));
                         // Kept unless the window had nothing to measure (below).
-                        history.extend(best.map(|(t, _, _)| t.translation()));
-                        let skip = history.len().saturating_sub(MI_HISTORY);
-                        history.drain(..skip);
+                        if let Some((t, _, _)) = best {
+                            history.push(t.translation());
+                        }
                     }
                     let (t, v, from) = candidates
                         .iter()
@@ -444,7 +401,7 @@ impl AverageStage {
             let t_new = estimated.translation();
             translation_updated = if consensus {
                 self.translation_candidate = None;
-                match translation_consensus(&history) {
+                match history.consensus() {
                     Some(c) if c.agreed() => {
                         let (t, dev, n) = (c.median, c.deviation_m, c.total);
                         let moved = (t - init.translation()).norm() > MI_MOVE_M;
@@ -621,152 +578,5 @@ impl Stage for AverageStage {
     fn process(&mut self, input: AverageInput<'_>) -> Result<Option<CalibrationReport>, Reject> {
         self.push(input)?;
         Ok((self.window.seen >= self.config.frames.max(1)).then(|| self.solve()))
-    }
-}
-
-/// The stream's published estimate: the mean of the last [`ConvergedWindows::KEEP`] converged
-/// windows (rotation by quaternion averaging, translation by the arithmetic mean). One
-/// window's rotation scatters by 0.1-0.3° on the synthetic stream (`dstcalib soak`); the mean
-/// of three is steadier. A window further than [`ConvergedWindows::JUMP_DEG`] or
-/// [`ConvergedWindows::JUMP_M`] from the mean is a change (a bumped sensor), not scatter: the
-/// mean starts over from it instead of lagging three windows behind.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct ConvergedWindows {
-    recent: Vec<Se3>,
-}
-
-impl ConvergedWindows {
-    pub const KEEP: usize = 3;
-    pub const JUMP_DEG: f64 = 1.0;
-    pub const JUMP_M: f64 = 0.05;
-
-    pub fn from_windows(mut recent: Vec<Se3>) -> Self {
-        let n = recent.len();
-        recent.drain(..n.saturating_sub(Self::KEEP));
-        Self { recent }
-    }
-
-    pub fn windows(&self) -> &[Se3] {
-        &self.recent
-    }
-
-    /// Adds a converged window's result; true if it started the mean over (a jump).
-    pub fn push(&mut self, t: Se3) -> bool {
-        let jump = self.mean().is_some_and(|m| {
-            let d = m.inverse().compose(&t);
-            d.angle_deg() > Self::JUMP_DEG || (m.translation() - t.translation()).norm() > Self::JUMP_M
-        });
-        if jump {
-            self.recent.clear();
-        }
-        self.recent.push(t);
-        if self.recent.len() > Self::KEEP {
-            self.recent.remove(0);
-        }
-        jump
-    }
-
-    pub fn mean(&self) -> Option<Se3> {
-        let n = self.recent.len();
-        if n == 0 {
-            return None;
-        }
-        let q: Vec<_> = self.recent.iter().map(Se3::rotation).collect();
-        let r = crate::pose::quaternion_average(&q, &vec![1.0; n])?;
-        let t = self.recent.iter().map(Se3::translation).sum::<nalgebra::Vector3<f64>>() / n as f64;
-        Some(Se3::from_parts(r, t))
-    }
-}
-
-#[cfg(test)]
-mod converged_windows_tests {
-    use super::*;
-
-    fn yaw(deg: f64, x: f64) -> Se3 {
-        Se3::from_euler_zyx_deg([deg, 0.0, 0.0], nalgebra::Vector3::new(x, 0.0, 0.0))
-    }
-
-    #[test]
-    fn the_mean_of_the_last_three_windows_is_published_and_a_jump_starts_over() {
-        let mut w = ConvergedWindows::default();
-        assert!(w.mean().is_none());
-        for (d, x) in [(0.1, 0.10), (0.2, 0.11), (0.3, 0.12)] {
-            assert!(!w.push(yaw(d, x)));
-        }
-        let m = w.mean().unwrap();
-        assert!((m.euler_zyx_deg()[0] - 0.2).abs() < 1e-6, "{:?}", m.euler_zyx_deg());
-        assert!((m.translation().x - 0.11).abs() < 1e-12);
-        // A fourth pushes the first out.
-        w.push(yaw(0.4, 0.13));
-        assert_eq!(w.windows().len(), 3);
-        assert!((w.mean().unwrap().euler_zyx_deg()[0] - 0.3).abs() < 1e-6);
-        // 2° away: a change, not scatter.
-        assert!(w.push(yaw(2.4, 0.13)));
-        assert_eq!(w.windows().len(), 1);
-        assert!((w.mean().unwrap().euler_zyx_deg()[0] - 2.4).abs() < 1e-9);
-        // 10 cm away in translation: also a change.
-        assert!(w.push(yaw(2.4, 0.23)));
-        assert_eq!(ConvergedWindows::from_windows(vec![yaw(0.0, 0.0); 5]).windows().len(), 3);
-    }
-}
-
-#[cfg(test)]
-mod consensus_tests {
-    use super::*;
-    use nalgebra::Vector3;
-
-    fn around(c: Vector3<f64>, offsets_cm: &[[f64; 3]]) -> Vec<Vector3<f64>> {
-        offsets_cm.iter().map(|o| c + Vector3::new(o[0], o[1], o[2]) / 100.0).collect()
-    }
-
-    /// Bugs caught: a translation published on too few searches, on searches that scatter
-    /// (the greedy MI search from a far start lands 10-50 cm apart), or pulled by the outliers
-    /// a mean would follow (a median must not).
-    #[test]
-    fn the_consensus_needs_enough_agreeing_searches_and_ignores_outliers() {
-        let truth = Vector3::new(0.06, -0.08, -0.27);
-        let close = [[1.0, -1.0, 0.5], [-1.0, 0.5, 0.0], [0.5, 1.0, -1.0], [-0.5, -0.5, 1.0], [0.0, 0.0, -0.5]];
-        // Three agreeing searches are not enough.
-        assert!(!translation_consensus(&around(truth, &close[..3])).unwrap().agreed());
-        // Scattered: every pair 20+ cm apart.
-        let scattered = [
-            [20.0, 0.0, 0.0],
-            [-20.0, 0.0, 0.0],
-            [0.0, 20.0, 0.0],
-            [0.0, -20.0, 0.0],
-            [0.0, 0.0, 20.0],
-            [0.0, 0.0, -20.0],
-        ];
-        assert!(!translation_consensus(&around(truth, &scattered)).unwrap().agreed());
-        // Five close, two 30 cm off in x: agreed, the median within a centimetre of the truth.
-        let mut h = around(truth, &close);
-        h.extend(around(truth, &[[30.0, 0.0, 0.0], [31.0, 1.0, 0.0]]));
-        let c = translation_consensus(&h).unwrap();
-        assert!(c.agreed(), "{c:?}");
-        assert_eq!((c.agreeing, c.total), (5, 7));
-        assert!((c.median - truth).norm() < 0.01, "{c:?}");
-        // The robust spread ignores the outliers too: about a centimetre, not 10+.
-        assert!(c.deviation_m.iter().all(|&d| d < 0.02), "{c:?}");
-        // Half of them outliers: not two thirds agreeing.
-        let mut h = around(truth, &close[..4]);
-        h.extend(around(truth, &[[30.0, 0.0, 0.0], [31.0, 1.0, 0.0], [-30.0, 0.0, 0.0], [0.0, 30.0, 0.0]]));
-        assert!(!translation_consensus(&h).unwrap().agreed());
-        assert!(translation_consensus(&[]).is_none());
-    }
-
-    /// Bug caught: a restored history longer than the stage keeps (an old checkpoint, another
-    /// release's constant) that would outvote the new windows for ever.
-    #[test]
-    fn a_restored_history_keeps_only_the_newest_entries() {
-        let mut s = AverageStage::new(
-            crate::calibrate::CalibrateOptions::default().window_config(10),
-            Se3::identity(),
-            "test".into(),
-            "test".into(),
-        );
-        let h: Vec<Vector3<f64>> = (0..MI_HISTORY + 3).map(|k| Vector3::new(k as f64, 0.0, 0.0)).collect();
-        s.set_mi_history(h);
-        assert_eq!(s.mi_history().len(), MI_HISTORY);
-        assert_eq!(s.mi_history()[0].x, 3.0);
     }
 }
