@@ -10,7 +10,9 @@ use dstcalib::dar::DarConfig;
 use dstcalib::depth::DepthSource;
 use dstcalib::diffmap::{difference_map, DiffMapConfig};
 use dstcalib::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
-use dstcalib::stages::{rgb_view, DepthInput, DepthStage, InferInput, InferStage, RefineInput, RefineStage, Stage};
+use dstcalib::stages::{
+    rgb_view, DepthInput, DepthStage, FrameCloud, InferInput, InferStage, RefineInput, RefineStage, Stage,
+};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
@@ -96,6 +98,20 @@ fn the_difference_map_path_does_not_allocate_once_warm() {
     }
 }
 
+/// Refine then infer one frame at `at`, with each stage's allocation count.
+fn refine_and_infer(
+    refine: &mut RefineStage,
+    infer: &mut InferStage,
+    f: &SensorFrame,
+    relative: &[f32],
+    at: Se3,
+) -> (FrameCloud, usize, usize) {
+    let input = RefineInput { seq: f.seq, points: &f.points, camera: &f.camera, relative, camera_from_lidar: at };
+    let (metric, n_refine) = allocations(|| refine.process(input).unwrap().unwrap());
+    let (cloud, n_infer) = allocations(|| infer.process(InferInput::of(&metric, &f.camera)).unwrap().unwrap());
+    (cloud, n_refine, n_infer)
+}
+
 /// Catches: new per-frame allocations in refine (robust DAR) or infer. Today: refine's maps
 /// and its owned metric-depth output; infer's owned cloud.
 #[test]
@@ -107,15 +123,7 @@ fn refine_and_infer_allocate_no_more_than_today_per_frame() {
     let mut worst = (0usize, 0usize);
     for round in 0..2 {
         for (f, rel) in p.frames.iter().zip(&p.relative) {
-            let input = RefineInput {
-                seq: f.seq,
-                points: &f.points,
-                camera: &f.camera,
-                relative: rel,
-                camera_from_lidar: f.reference.unwrap(),
-            };
-            let (metric, n_refine) = allocations(|| refine.process(input).unwrap().unwrap());
-            let (cloud, n_infer) = allocations(|| infer.process(InferInput::of(&metric, &f.camera)).unwrap().unwrap());
+            let (cloud, n_refine, n_infer) = refine_and_infer(&mut refine, &mut infer, f, rel, f.reference.unwrap());
             assert!(cloud.cloud.is_ok());
             if round == 1 {
                 worst = (worst.0.max(n_refine), worst.1.max(n_infer));
@@ -148,20 +156,12 @@ fn depth_and_window_intake_allocate_no_more_than_today_per_frame() {
     let mut avg = dstcalib::stages::AverageStage::new(opts.window_config(100), init, "test".into(), "shipped".into());
     let mut worst = (0usize, 0usize);
     for round in 0..2 {
-        for f in &p.frames {
+        for (f, rel) in p.frames.iter().zip(&p.relative) {
             let input = DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() };
-            let (rel, n_depth) = allocations(|| depth.process(input).unwrap().unwrap());
-            let metric = refine
-                .process(RefineInput {
-                    seq: f.seq,
-                    points: &f.points,
-                    camera: &f.camera,
-                    relative: &rel.values,
-                    camera_from_lidar: init,
-                })
-                .unwrap()
-                .unwrap();
-            let cloud = infer.process(InferInput::of(&metric, &f.camera)).unwrap().unwrap();
+            let (_, n_depth) = allocations(|| depth.process(input).unwrap().unwrap());
+            // The window's frame from the prepared relative depth (refine and infer are
+            // counted above).
+            let (cloud, _, _) = refine_and_infer(&mut refine, &mut infer, f, rel, init);
             let ((), n_push) = allocations(|| avg.push(f.average_input(&cloud)).unwrap());
             if round == 1 {
                 worst = (worst.0.max(n_depth), worst.1.max(n_push));
