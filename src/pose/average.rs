@@ -259,7 +259,7 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
         )
     } else {
         format!(
-            "{} frames agree on the rotation within {:.2}°; the translation is returned as given (the edge check did not support the estimated one)",
+            "{} frames agree on the rotation within {:.2}°; the translation is returned as given",
             inputs.frames_used,
             s.max_rotation_deg()
         )

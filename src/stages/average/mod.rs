@@ -251,11 +251,11 @@ impl AverageStage {
         let mut window = None;
         let mut frames_used;
         let (final_se3, spread, translation_updated, check_gain, edge_i, edge_f, mi_i, mi_f);
-        let mut awaiting: Option<f64> = None;
         // Streaming with MI translations: the translation comes from the recent windows'
         // consensus, not from one window's vote (see `translation_consensus`).
         let consensus = opts.mi_translation && opts.confirm_translation;
-        let mut consensus_note: Option<String> = None;
+        // Why the translation is what it is, for the reason (given, or how it moved).
+        let mut translation_note: Option<String> = None;
         let mut history = self.mi_history.clone();
         if checks_only {
             // No translation is estimated on this pathway: nothing to confirm later.
@@ -359,17 +359,21 @@ impl AverageStage {
                             votes = count(v),
                             of = v.len(),
                             t = ?t.translation().as_slice(),
-                            mi = mutual_information(&checks, t),
                             e_t = self.reference.map(|r| crate::metrics::extrinsic_error(t, &r).e_t_m),
                             "translation candidates (0: Chamfer, 1-2: MI)"
                         );
                     }
-                    let mi_of = |t: &Se3| mutual_information(&checks, t).unwrap_or(f64::NEG_INFINITY);
+                    // Each candidate's MI over the window, once (both choices below rank by it).
+                    let mi: Vec<f64> = candidates
+                        .iter()
+                        .map(|(t, _, _)| mutual_information(&checks, t).unwrap_or(f64::NEG_INFINITY))
+                        .collect();
+                    let highest_mi = |a: &(usize, _), b: &(usize, _)| mi[a.0].total_cmp(&mi[b.0]);
                     if consensus {
                         // The window's better MI search (the greedy search stops in local
                         // optima: from the recent median it stayed 3-5 cm off while the other
                         // landed within 1 cm, with the higher MI).
-                        let best = candidates[1..].iter().max_by(|a, b| mi_of(&a.0).total_cmp(&mi_of(&b.0)));
+                        let best = candidates.iter().enumerate().skip(1).max_by(highest_mi).map(|(_, c)| c);
                         // Kept unless the window had nothing to measure (below).
                         if let Some((t, _, _)) = best {
                             history.push(t.translation());
@@ -377,9 +381,10 @@ impl AverageStage {
                     }
                     let (t, v, from) = candidates
                         .iter()
-                        .filter(|(_, v, _)| passes(v))
-                        .max_by(|a, b| mi_of(&a.0).total_cmp(&mi_of(&b.0)))
-                        .cloned()
+                        .enumerate()
+                        .filter(|(_, (_, v, _))| passes(v))
+                        .max_by(highest_mi)
+                        .map(|(_, c)| c.clone())
                         .unwrap_or_else(|| candidates.swap_remove(0));
                     // An MI pose's confidence: how far the same search from the same start lands
                     // on the window's even and odd frames (the Chamfer per-frame spread says
@@ -394,6 +399,10 @@ impl AverageStage {
             };
             let mut estimated = estimated;
             let rotation_only = keep_t(&estimated);
+            // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
+            // the even frames; the verdict's check (and the consensus's MI check) the odd ones
+            // (all when fewer than 4).
+            let held_out = if split { odd } else { even };
             let voted = passes(&votes);
             // In a stream, one window's vote is not enough: a biased Chamfer translation
             // passed it once in ten minutes and each later window started from it
@@ -404,25 +413,20 @@ impl AverageStage {
                 match history.consensus() {
                     Some(c) if c.agreed() => {
                         let (t, dev, n) = (c.median, c.deviation_m, c.total);
-                        let moved = (t - init.translation()).norm() > MI_MOVE_M;
-                        consensus_note = Some(if moved {
-                            format!(
-                                "translation: median of {n} MI searches, {:.1} cm moved",
-                                (t - init.translation()).norm() * 100.0
-                            )
-                        } else {
-                            format!("translation confirmed by the median of {n} MI searches")
-                        });
+                        let d = (t - init.translation()).norm();
                         // This window's held-out frames must agree: MI with the new
                         // translation at least as high as with the current one.
-                        let held = if split { odd } else { even };
                         let candidate = Se3::from_parts(rotation_only.rotation(), t);
-                        let mi_held = |p: &Se3| mutual_information(held, p).unwrap_or(f64::NEG_INFINITY);
+                        let mi_held = |p: &Se3| mutual_information(held_out, p).unwrap_or(f64::NEG_INFINITY);
                         let held_agrees = mi_held(&candidate) >= mi_held(&rotation_only);
-                        let moved = moved && held_agrees;
-                        if !held_agrees {
-                            consensus_note = Some(format!("translation as given: the median of {n} MI searches lowers MI on this window's held-out frames"));
-                        }
+                        let moved = d > MI_MOVE_M && held_agrees;
+                        translation_note = Some(if moved {
+                            format!("the median of {n} MI searches, {:.1} cm moved", d * 100.0)
+                        } else if held_agrees {
+                            format!("confirmed by the median of {n} MI searches")
+                        } else {
+                            format!("the median of {n} MI searches lowers MI on held-out frames")
+                        });
                         if moved {
                             estimated = candidate;
                             let s = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
@@ -432,8 +436,8 @@ impl AverageStage {
                     }
                     c => {
                         let (a, n) = c.map_or((0, 0), |c| (c.agreeing, c.total));
-                        consensus_note = Some(format!(
-                            "translation as given: {a} of {n} MI searches agree within {:.0} cm, {MI_MIN_AGREEING} needed",
+                        translation_note = Some(format!(
+                            "{a} of {n} MI searches agree within {:.0} cm, {MI_MIN_AGREEING} needed",
                             MI_AGREE_M * 100.0
                         ));
                         false
@@ -441,6 +445,7 @@ impl AverageStage {
                 }
             } else if !voted {
                 self.translation_candidate = None;
+                translation_note = Some("the edge check did not support the estimated one".into());
                 false
             } else if !opts.confirm_translation {
                 true
@@ -449,13 +454,14 @@ impl AverageStage {
                 true
             } else {
                 self.translation_candidate = Some(t_new);
-                awaiting = Some((t_new - init.translation()).norm());
+                // Short: the wire's reason field holds 160 bytes.
+                translation_note = Some(format!(
+                    "a new one {:.1} cm away awaits the next window's confirmation",
+                    (t_new - init.translation()).norm() * 100.0
+                ));
                 false
             };
             let estimated_final = if translation_updated { estimated } else { rotation_only };
-            // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
-            // the even frames; the verdict's check the odd ones (all when fewer than 4).
-            let held_out = if split { odd } else { even };
             final_se3 = if opts.polish && averaged.is_some() {
                 let polished = polish(even, &estimated_final);
                 if translation_updated {
@@ -507,22 +513,14 @@ impl AverageStage {
         if verdict != Verdict::Converged {
             // Only a proposal from a trusted window may be confirmed by the next one.
             self.translation_candidate = None;
-            awaiting = None;
         }
-        if let (Some(d), Verdict::Converged) = (awaiting, verdict) {
-            reason = reason.replace(
-                "(the edge check did not support the estimated one)",
-                // Short: the wire's reason field holds 160 bytes.
-                &format!("(a new one {:.1} cm away awaits the next window's confirmation)", d * 100.0),
-            );
-        }
-        if let (Some(note), Verdict::Converged) = (&consensus_note, verdict) {
-            // The edge vote plays no part on this path: say what decided the translation.
-            reason = reason.replace(
-                "; the translation is returned as given (the edge check did not support the estimated one)",
-                "",
-            );
-            reason = format!("{reason}; {note}");
+        if let (Some(note), Verdict::Converged) = (&translation_note, verdict) {
+            // `decide` says whether the translation moved; the path that decided it says why.
+            reason = if translation_updated {
+                format!("{reason}; translation: {note}")
+            } else {
+                format!("{reason} ({note})")
+            };
         }
         if checks_only && verdict == Verdict::Converged {
             reason = format!(
