@@ -28,7 +28,7 @@ fn deploy(dir: &Path, prefix: &str) -> PathBuf {
 
 fn launch(deploy: &Path) -> Child {
     Command::new(BIN)
-        .args(["launch", "--duration", "170", "--deploy"])
+        .args(["launch", "--duration", "400", "--deploy"])
         .arg(deploy)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -40,14 +40,16 @@ fn result(run: &Path) -> Option<serde_json::Value> {
     serde_json::from_str(&std::fs::read_to_string(run.join("result.json")).ok()?).ok()
 }
 
-/// Waits until `result.json` satisfies `done` (panics after 150 s or if launch exits).
+/// Waits until `result.json` satisfies `done` (panics after 300 s or if launch exits). Unloaded
+/// the first converged window comes after ~35 s in the debug build (windows 1-4 of this drive
+/// are refused for their spread); the solver runs at nice 10, so a loaded machine stretches it.
 fn wait_for(child: &mut Child, run: &Path, what: &str, done: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
     let t0 = Instant::now();
     loop {
         if let Some(r) = result(run).filter(|r| done(r)) {
             return r;
         }
-        assert!(t0.elapsed() < Duration::from_secs(150), "{what}: not within 150 s: {:?}", result(run));
+        assert!(t0.elapsed() < Duration::from_secs(300), "{what}: not within 300 s: {:?}", result(run));
         assert!(child.try_wait().unwrap().is_none(), "launch ended while waiting for {what}");
         std::thread::sleep(Duration::from_millis(100));
     }

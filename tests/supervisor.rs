@@ -193,7 +193,7 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
              init = \"reference+perturb:3,0.05\"\nseed = 2\n\
              [stages.ingest]\nargs = [\"--rate-hz\", \"10\", \"--loop\", \"--truth\"]\n\
              [stages.depth]\nargs = [\"--depth\", \"simulated:good\", \"--seed\", \"2\"]\n\
-             [stages.average]\nargs = [\"--window\", \"10\"]\nheartbeat_timeout_s = 4.0\n",
+             [stages.average]\nargs = [\"--window\", \"30\"]\nheartbeat_timeout_s = 4.0\n",
             run.display()
         ),
     )
@@ -231,11 +231,13 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
     for (stage, n) in r["restarts"].as_object().unwrap() {
         assert_eq!(n.as_u64(), Some(0), "{stage} was restarted (taken for hung?): {stdout}");
     }
-    // The claim is only exercised if a solve outlasted the 4 s limit.
+    // The claim is only exercised if a solve outlasted the 4 s limit (30-frame windows: ~8 s
+    // each in the debug build; 10-frame ones took ~2 s once the MI searches sampled points).
     let avg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("status/average.json")).unwrap()).unwrap();
     let busy = avg["stage"]["busy_s"].as_f64().unwrap();
     let windows = avg["stage"]["sent"].as_u64().unwrap().max(1) as f64;
+    eprintln!("average solves: {busy:.1} s for {windows} window(s)");
     assert!(
         busy / windows > 4.0,
         "solves took {busy:.1} s for {windows} window(s): faster than the limit, nothing tested"

@@ -170,6 +170,14 @@ pub fn mutual_information(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Opt
     mi_histogram(frames, camera_from_lidar, usize::MAX).map(|(mi, _)| mi)
 }
 
+/// [`mutual_information`] over an even sample (every k-th point in scan order) of at most
+/// `max_points` points per frame: the score of searches that compare nearby poses (about the
+/// same number of points in view, so no bias correction is needed), at a fraction of the
+/// cost. With all points, `mutual_information` itself.
+pub fn mutual_information_sampled(frames: &[CheckFrame], camera_from_lidar: &Se3, max_points: usize) -> Option<f64> {
+    mi_histogram(frames, camera_from_lidar, max_points).map(|(mi, _)| mi)
+}
+
 /// [`mutual_information`] over an even sample of at most `max_points` points per frame, less
 /// its small-sample bias (Miller-Madow: each entropy estimate is low by (occupied bins - 1)
 /// / 2N): the score of the global rotation search, which compares rotations that put very

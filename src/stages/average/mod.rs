@@ -9,8 +9,9 @@ use crate::geometry::PinholeCamera;
 use crate::geometry::Se3;
 use crate::pose::Spread;
 use crate::pose::{
-    average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information, refine_pose,
-    refine_rotation_bounded, CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
+    average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information,
+    mutual_information_sampled, refine_pose, refine_rotation_bounded, CheckFrame, PeConfig, PeFrame, Verdict,
+    VerdictInputs, VerdictLimits, Weighting,
 };
 use ipc_schemas::PointXYZI;
 
@@ -68,6 +69,11 @@ impl WindowConfig {
         Self { mi_translation: true, confirm_translation: true, ..self }
     }
 }
+
+/// The stream's two 6-DoF MI searches a window score every k-th point in scan order, at most
+/// this many per frame (a 120k-point HDL-64 sweep: every third). The candidates they return
+/// are then ranked by MI over all points.
+pub const MI_SEARCH_POINTS: usize = 40_000;
 
 /// Two windows' translations confirm each other when they are this close, metres.
 pub const TRANSLATION_CONFIRM_M: f64 = 0.02;
@@ -348,8 +354,12 @@ impl AverageStage {
                         (true, Some(c)) if c.total >= 2 => Se3::from_parts(chamfer.rotation(), c.median),
                         _ => keep_t(&chamfer),
                     };
+                    // Streaming, the searches sample the points (a window is solved every few
+                    // seconds; calibrate's single window keeps them all).
+                    let points = if consensus { MI_SEARCH_POINTS } else { usize::MAX };
+                    let mi_search = |fr: &[CheckFrame], t: &Se3| mutual_information_sampled(fr, t, points);
                     for from in [chamfer, second] {
-                        let mi = refine_pose(&checks, &from, mutual_information, 0.8, 0.2, 0.05);
+                        let mi = refine_pose(&checks, &from, mi_search, 0.8, 0.2, 0.05);
                         let v = votes_for(&mi);
                         candidates.push((mi, v, Some(from)));
                     }
