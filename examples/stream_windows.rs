@@ -1,0 +1,90 @@
+//! The streaming average stage window by window on the threaded pipeline (lossless, so every
+//! run sees the same windows): for each seed an initial guess `reference+perturb:DEG,M` (as
+//! `--init` draws it), then how many windows were refused before the first converged one,
+//! and the error of the first converged and of the last published estimate. A deterministic
+//! way to compare two versions of the stage's decisions (the multi-process `run` puts
+//! different frames into its windows run to run).
+//!
+//! `cargo run --release --example stream_windows -- [SEEDS] [FRAMES] [DEG] [M] [DEPTH_SEED]`
+//! (defaults 8 seeds, 60 frames, 3°, 0.05 m, depth seed 2: the launch tests' drive).
+
+use dstcalib::calibrate::CalibrateOptions;
+use dstcalib::depth::DepthSource;
+use dstcalib::geometry::{sample_perturbation, PerturbRange};
+use dstcalib::pipeline::{run_threads, PipelineConfig};
+use dstcalib::pose::Verdict;
+use dstcalib::sources::open_source;
+use dstcalib::transport::Policy;
+use rand::SeedableRng;
+
+fn main() -> anyhow::Result<()> {
+    let arg = |i: usize, d: f64| std::env::args().nth(i).and_then(|s| s.parse().ok()).unwrap_or(d);
+    let (seeds, frames, deg, m, depth_seed) =
+        (arg(1, 8.0) as u64, arg(2, 60.0) as usize, arg(3, 3.0), arg(4, 0.05), arg(5, 2.0) as u64);
+    let source = open_source(&format!("synth:kitti-left,frames={frames}"), None)?;
+    let reference = source.frame(0)?.reference.expect("synthetic frames carry their reference").camera_from_lidar;
+    let range = PerturbRange::parse(&format!("{deg},{m}")).map_err(anyhow::Error::msg)?;
+    let cfg = PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true };
+    let opts = CalibrateOptions::default();
+    let order: Vec<usize> = (0..frames).collect();
+    let (mut refused_total, mut never) = (0, 0);
+    println!(
+        "seed | start e_r / e_t | refused before the first converged | first converged | last published | verdicts"
+    );
+    for seed in 0..seeds {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let init = sample_perturbation(&mut rng, range).apply(&reference);
+        let depth = DepthSource::simulated("simulated:good", depth_seed).map_err(anyhow::Error::msg)?;
+        let run = run_threads(source.as_ref(), &order, &init, depth, &opts, &cfg, |_| {})?;
+        let e0 = dstcalib::metrics::extrinsic_error(&init, &reference);
+        let first = run.reports.iter().position(|r| r.verdict == Verdict::Converged);
+        let last = run.reports.iter().rev().find(|r| r.verdict == Verdict::Converged);
+        let verdicts: String = run
+            .reports
+            .iter()
+            .map(|r| match r.verdict {
+                Verdict::Converged => 'C',
+                Verdict::SpreadTooLarge => 's',
+                Verdict::FailedIndependentCheck => 'x',
+                _ => '?',
+            })
+            .collect();
+        let fmt = |r: Option<&dstcalib::calibrate::CalibrationReport>| {
+            r.and_then(|r| r.error_vs_reference)
+                .map_or("-".to_string(), |e| format!("{:.3}° / {:.3} m", e.e_r_deg, e.e_t_m))
+        };
+        if std::env::var_os("STREAM_WINDOWS_DETAIL").is_some() {
+            for (k, r) in run.reports.iter().enumerate() {
+                let m = r.initial_camera_from_lidar.matrix;
+                let rot = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
+                let from = dstcalib::geometry::Se3::from_rt(&rot, &nalgebra::Vector3::new(m[0][3], m[1][3], m[2][3]))?;
+                let d = from.inverse().compose(&r.final_se3);
+                println!(
+                    "  window {} {:?}: moved {:.3}° / {:.1} cm, edge {:+.5}, spread {:.2}°",
+                    k + 1,
+                    r.verdict,
+                    d.angle_deg(),
+                    (from.translation() - r.final_se3.translation()).norm() * 100.0,
+                    r.edge_score_final - r.edge_score_initial,
+                    r.spread.max_rotation_deg()
+                );
+            }
+        }
+        match first {
+            Some(k) => refused_total += k,
+            None => never += 1,
+        }
+        println!(
+            "{seed} | {:.3}° / {:.3} m | {} | {} | {} | {verdicts}",
+            e0.e_r_deg,
+            e0.e_t_m,
+            first.map_or("never".to_string(), |k| k.to_string()),
+            fmt(first.map(|k| &run.reports[k])),
+            fmt(last),
+        );
+    }
+    println!(
+        "windows refused before the first converged, summed over seeds: {refused_total}; never converged: {never}"
+    );
+    Ok(())
+}
