@@ -1,7 +1,10 @@
 //! The coarse rotation search for large initial errors (`--coarse`) and its score.
 
 use dstcalib::geometry::{Perturbation, PinholeCamera, Se3};
-use dstcalib::pose::{global_rotation_search, mutual_information, mutual_information_corrected, CheckFrame, SearchBox};
+use dstcalib::pose::{
+    global_rotation_search, mutual_information, mutual_information_corrected, mutual_information_sampled, refine_pose,
+    CheckFrame, SearchBox,
+};
 use dstcalib::sources::{Source, SynthSource};
 use image::RgbImage;
 use ipc_schemas::PointXYZI;
@@ -77,4 +80,39 @@ fn corrected_mi_of_independent_signals_is_near_zero() {
     let (plain, corrected) = mi(50_000);
     assert!(plain > 0.008, "plug-in {plain:.4}");
     assert!(corrected.abs() < 0.2 * plain, "corrected MI {corrected:.4} against plug-in {plain:.4}");
+}
+
+/// The stream's 6-DoF MI searches score every third point (`MI_SEARCH_POINTS`). Bugs caught:
+/// a sample that is not spread over the sweep (the first N points in scan order cover one
+/// azimuth sector, often behind the camera), one that changes the score without a cap, or a
+/// sampled search that ends worse than the full one. (Not "where the full one ends": MI is
+/// flat in translation, one window's searches end 1-8 cm from the reference, and two searches
+/// on slightly different scores stop at different points of that plateau.)
+#[test]
+fn the_sampled_mi_search_does_as_well_as_the_full_one() {
+    let src = SynthSource::open("kitti-left,seed=1", None).unwrap();
+    let frames: Vec<usize> = (0..10).map(|k| 3 * k).collect();
+    let checks = window(&src, &frames);
+    let reference = src.frame(0).unwrap().reference.unwrap().camera_from_lidar;
+    let off =
+        Perturbation { yaw_deg: 0.8, pitch_deg: -0.5, roll_deg: 0.4, translation_m: [0.06, -0.04, 0.05] }.to_se3();
+    let init = off * reference;
+    assert_eq!(mutual_information_sampled(&checks, &init, usize::MAX), mutual_information(&checks, &init));
+    let cap = dstcalib::stages::MI_SEARCH_POINTS;
+    let (full, sampled) =
+        (mutual_information(&checks, &init).unwrap(), mutual_information_sampled(&checks, &init, cap).unwrap());
+    // (Every third point: +0.004, the smaller sample's bias; the first 40k points in scan order: +0.024.)
+    assert!((full - sampled).abs() < 0.01, "MI {full:.4} over all points, {sampled:.4} over the sample");
+    let a = refine_pose(&checks, &init, mutual_information, 0.8, 0.2, 0.05);
+    let b =
+        refine_pose(&checks, &init, |f: &[CheckFrame], t: &Se3| mutual_information_sampled(f, t, cap), 0.8, 0.2, 0.05);
+    let e0 = dstcalib::metrics::extrinsic_error(&init, &reference);
+    let (ea, eb) =
+        (dstcalib::metrics::extrinsic_error(&a, &reference), dstcalib::metrics::extrinsic_error(&b, &reference));
+    eprintln!(
+        "MI {full:.4} / sampled {sampled:.4}; from {:.3}° / {:.3} m: full search {:.3}° / {:.3} m, sampled {:.3}° / {:.3} m",
+        e0.e_r_deg, e0.e_t_m, ea.e_r_deg, ea.e_t_m, eb.e_r_deg, eb.e_t_m
+    );
+    assert!(eb.e_r_deg < ea.e_r_deg + 0.15 && eb.e_t_m < ea.e_t_m + 0.03, "sampled {eb:?}, full {ea:?}");
+    assert!(eb.e_r_deg < 0.5 && eb.e_t_m < 0.06, "{eb:?}");
 }
