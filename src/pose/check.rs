@@ -167,7 +167,7 @@ pub fn edge_score(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64>
 /// points, one 32x32 joint histogram over the window. None below 1000 points (MI on a
 /// handful of points latches onto noise, METHOD §7).
 pub fn mutual_information(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64> {
-    mi_histogram(frames, camera_from_lidar, usize::MAX).map(|(mi, _)| mi)
+    mutual_information_sampled(frames, camera_from_lidar, usize::MAX)
 }
 
 /// [`mutual_information`] over an even sample (every k-th point in scan order) of at most

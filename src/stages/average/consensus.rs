@@ -2,6 +2,8 @@
 //! (`WindowConfig::mi_translation` with `confirm_translation`).
 
 use super::median;
+use crate::geometry::Se3;
+use crate::pose::{mutual_information, CheckFrame};
 use nalgebra::Vector3;
 
 /// Streaming with `mi_translation`: the MI translations of the last windows (one a window)
@@ -46,10 +48,10 @@ pub fn translation_consensus(history: &[Vector3<f64>]) -> Option<Consensus> {
     }
     let axis_median = |k: usize| median(history.iter().map(|t| t[k]).collect());
     let m = Vector3::new(axis_median(0), axis_median(1), axis_median(2));
-    let agreeing: Vec<&Vector3<f64>> = history.iter().filter(|t| (*t - m).norm() <= MI_AGREE_M).collect();
+    let agreeing = history.iter().filter(|t| (*t - m).norm() <= MI_AGREE_M).count();
     // The entries' robust standard deviation per axis (1.4826 median absolute deviations).
     let dev = |k: usize| 1.4826 * median(history.iter().map(|t| (t[k] - m[k]).abs()).collect());
-    Some(Consensus { median: m, agreeing: agreeing.len(), total: history.len(), deviation_m: [dev(0), dev(1), dev(2)] })
+    Some(Consensus { median: m, agreeing, total: history.len(), deviation_m: [dev(0), dev(1), dev(2)] })
 }
 
 /// The last windows' MI translations, oldest first, at most [`MI_HISTORY`].
@@ -82,6 +84,39 @@ impl MiHistory {
 
     pub fn consensus(&self) -> Option<Consensus> {
         translation_consensus(&self.0)
+    }
+}
+
+/// One window's step of the stream's translation. `rotation_only` is the window's rotation
+/// with the current translation. When `history` agrees ([`Consensus::agreed`]), the window's
+/// held-out frames must too (MI with the consensus translation at least as high as with the
+/// current one), and it must move the translation by more than [`MI_MOVE_M`]: then the pose
+/// with the consensus translation and the entries' per-axis deviation. Always why, for the
+/// verdict's reason.
+pub(super) fn consensus_step(
+    history: &MiHistory,
+    rotation_only: &Se3,
+    held_out: &[CheckFrame],
+) -> (Option<(Se3, [f64; 3])>, String) {
+    let c = match history.consensus() {
+        Some(c) if c.agreed() => c,
+        c => {
+            let (a, n) = c.map_or((0, 0), |c| (c.agreeing, c.total));
+            let why =
+                format!("{a} of {n} MI searches agree within {:.0} cm, {MI_MIN_AGREEING} needed", MI_AGREE_M * 100.0);
+            return (None, why);
+        }
+    };
+    let d = (c.median - rotation_only.translation()).norm();
+    let candidate = Se3::from_parts(rotation_only.rotation(), c.median);
+    let mi_held = |p: &Se3| mutual_information(held_out, p).unwrap_or(f64::NEG_INFINITY);
+    let n = c.total;
+    if mi_held(&candidate) < mi_held(rotation_only) {
+        (None, format!("the median of {n} MI searches lowers MI on held-out frames"))
+    } else if d > MI_MOVE_M {
+        (Some((candidate, c.deviation_m)), format!("the median of {n} MI searches, {:.1} cm moved", d * 100.0))
+    } else {
+        (None, format!("confirmed by the median of {n} MI searches"))
     }
 }
 

@@ -18,6 +18,7 @@ use ipc_schemas::PointXYZI;
 mod consensus;
 mod converged;
 
+use consensus::consensus_step;
 pub use consensus::{translation_consensus, Consensus, MiHistory, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M};
 pub use converged::ConvergedWindows;
 
@@ -420,38 +421,16 @@ impl AverageStage {
             let t_new = estimated.translation();
             translation_updated = if consensus {
                 self.translation_candidate = None;
-                match history.consensus() {
-                    Some(c) if c.agreed() => {
-                        let (t, dev, n) = (c.median, c.deviation_m, c.total);
-                        let d = (t - init.translation()).norm();
-                        // This window's held-out frames must agree: MI with the new
-                        // translation at least as high as with the current one.
-                        let candidate = Se3::from_parts(rotation_only.rotation(), t);
-                        let mi_held = |p: &Se3| mutual_information(held_out, p).unwrap_or(f64::NEG_INFINITY);
-                        let held_agrees = mi_held(&candidate) >= mi_held(&rotation_only);
-                        let moved = d > MI_MOVE_M && held_agrees;
-                        translation_note = Some(if moved {
-                            format!("the median of {n} MI searches, {:.1} cm moved", d * 100.0)
-                        } else if held_agrees {
-                            format!("confirmed by the median of {n} MI searches")
-                        } else {
-                            format!("the median of {n} MI searches lowers MI on held-out frames")
-                        });
-                        if moved {
-                            estimated = candidate;
-                            let s = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
-                            mi_spread = Some(Spread { x_m: dev[0], y_m: dev[1], z_m: dev[2], ..s });
-                        }
-                        moved
+                let (moved, note) = consensus_step(&history, &rotation_only, held_out);
+                translation_note = Some(note);
+                match moved {
+                    Some((candidate, dev)) => {
+                        estimated = candidate;
+                        let s = averaged.as_ref().map(|a| a.spread).unwrap_or_default();
+                        mi_spread = Some(Spread { x_m: dev[0], y_m: dev[1], z_m: dev[2], ..s });
+                        true
                     }
-                    c => {
-                        let (a, n) = c.map_or((0, 0), |c| (c.agreeing, c.total));
-                        translation_note = Some(format!(
-                            "{a} of {n} MI searches agree within {:.0} cm, {MI_MIN_AGREEING} needed",
-                            MI_AGREE_M * 100.0
-                        ));
-                        false
-                    }
+                    None => false,
                 }
             } else if !voted {
                 self.translation_candidate = None;
