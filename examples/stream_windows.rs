@@ -56,15 +56,14 @@ fn main() -> anyhow::Result<()> {
         if std::env::var_os("STREAM_WINDOWS_DETAIL").is_some() {
             for (k, r) in run.reports.iter().enumerate() {
                 let m = r.initial_camera_from_lidar.matrix;
-                let rot = nalgebra::Matrix3::from_fn(|i, j| m[i][j]);
-                let from = dstcalib::geometry::Se3::from_rt(&rot, &nalgebra::Vector3::new(m[0][3], m[1][3], m[2][3]))?;
-                let d = from.inverse().compose(&r.final_se3);
+                let from = dstcalib::geometry::Se3::from_matrix4(&nalgebra::Matrix4::from_fn(|i, j| m[i][j]))?;
+                let moved = dstcalib::metrics::extrinsic_error(&r.final_se3, &from);
                 println!(
                     "  window {} {:?}: moved {:.3}° / {:.1} cm, edge {:+.5}, spread {:.2}°",
                     k + 1,
                     r.verdict,
-                    d.angle_deg(),
-                    (from.translation() - r.final_se3.translation()).norm() * 100.0,
+                    moved.e_r_deg,
+                    moved.e_t_m * 100.0,
                     r.edge_score_final - r.edge_score_initial,
                     r.spread.max_rotation_deg()
                 );
