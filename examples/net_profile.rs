@@ -9,7 +9,7 @@ use tract_onnx::prelude::*;
 use tract_onnx::tract_core::plan::{eval, SimpleState};
 
 fn main() -> anyhow::Result<()> {
-    dstcalib::nn::tune_tract_for_cpu();
+    dstcalib::tune_process();
     let args: Vec<String> = std::env::args().collect();
     anyhow::ensure!(args.len() >= 3, "usage: net_profile FILE.onnx 1,3,H,W [RUNS]");
     let shape: Vec<usize> = args[2].split(',').map(str::parse).collect::<Result<_, _>>()?;
@@ -23,6 +23,7 @@ fn main() -> anyhow::Result<()> {
     let mut state = SimpleState::new(&plan)?;
     let mut per_node: BTreeMap<usize, (String, String, f64)> = BTreeMap::new();
     let mut total = 0.0;
+    let mut fastest = f64::INFINITY;
     for run in 0..=runs {
         let t0 = Instant::now();
         state.run_plan_with_eval(tvec!(x.clone().into()), |ctx, st, node, input| {
@@ -37,12 +38,20 @@ fn main() -> anyhow::Result<()> {
         })?;
         dstcalib::nn::clear_upper_vector_state();
         if run > 0 {
-            total += t0.elapsed().as_secs_f64() * 1e3;
+            let ms = t0.elapsed().as_secs_f64() * 1e3;
+            total += ms;
+            fastest = fastest.min(ms);
         }
     }
     let mut nodes: Vec<_> = per_node.into_values().collect();
     nodes.sort_by(|a, b| b.2.total_cmp(&a.2));
-    println!("{}: {:.2} ms per run (mean of {runs}), {} nodes", args[1], total / runs as f64, nodes.len());
+    // The fastest run is the figure to compare on a shared machine: interference only adds.
+    println!(
+        "{}: {:.2} ms per run (mean of {runs}; fastest {fastest:.2}), {} nodes",
+        args[1],
+        total / runs as f64,
+        nodes.len()
+    );
     let mut by_op: BTreeMap<String, f64> = BTreeMap::new();
     for (_, op, ms) in &nodes {
         *by_op.entry(op.clone()).or_default() += ms / runs as f64;

@@ -5,7 +5,7 @@ use dstcalib::nn::{deterministic_input, set_threads, Network};
 use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {
-    dstcalib::nn::tune_tract_for_cpu();
+    dstcalib::tune_process();
     let args: Vec<String> = std::env::args().collect();
     anyhow::ensure!(args.len() >= 3, "usage: net_timing FILE.onnx 1,3,H,W [RUNS] [THREADS]");
     let shape: Vec<usize> = args[2].split(',').map(str::parse).collect::<Result<_, _>>()?;

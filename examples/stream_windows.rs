@@ -18,6 +18,8 @@ use dstcalib::transport::Policy;
 use rand::SeedableRng;
 
 fn main() -> anyhow::Result<()> {
+    // As every dstcalib process does (the allocator keeps freed memory; tract\'s kernels).
+    dstcalib::tune_process();
     let arg = |i: usize, d: f64| std::env::args().nth(i).and_then(|s| s.parse().ok()).unwrap_or(d);
     let (seeds, frames, deg, m, depth_seed) =
         (arg(1, 8.0) as u64, arg(2, 60.0) as usize, arg(3, 3.0), arg(4, 0.05), arg(5, 2.0) as u64);

@@ -8,6 +8,7 @@
 // targets (`fuzz/`) reach the deploy-file and wire-header entry points it owns.
 extern crate self as dstcalib;
 
+pub mod allocator;
 pub mod calibrate;
 pub mod checkpoint;
 #[doc(hidden)]
@@ -32,3 +33,11 @@ pub mod synth;
 pub mod transport;
 
 pub use ipc_schemas::PointXYZI;
+
+/// Process-wide tuning every dstcalib binary does first: tract's kernel choice for this CPU
+/// ([`nn::tune_tract_for_cpu`]) and the allocator's policy ([`allocator::keep_freed_memory`]).
+/// Call at the start of `main`, before any thread exists.
+pub fn tune_process() {
+    nn::tune_tract_for_cpu();
+    allocator::keep_freed_memory();
+}

@@ -108,15 +108,22 @@ pub fn tract_cpu_isa() -> Option<String> {
     std::env::var("TRACT_CPU_ISA").ok()
 }
 
-/// tract's AVX-512 kernels were slower than its AVX2+FMA ones on both CPUs this project has
-/// been measured on, so they are switched off on every x86-64 CPU unless the user set
-/// `TRACT_CPU_ISA` (an empty value keeps every kernel):
-/// - AMD EPYC Zen 4 (family 25 model 17, one thread; Zen 4 executes 512-bit FMAs as two
-///   256-bit halves, and tract's 16x12 AVX-512 tile packs more for the same work): the SB
-///   architecture 50.4 -> 37.4 ms, PyDNet 183 -> 147 ms, Depth Anything V2-S 2020 -> 1792 ms;
-/// - Intel Xeon @ 2.60 GHz (family 6, AVX-512 with VNNI; `cargo run --release --example
-///   net_timing`, one thread, two interleaved rounds): the shipped SB module 5.35 -> 5.02 ms,
-///   PyDNet 171 -> 160 ms, the shipped depth network 10.2 -> 9.8 ms.
+/// On AMD Zen 3/4 (CPU family 0x19) tract's AVX-512 kernels are slower than its AVX2+FMA ones:
+/// Zen 4 executes 512-bit FMAs as two 256-bit halves, and tract's 16x12 AVX-512 tile packs more
+/// for the same work. Measured there (EPYC family 25 model 17, one thread): the SB architecture
+/// 50.4 -> 37.4 ms, PyDNet 183 -> 147 ms, Depth Anything V2-S 2020 -> 1792 ms with
+/// `TRACT_CPU_ISA=-avx512f`. This sets that unless the user set `TRACT_CPU_ISA` (an empty value
+/// keeps every kernel).
+///
+/// Elsewhere tract keeps every kernel it detects. On the Intel Xeon @ 2.60 GHz (Sapphire Rapids,
+/// family 6) this project runs on since session 10, AVX-512 is as fast or faster. The figures
+/// are the fastest of N runs in `examples/net_profile`, six interleaved rounds (means drift by
+/// 30 % on this shared machine, which misled session 11 into switching it off everywhere):
+/// - the shipped SB module 4.47 ms with AVX-512, 4.85 ms without;
+/// - PyDNet 150.5 / 151.9 ms;
+/// - the shipped depth network 9.20 / 8.94 ms;
+/// - Depth Anything V2-S 1919 / 2053 ms;
+/// - one 512^3 MatMul 2.31 / 3.21 ms.
 ///
 /// Call at the start of `main`, before any thread exists and before tract runs (it reads the
 /// knob once).
@@ -126,8 +133,18 @@ pub fn tune_tract_for_cpu() {
     }
     #[cfg(target_arch = "x86_64")]
     {
-        // Edition 2021: set_var is safe; this runs before any other thread (see above).
-        std::env::set_var("TRACT_CPU_ISA", "-avx512f");
+        let (vendor, family) = {
+            let v = std::arch::x86_64::__cpuid(0);
+            let f = std::arch::x86_64::__cpuid(1).eax;
+            let base = (f >> 8) & 0xf;
+            let family = if base == 0xf { base + ((f >> 20) & 0xff) } else { base };
+            ([v.ebx, v.edx, v.ecx], family)
+        };
+        let amd = vendor == [0x6874_7541, 0x6974_6e65, 0x444d_4163]; // "AuthenticAMD"
+        if amd && family == 0x19 {
+            // Edition 2021: set_var is safe; this runs before any other thread (see above).
+            std::env::set_var("TRACT_CPU_ISA", "-avx512f");
+        }
     }
 }
 

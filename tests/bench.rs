@@ -89,6 +89,8 @@ fn bench_writes_every_figure_and_the_peers_agree() {
         "depth_default_ort_ms",
         "depth_dav2s_ms",
         "depth_dav2s_ort_ms",
+        "matmul_512_ms",
+        "matmul_512_ort_ms",
         "sb_ms",
         "sb_ort_ms",
         "dar_ms",
@@ -103,7 +105,7 @@ fn bench_writes_every_figure_and_the_peers_agree() {
     ] {
         assert!(v.get(k).is_some(), "no {k} in {v:#}");
     }
-    for net in ["depth_pydnet", "depth_dav2s", "depth_default", "sb"] {
+    for net in ["matmul_512", "depth_pydnet", "depth_dav2s", "depth_default", "sb"] {
         let t = v[format!("{net}_ms")].as_f64().unwrap();
         let o = v[format!("{net}_ort_ms")].as_f64().unwrap();
         let r = v[format!("{net}_tract_over_ort")].as_f64().unwrap();

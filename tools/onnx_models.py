@@ -13,10 +13,13 @@ to prove the depth stage loads a model of that shape; their outputs mean nothing
          (issue 5 trains it): difference map 1x3x256x512 -> ResNet-18-style backbone at half
          width with a strided stem -> CBAM -> 5x5 block processing -> FC -> rotation [1, 3]
          (axis-angle, rad) and translation [1, 3] (m).
+  matmul one 1x512x512 by 512x512 f32 MatMul: no convolution, no packing of ours, so its
+         tract/onnxruntime ratio is the floor under every network's (the kernels themselves).
 
 Usage:
   python3 tools/onnx_models.py dav2s --out DIR [--height 266 --width 882] [--seed 0]
   python3 tools/onnx_models.py sb --out DIR [--seed 0]
+  python3 tools/onnx_models.py matmul --out DIR [--seed 0]
 Writes DIR/<name>.onnx and, for dav2s, DIR/<name>.card.toml (dstcalib's model card).
 Needs: pip install onnx numpy
 """
@@ -280,7 +283,7 @@ sign = 1.0
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("model", choices=["dav2s", "sb"])
+    ap.add_argument("model", choices=["dav2s", "sb", "matmul"])
     ap.add_argument("--out", required=True, help="folder for <name>.onnx (and the card)")
     ap.add_argument("--height", type=int, default=266)
     ap.add_argument("--width", type=int, default=882)
@@ -302,6 +305,22 @@ def main():
         )
         with open(os.path.join(a.out, name + ".card.toml"), "w") as f:
             f.write(CARD.format(seed=a.seed, height=a.height, width=a.width))
+    elif a.model == "matmul":
+        # One 512x512 by 512x512 f32 product and nothing else: the floor of every network's
+        # tract/onnxruntime ratio, since it has no convolution, packing or op of ours.
+        n = 512
+        w = g.const((g.rng.standard_normal((n, n)) / math.sqrt(n)).astype(np.float32), "w")
+        x = "x"
+        y = g.op("MatMul", [x, w])
+        name = "matmul_512"
+        path = os.path.join(a.out, name + ".onnx")
+        g.save(
+            path,
+            name,
+            [helper.make_tensor_value_info(x, TensorProto.FLOAT, [1, n, n])],
+            [helper.make_tensor_value_info(y, TensorProto.FLOAT, [1, n, n])],
+            {**meta, "architecture": "one MatMul, 1x512x512 by 512x512 (134 M multiply-adds)"},
+        )
     else:
         x, rot, trans = sb(g)
         name = "sb_random_256x512"

@@ -4,7 +4,7 @@
 For each ONNX file: one CPU session with the given thread count (intra-op; inter-op 1,
 sequential, all graph optimisations on), the same deterministic input dstcalib feeds
 (x[i] = ((i * 7919) % 1000) / 1000 - 0.5 over the flattened input), warm-up runs, then timed
-runs. Prints one JSON object: {path: {"median_ms", "p90_ms", "runs", "threads", "version",
+runs. Prints one JSON object: {path: {"median_ms", "min_ms", "p90_ms", "runs", "threads", "version",
 "output": [first output flattened, f32]}} on stdout.
 
   python3 tools/ort_bench.py --threads 1 --runs 20 a.onnx b.onnx
@@ -51,6 +51,7 @@ def bench(path, threads, runs, warmup):
     times.sort()
     return {
         "median_ms": float(np.median(times)),
+        "min_ms": float(times[0]),
         "p90_ms": float(times[min(len(times) - 1, int(round(0.9 * (len(times) - 1))))]),
         "runs": runs,
         "threads": threads,

@@ -84,7 +84,7 @@ pub enum Command {
 
 /// Parses the arguments, runs the command, prints an error chain once.
 pub fn main() -> ExitCode {
-    dstcalib::nn::tune_tract_for_cpu();
+    dstcalib::tune_process();
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();

@@ -91,7 +91,7 @@ fn open_all(dirs: &[PathBuf]) -> Result<Vec<Dataset>> {
 }
 
 fn main() -> Result<()> {
-    dstcalib::nn::tune_tract_for_cpu();
+    dstcalib::tune_process();
     match Cli::parse().command {
         Command::Train { data, val, out, steps, batch, lr, seed, checkpoint_every, resume } => {
             if batch == 0 || steps == 0 {

@@ -189,8 +189,12 @@ fn machine() -> Value {
 fn print_table(m: &Map<String, Value>) {
     let f = |k: &str| m.get(k).and_then(Value::as_f64);
     let show = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
-    println!("\n{:<34} {:>10} {:>12} {:>8}  budget", "per frame (median)", "tract ms", "onnxrt ms", "ratio");
+    println!(
+        "\n{:<34} {:>10} {:>12} {:>8} {:>9}  budget",
+        "per frame (median)", "tract ms", "onnxrt ms", "ratio", "fastest"
+    );
     for (label, k, budget) in [
+        ("one 512^3 MatMul (kernels' floor)", "matmul_512", ""),
         ("depth: PyDNet 192x640 (network)", "depth_pydnet", "tract <= 1.2x onnxruntime"),
         ("depth: Depth Anything V2-S arch", "depth_dav2s", ""),
         ("depth: shipped synthetic 96x320", "depth_default", ""),
@@ -199,7 +203,8 @@ fn print_table(m: &Map<String, Value>) {
     ] {
         let (t, o) = (f(&format!("{k}_ms")), f(&format!("{k}_ort_ms")));
         let r = t.zip(o).map(|(t, o)| format!("{:.2}x", t / o)).unwrap_or("-".into());
-        println!("{label:<34} {:>10} {:>12} {r:>8}  {budget}", show(t), show(o));
+        let rf = f(&format!("{k}_tract_over_ort_fastest")).map_or("-".into(), |r| format!("{r:.2}x"));
+        println!("{label:<34} {:>10} {:>12} {r:>8} {rf:>9}  {budget}", show(t), show(o));
     }
     println!();
     for (label, k, budget) in [

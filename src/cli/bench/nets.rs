@@ -25,13 +25,14 @@ struct Net {
 }
 
 /// Writes the generated architecture models into `dir` unless they are there already.
-/// Returns the Depth Anything V2 Small file, its card, and the SB file.
-pub fn generated_models(python: &str, tools: &Path, dir: &Path) -> anyhow::Result<(PathBuf, PathBuf, PathBuf)> {
+/// Returns the Depth Anything V2 Small file, its card, the SB file and the plain MatMul.
+pub fn generated_models(python: &str, tools: &Path, dir: &Path) -> anyhow::Result<GeneratedModels> {
     let dav2s = dir.join("dav2s_random_266x882.onnx");
     let card = dir.join("dav2s_random_266x882.card.toml");
     let sb = dir.join("sb_random_256x512.onnx");
+    let matmul = dir.join("matmul_512.onnx");
     let script = tools.join("onnx_models.py");
-    for (what, file) in [("dav2s", &dav2s), ("sb", &sb)] {
+    for (what, file) in [("dav2s", &dav2s), ("sb", &sb), ("matmul", &matmul)] {
         if file.is_file() && (what != "dav2s" || card.is_file()) {
             continue;
         }
@@ -44,10 +45,20 @@ pub fn generated_models(python: &str, tools: &Path, dir: &Path) -> anyhow::Resul
             bail!("{} {what} failed ({st}); pip install onnx numpy", script.display());
         }
     }
-    Ok((dav2s, card, sb))
+    Ok(GeneratedModels { dav2s, dav2s_card: card, sb, matmul })
 }
 
-fn time_tract(net: &Net, runs: usize) -> anyhow::Result<(f64, f64, Vec<f32>)> {
+/// The architecture files `tools/onnx_models.py` writes (random weights).
+pub struct GeneratedModels {
+    pub dav2s: PathBuf,
+    pub dav2s_card: PathBuf,
+    pub sb: PathBuf,
+    /// One 1x512x512 by 512x512 MatMul: the kernels' own ratio, under every network's.
+    pub matmul: PathBuf,
+}
+
+/// Median, p90 and fastest ms of `runs` runs, and the first output.
+fn time_tract(net: &Net, runs: usize) -> anyhow::Result<(f64, f64, f64, Vec<f32>)> {
     let n: usize = net.shape.iter().product();
     let input = deterministic_input(n);
     let t0 = Instant::now();
@@ -63,13 +74,15 @@ fn time_tract(net: &Net, runs: usize) -> anyhow::Result<(f64, f64, Vec<f32>)> {
         std::hint::black_box(network.run(&net.shape, &input)?);
         ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
+    let fastest = ms.iter().copied().fold(f64::INFINITY, f64::min);
     let (median, p90) = median_p90(&mut ms);
-    Ok((median, p90, first))
+    Ok((median, p90, fastest, first))
 }
 
 /// One network on onnxruntime: median ms, its first output, the onnxruntime version.
 struct OrtRun {
     median_ms: f64,
+    min_ms: Option<f64>,
     output: Vec<f32>,
     version: String,
 }
@@ -97,7 +110,11 @@ fn ort_peer(a: &AllArgs, paths: &[&Path]) -> anyhow::Result<std::collections::Ha
             .as_array()
             .map(|a| a.iter().filter_map(Value::as_f64).map(|x| x as f32).collect())
             .unwrap_or_default();
-        m.insert(key, OrtRun { median_ms: median, output, version: e["version"].as_str().unwrap_or("?").to_string() });
+        let min_ms = e["min_ms"].as_f64();
+        m.insert(
+            key,
+            OrtRun { median_ms: median, min_ms, output, version: e["version"].as_str().unwrap_or("?").to_string() },
+        );
     }
     Ok(m)
 }
@@ -116,8 +133,14 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
     let mut out = Map::new();
     let dir = a.models_dir.clone().unwrap_or_else(|| std::env::temp_dir().join("dstcalib-bench-models"));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let (dav2s, dav2s_card, sb) = generated_models(&a.python, &a.tools, &dir)?;
-    let mut nets = Vec::new();
+    let GeneratedModels { dav2s, dav2s_card, sb, matmul } = generated_models(&a.python, &a.tools, &dir)?;
+    let mut nets = vec![Net { key: "matmul_512", path: matmul, shape: vec![1, 512, 512] }];
+    notes.push(
+        "matmul_512 is one 1x512x512 by 512x512 MatMul (134 M multiply-adds, tools/onnx_models.py): no \
+         convolution or packing of ours, so its tract/onnxruntime ratio is the matrix kernels' own, the floor \
+         under every network's"
+            .into(),
+    );
     if a.pydnet.is_file() {
         nets.push(Net { key: "depth_pydnet", path: a.pydnet.clone(), shape: vec![1, 3, 192, 640] });
     } else {
@@ -160,12 +183,17 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
     };
     for net in &nets {
         eprintln!("bench: tract on {} ({} runs) ...", net.path.display(), a.runs);
-        let (median, p90, output) = time_tract(net, a.runs)?;
+        let (median, p90, fastest, output) = time_tract(net, a.runs)?;
         out.insert(format!("{}_ms", net.key), json!(median));
         out.insert(format!("{}_p90_ms", net.key), json!(p90));
+        out.insert(format!("{}_min_ms", net.key), json!(fastest));
         if let Some(o) = peer.as_ref().and_then(|p| p.get(&net.path.display().to_string())) {
             out.insert(format!("{}_ort_ms", net.key), json!(o.median_ms));
             out.insert(format!("{}_tract_over_ort", net.key), json!(median / o.median_ms));
+            // The fastest runs' ratio: on a shared machine interference only adds time, and the
+            // two sides run minutes apart, so this is the steadier comparison of the two.
+            out.insert(format!("{}_ort_min_ms", net.key), json!(o.min_ms));
+            out.insert(format!("{}_tract_over_ort_fastest", net.key), json!(o.min_ms.map(|m| fastest / m)));
             out.insert(format!("{}_output_rel_diff", net.key), json!(relative_diff(&output, &o.output)));
             out.insert("onnxruntime_version".into(), json!(o.version));
         } else {
