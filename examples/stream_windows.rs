@@ -1,7 +1,9 @@
 //! The streaming average stage window by window on the threaded pipeline (lossless, so every
 //! run sees the same windows): for each seed an initial guess `reference+perturb:DEG,M` (as
 //! `--init` draws it), then how many windows were refused before the first converged one,
-//! and the error of the first converged and of the last published estimate. A deterministic
+//! the error of the first converged and of the last published estimate, and how many windows
+//! published the state "degraded" after the first converged one (`stages::window_state`;
+//! "inconclusive" windows publish "converged": the estimate stands). A deterministic
 //! way to compare two versions of the stage's decisions (the multi-process `run` puts
 //! different frames into its windows run to run).
 //!
@@ -14,6 +16,7 @@ use dstcalib::geometry::{sample_perturbation, PerturbRange};
 use dstcalib::pipeline::{run_threads, PipelineConfig};
 use dstcalib::pose::Verdict;
 use dstcalib::sources::open_source;
+use dstcalib::stages::{window_state, WindowState};
 use dstcalib::transport::Policy;
 use rand::SeedableRng;
 
@@ -29,9 +32,9 @@ fn main() -> anyhow::Result<()> {
     let cfg = PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true };
     let opts = CalibrateOptions::default();
     let order: Vec<usize> = (0..frames).collect();
-    let (mut refused_total, mut never) = (0, 0);
+    let (mut refused_total, mut never, mut degraded_total, mut inconclusive_total) = (0, 0, 0, 0);
     println!(
-        "seed | start e_r / e_t | refused before the first converged | first converged | last published | verdicts"
+        "seed | start e_r / e_t | refused before the first converged | first converged | last published | verdicts | degraded / inconclusive after it"
     );
     for seed in 0..seeds {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -51,6 +54,17 @@ fn main() -> anyhow::Result<()> {
                 _ => '?',
             })
             .collect();
+        // The published state of each window, as the average stage's process decides it.
+        let states: Vec<WindowState> = run
+            .reports
+            .iter()
+            .enumerate()
+            .map(|(k, r)| window_state(r, run.reports[..k].iter().any(|p| p.verdict == Verdict::Converged)))
+            .collect();
+        let degraded = states.iter().filter(|s| **s == WindowState::Degraded).count();
+        let inconclusive = states.iter().filter(|s| **s == WindowState::Inconclusive).count();
+        degraded_total += degraded;
+        inconclusive_total += inconclusive;
         let fmt = |r: Option<&dstcalib::calibrate::CalibrationReport>| {
             r.and_then(|r| r.error_vs_reference)
                 .map_or("-".to_string(), |e| format!("{:.3}° / {:.3} m", e.e_r_deg, e.e_t_m))
@@ -61,12 +75,14 @@ fn main() -> anyhow::Result<()> {
                 let from = dstcalib::geometry::Se3::from_matrix4(&nalgebra::Matrix4::from_fn(|i, j| m[i][j]))?;
                 let moved = dstcalib::metrics::extrinsic_error(&r.final_se3, &from);
                 println!(
-                    "  window {} {:?}: moved {:.3}° / {:.1} cm, edge {:+.5}, spread {:.2}°",
+                    "  window {} {:?} ({:?}): moved {:.3}° / {:.1} cm, edge {:+.5}, check {:+.5}, spread {:.2}°",
                     k + 1,
                     r.verdict,
+                    states[k],
                     moved.e_r_deg,
                     moved.e_t_m * 100.0,
                     r.edge_score_final - r.edge_score_initial,
+                    r.check_gain,
                     r.spread.max_rotation_deg()
                 );
             }
@@ -76,7 +92,7 @@ fn main() -> anyhow::Result<()> {
             None => never += 1,
         }
         println!(
-            "{seed} | {:.3}° / {:.3} m | {} | {} | {} | {verdicts}",
+            "{seed} | {:.3}° / {:.3} m | {} | {} | {} | {verdicts} | {degraded} / {inconclusive}",
             e0.e_r_deg,
             e0.e_t_m,
             first.map_or("never".to_string(), |k| k.to_string()),
@@ -85,7 +101,8 @@ fn main() -> anyhow::Result<()> {
         );
     }
     println!(
-        "windows refused before the first converged, summed over seeds: {refused_total}; never converged: {never}"
+        "windows refused before the first converged, summed over seeds: {refused_total}; never converged: {never}; \
+         published degraded after converging: {degraded_total} (inconclusive, published converged: {inconclusive_total})"
     );
     Ok(())
 }

@@ -91,6 +91,10 @@ pub struct CalibrationReport {
     pub depth_quality_abs_rel: f64,
     pub edge_score_initial: f64,
     pub edge_score_final: f64,
+    /// What the verdict held against zero: the edge score at the result minus at the baseline
+    /// it was compared with (the initial guess, or the initial rotation about a new camera
+    /// centre); `-inf` when there was nothing to score.
+    pub check_gain: f64,
     pub mi_initial: f64,
     pub mi_final: f64,
     pub pe_loss_initial: f64,

@@ -160,6 +160,7 @@ fn sb_star_report(
         depth_quality_abs_rel: f64::NAN,
         edge_score_initial: edges.0,
         edge_score_final: edges.1,
+        check_gain: edges.1 - edges.0,
         mi_initial: f64::NAN,
         mi_final: f64::NAN,
         pe_loss_initial: f64::NAN,

@@ -2,7 +2,7 @@
 
 use super::*;
 use dstcalib::checkpoint::{AverageCheckpoint, StoredPose};
-use dstcalib::stages::ConvergedWindows;
+use dstcalib::stages::{window_state, ConvergedWindows, WindowState, CHECK_NOISE};
 
 #[derive(Debug, Args)]
 pub struct AverageArgs {
@@ -276,7 +276,15 @@ impl Results<'_> {
         status.stats.busy_s += secs;
         self.windows += 1;
         let converged = report.verdict == Verdict::Converged;
+        let state = window_state(&report, self.last_converged.is_some());
         let mut reason = report.reason.clone();
+        if state == WindowState::Inconclusive {
+            // Short: the wire's reason field holds 160 bytes.
+            reason = format!(
+                "estimate stands: this window's check is within noise (change {:+.4}, noise {CHECK_NOISE})",
+                report.check_gain
+            );
+        }
         if converged {
             let jump = self.recent.push(report.final_se3);
             self.last_converged = self.recent.mean().or(Some(report.final_se3));
@@ -291,10 +299,10 @@ impl Results<'_> {
         let v = published.translation();
         let s = &report.spread;
         let mut e = Extrinsic {
-            state: match (converged, self.last_converged.is_some()) {
-                (true, _) => STATE_CONVERGED,
-                (false, true) => STATE_DEGRADED,
-                (false, false) => STATE_REFUSED,
+            state: match state {
+                WindowState::Converged | WindowState::Inconclusive => STATE_CONVERGED,
+                WindowState::Degraded => STATE_DEGRADED,
+                WindowState::Refused => STATE_REFUSED,
             },
             seq: self.windows,
             stamp_ns: crate::cli::bench::monotonic_ns(),

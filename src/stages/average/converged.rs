@@ -1,6 +1,44 @@
 //! The stream's published estimate: the mean of the last converged windows.
 
+use crate::calibrate::CalibrationReport;
 use crate::geometry::Se3;
+use crate::pose::Verdict;
+
+/// What a solved window says about the stream's published estimate (the wire's state).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WindowState {
+    /// The window converged: its result joins the published mean.
+    Converged,
+    /// A converged estimate exists and this window's result failed the edge check by less than
+    /// [`CHECK_NOISE`]: the check cannot tell the two apart, so the window neither confirms nor
+    /// refutes the estimate, and the estimate stands (published as converged).
+    Inconclusive,
+    /// A converged estimate exists (it stays published) and this window refuted it or could
+    /// not measure: the user should look.
+    Degraded,
+    /// Nothing has converged yet.
+    Refused,
+}
+
+/// Edge-check changes smaller than this are the check's own noise near the optimum. Measured on
+/// the synthetic stream after convergence (`STREAM_WINDOWS_DETAIL=1 cargo run --release
+/// --example stream_windows`): windows whose result moves 0.03-0.25° from the estimate score
+/// -0.0005..+0.0014; a 0.7-0.8° correction scores +0.017..+0.033.
+pub const CHECK_NOISE: f64 = 0.001;
+
+/// The state a solved window publishes, `has_estimate` when an earlier window converged.
+pub fn window_state(report: &CalibrationReport, has_estimate: bool) -> WindowState {
+    state_of(report.verdict, report.check_gain, has_estimate)
+}
+
+fn state_of(verdict: Verdict, check_gain: f64, has_estimate: bool) -> WindowState {
+    match (verdict, has_estimate) {
+        (Verdict::Converged, _) => WindowState::Converged,
+        (_, false) => WindowState::Refused,
+        (Verdict::FailedIndependentCheck, true) if check_gain >= -CHECK_NOISE => WindowState::Inconclusive,
+        (_, true) => WindowState::Degraded,
+    }
+}
 
 /// The stream's published estimate: the mean of the last [`ConvergedWindows::KEEP`] converged
 /// windows (rotation by quaternion averaging, translation by the arithmetic mean). One
@@ -59,6 +97,25 @@ impl ConvergedWindows {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Catches: a window whose edge check failed by the check's noise, after the stream has
+    /// converged, published as "degraded" (13 of 44 windows on four synthetic drives did); a
+    /// clear refusal published as converged; anything before the first convergence, or a
+    /// non-finite check (nothing scored), published as converged.
+    #[test]
+    fn only_a_refusal_within_the_checks_noise_keeps_the_estimate_converged() {
+        let fail = Verdict::FailedIndependentCheck;
+        assert_eq!(state_of(fail, -0.0005, true), WindowState::Inconclusive);
+        assert_eq!(state_of(fail, -CHECK_NOISE, true), WindowState::Inconclusive);
+        assert_eq!(state_of(fail, -0.01, true), WindowState::Degraded);
+        assert_eq!(state_of(fail, f64::NEG_INFINITY, true), WindowState::Degraded);
+        assert_eq!(state_of(fail, f64::NAN, true), WindowState::Degraded);
+        assert_eq!(state_of(fail, -0.0005, false), WindowState::Refused);
+        assert_eq!(state_of(Verdict::SpreadTooLarge, 0.01, true), WindowState::Degraded);
+        assert_eq!(state_of(Verdict::DegenerateScene, 0.0, true), WindowState::Degraded);
+        assert_eq!(state_of(Verdict::SpreadTooLarge, 0.01, false), WindowState::Refused);
+        assert_eq!(state_of(Verdict::Converged, -1.0, false), WindowState::Converged);
+    }
 
     fn yaw(deg: f64, x: f64) -> Se3 {
         Se3::from_euler_zyx_deg([deg, 0.0, 0.0], nalgebra::Vector3::new(x, 0.0, 0.0))

@@ -20,7 +20,7 @@ mod converged;
 
 use consensus::consensus_step;
 pub use consensus::{translation_consensus, Consensus, MiHistory, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M};
-pub use converged::ConvergedWindows;
+pub use converged::{window_state, ConvergedWindows, WindowState, CHECK_NOISE};
 
 /// One frame for the window: its camera depth cloud (from infer), the scan and the image.
 pub struct AverageInput<'a> {
@@ -539,6 +539,7 @@ impl AverageStage {
             depth_quality_abs_rel: depth_abs_rel,
             edge_score_initial: edge_i,
             edge_score_final: edge_f,
+            check_gain,
             mi_initial: mi_i,
             mi_final: mi_f,
             pe_loss_initial: window.map_or(f64::NAN, |w| w.loss_initial),
