@@ -21,6 +21,6 @@ fn main() -> anyhow::Result<()> {
         ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     ms.sort_by(f64::total_cmp);
-    println!("{}: median {:.2} ms over {runs} runs", args[1], ms[ms.len() / 2]);
+    println!("{}: median {:.2} ms over {runs} runs (fastest {:.2})", args[1], ms[ms.len() / 2], ms[0]);
     Ok(())
 }

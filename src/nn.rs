@@ -26,7 +26,9 @@ pub struct Output {
 pub struct Network {
     pub path: PathBuf,
     input_shape: Vec<usize>,
-    plan: std::sync::Arc<TypedRunnableModel>,
+    /// The plan's run state, kept from run to run (a fresh one per run costs a state for every
+    /// node; the lock is uncontended: each stage runs its own network).
+    state: std::sync::Mutex<TypedSimpleState>,
 }
 
 impl Network {
@@ -57,7 +59,8 @@ impl Network {
             .map_err(err)?
             .into_runnable()
             .map_err(err)?;
-        Ok(Self { path: path.to_path_buf(), input_shape: input_shape.to_vec(), plan })
+        let state = std::sync::Mutex::new(TypedSimpleState::new(&plan).map_err(err)?);
+        Ok(Self { path: path.to_path_buf(), input_shape: input_shape.to_vec(), state })
     }
 
     pub fn input_shape(&self) -> &[usize] {
@@ -74,13 +77,18 @@ impl Network {
             });
         }
         let t = Tensor::from_shape(shape, data).map_err(|e| NetworkError::Run(format!("{e:#}")))?;
-        let out = self.plan.run(tvec!(t.into()));
+        // A run that panicked inside tract left the state as it was; the next run resets it.
+        let mut state = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let out = state.run(tvec!(t.into()));
+        drop(state);
         clear_upper_vector_state();
         let out = out.map_err(|e| NetworkError::Run(format!("{e:#}")))?;
         out.iter()
             .map(|o| {
                 let view = o.to_plain_array_view::<f32>().map_err(|e| NetworkError::Run(format!("{e:#}")))?;
-                Ok(Output { shape: o.shape().to_vec(), values: view.iter().copied().collect() })
+                // Row-major outputs (all of them, in practice) are one copy, not an iterator.
+                let values = view.as_slice().map_or_else(|| view.iter().copied().collect(), <[f32]>::to_vec);
+                Ok(Output { shape: o.shape().to_vec(), values })
             })
             .collect()
     }

@@ -173,12 +173,13 @@ fn depth_and_window_intake_allocate_no_more_than_today_per_frame() {
     assert!(worst.1 <= PUSH_ALLOCS, "the window intake allocated {} times in a frame (limit {PUSH_ALLOCS})", worst.1);
 }
 
-/// Measured on these frames (2026-12-14): almost all tract's (each run builds its state and
-/// allocates every node's output tensor; an allocation-free tract run would need tract's own
-/// buffer reuse, which 0.23 does not offer for plain plans); ours are the resampled input, the
-/// output and the upsampled map. 121 measured; the limit leaves 4 for tract's kernel choice on
-/// another CPU (its packing scratch), so a few allocations added in our code may pass here.
-const DEPTH_ALLOCS: usize = 125;
+/// Measured on these frames (2026-12-15): almost all tract's (every node's output tensor; an
+/// allocation-free tract run would need tract's own buffer reuse, which 0.23 does not offer
+/// for plain plans); ours are the input tensor, the output and the upsampled map. 115 measured
+/// (121 while each run built a new tract state; `nn::Network` keeps one since session 14); the
+/// limit leaves 4 for tract's kernel choice on another CPU (its packing scratch), so a few
+/// allocations added in our code may pass here.
+const DEPTH_ALLOCS: usize = 119;
 /// Measured on these frames (2026-12-14): the window frame's owned buffers, kept until the
 /// window is solved (the scan's stride, Q and its k-d tree, Q's normals, the check frame's
 /// grey and edge maps, LiDAR ranges and edge points, the scan copy for MI).
