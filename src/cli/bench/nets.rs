@@ -1,7 +1,9 @@
 //! The networks: PyDNet (the shared KITTI model), the Depth Anything V2 Small architecture and
 //! the single-branch network's architecture (both generated with random weights by
 //! tools/onnx_models.py), each timed on tract and, on the same file, input and thread count,
-//! on onnxruntime (tools/ort_bench.py); outputs compared. Then the depth stage as it runs:
+//! on onnxruntime (tools/ort_bench.py, once before and once after tract, the better session
+//! kept); outputs compared. Plus one 512^3 MatMul, the kernels' own ratio. Then the depth
+//! stage as it runs:
 //! image resampled into the network, the network, percentiles, upsampling to the image.
 
 use super::{median_p90, AllArgs};
@@ -85,6 +87,20 @@ struct OrtRun {
     min_ms: Option<f64>,
     output: Vec<f32>,
     version: String,
+}
+
+impl OrtRun {
+    /// The faster of two sessions on the same network: its median, and the fastest run of both.
+    fn keep_better(&mut self, other: OrtRun) {
+        let min_ms = match (self.min_ms, other.min_ms) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        if other.median_ms < self.median_ms {
+            *self = other;
+        }
+        self.min_ms = min_ms;
+    }
 }
 
 /// onnxruntime on `paths`, keyed by path.
@@ -175,15 +191,32 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
         .with_context(|| format!("writing {}", shipped_depth.display()))?;
     nets.push(Net { key: "depth_default", path: shipped_depth, shape: vec![1, 3, 96, 320] });
     notes.push("depth_default is the shipped synthetic-world depth network (models/depth_synth.onnx, 320x96); depth_default_stage_ms the depth stage with it on a 1242x375 frame".into());
-    let peer = if a.no_ort {
-        None
-    } else {
-        let paths: Vec<&Path> = nets.iter().map(|n| n.path.as_path()).collect();
-        Some(ort_peer(a, &paths)?)
-    };
+    // onnxruntime runs before and after tract, and each network keeps its better session: on a
+    // shared machine whose speed drifts by tens of per cent over minutes, one session minutes
+    // away from tract's runs made the ratio a measure of the drift (a 512^3 MatMul came out at
+    // 0.97x and 2.34x in two runs of the same binaries).
+    let paths: Vec<&Path> = nets.iter().map(|n| n.path.as_path()).collect();
+    let before = if a.no_ort { None } else { Some(ort_peer(a, &paths)?) };
+    let mut timed = Vec::new();
     for net in &nets {
         eprintln!("bench: tract on {} ({} runs) ...", net.path.display(), a.runs);
-        let (median, p90, fastest, output) = time_tract(net, a.runs)?;
+        timed.push(time_tract(net, a.runs)?);
+    }
+    let peer = match before {
+        Some(mut before) => {
+            for (key, after) in ort_peer(a, &paths)? {
+                match before.get_mut(&key) {
+                    Some(b) => b.keep_better(after),
+                    None => {
+                        before.insert(key, after);
+                    }
+                }
+            }
+            Some(before)
+        }
+        None => None,
+    };
+    for (net, (median, p90, fastest, output)) in nets.iter().zip(timed) {
         out.insert(format!("{}_ms", net.key), json!(median));
         out.insert(format!("{}_p90_ms", net.key), json!(p90));
         out.insert(format!("{}_min_ms", net.key), json!(fastest));
