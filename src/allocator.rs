@@ -16,26 +16,34 @@
 //! peak heap until it exits, which a stage that runs the same frame shape all day reaches in its
 //! first frame anyway.
 
-/// Blocks up to this size come from the heap, not from their own `mmap` (glibc's ceiling for
-/// the threshold on 64-bit is 32 MiB).
+/// Blocks up to this size come from the heap, not from their own `mmap` (glibc up to 2.34
+/// accepts at most 32 MiB on 64-bit; later ones have no limit).
 pub const MMAP_THRESHOLD_BYTES: i32 = 32 << 20;
 /// Free memory at the top of a heap is returned to the kernel only beyond this.
 pub const TRIM_THRESHOLD_BYTES: i32 = 512 << 20;
 
 /// Sets the policy above on glibc (a no-op elsewhere). Idempotent; call at the start of `main`,
 /// before the first large allocation. The `MALLOC_MMAP_THRESHOLD_` and
-/// `MALLOC_TRIM_THRESHOLD_` environment variables, when set, win.
+/// `MALLOC_TRIM_THRESHOLD_` environment variables, when set, win (glibc's newer
+/// `GLIBC_TUNABLES=glibc.malloc.*` does not: this overrides it). Limits: a thread's own arena
+/// (glibc's 64 MiB heaps) is still given back whole once entirely free, so a worker thread
+/// whose frame holds more than ~64 MiB at once can still fault; each arena keeps its own peak.
+/// Says on stderr when glibc refuses a value.
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
-        // SAFETY: mallopt only changes two of malloc's tuning parameters; it is thread-safe.
-        unsafe {
-            if std::env::var_os("MALLOC_MMAP_THRESHOLD_").is_none() {
-                libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES);
+        let set = |env: &str, param: libc::c_int, value: libc::c_int| {
+            if std::env::var_os(env).is_some() {
+                return;
             }
-            if std::env::var_os("MALLOC_TRIM_THRESHOLD_").is_none() {
-                libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES);
+            // SAFETY: mallopt only changes one of malloc's tuning parameters; it is thread-safe.
+            if unsafe { libc::mallopt(param, value) } != 1 {
+                eprintln!(
+                    "dstcalib: glibc refused malloc parameter {param} = {value}; frames may fault in fresh pages"
+                );
             }
-        }
+        };
+        set("MALLOC_MMAP_THRESHOLD_", libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES);
+        set("MALLOC_TRIM_THRESHOLD_", libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES);
     }
 }

@@ -26,8 +26,12 @@ pub struct Output {
 pub struct Network {
     pub path: PathBuf,
     input_shape: Vec<usize>,
+    plan: std::sync::Arc<TypedRunnableModel>,
     /// The plan's run state, kept from run to run (a fresh one per run costs a state for every
-    /// node; the lock is uncontended: each stage runs its own network).
+    /// node; the lock is uncontended: each stage runs its own network). tract clears its
+    /// values after every successful run; after a failed one it is replaced by a new state.
+    /// It also keeps tract's packed operands and scratch (up to tract's
+    /// `TRACT_KEPT_PACK_BYTES`, 64 MiB) on the thread that runs it.
     state: std::sync::Mutex<TypedSimpleState>,
 }
 
@@ -60,7 +64,7 @@ impl Network {
             .into_runnable()
             .map_err(err)?;
         let state = std::sync::Mutex::new(TypedSimpleState::new(&plan).map_err(err)?);
-        Ok(Self { path: path.to_path_buf(), input_shape: input_shape.to_vec(), state })
+        Ok(Self { path: path.to_path_buf(), input_shape: input_shape.to_vec(), plan, state })
     }
 
     pub fn input_shape(&self) -> &[usize] {
@@ -77,9 +81,23 @@ impl Network {
             });
         }
         let t = Tensor::from_shape(shape, data).map_err(|e| NetworkError::Run(format!("{e:#}")))?;
-        // A run that panicked inside tract left the state as it was; the next run resets it.
-        let mut state = self.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut state = match self.state.lock() {
+            Ok(s) => s,
+            // A run that panicked inside tract: its state is not to be trusted.
+            Err(poisoned) => {
+                let mut s = poisoned.into_inner();
+                *s = TypedSimpleState::new(&self.plan).map_err(|e| NetworkError::Run(format!("{e:#}")))?;
+                self.state.clear_poison();
+                s
+            }
+        };
         let out = state.run(tvec!(t.into()));
+        if out.is_err() {
+            // tract clears a run's values only when it succeeds: start the next one afresh.
+            if let Ok(fresh) = TypedSimpleState::new(&self.plan) {
+                *state = fresh;
+            }
+        }
         drop(state);
         clear_upper_vector_state();
         let out = out.map_err(|e| NetworkError::Run(format!("{e:#}")))?;

@@ -3,6 +3,7 @@
 //! Its own binary: the policy is process-wide.
 
 /// Minor page faults of this process so far.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn minor_faults() -> i64 {
     let mut u = std::mem::MaybeUninit::<libc::rusage>::zeroed();
     // SAFETY: getrusage writes the struct it is given.
@@ -12,6 +13,7 @@ fn minor_faults() -> i64 {
     unsafe { u.assume_init() }.ru_minflt
 }
 
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
 /// A frame's worth of large buffers (three 4 MiB tensors, as PyDNet's), each written through
 /// (a page is only faulted in when touched), then all freed.
 fn one_frame() {
@@ -26,6 +28,7 @@ fn one_frame() {
 }
 
 /// Faults per frame over `frames` frames, after two warm-up frames.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn faults_per_frame(frames: i64) -> i64 {
     one_frame();
     one_frame();
@@ -46,6 +49,12 @@ fn freed_frame_buffers_are_reused_without_page_faults() {
         return;
     }
     let default = faults_per_frame(20);
+    if default < 1000 {
+        // Transparent huge pages set to "always" (or another allocator) fault far less: the
+        // defaults' cost this test exists for does not show, so it cannot tell.
+        eprintln!("{default} page faults per frame with glibc's defaults: nothing to save here; nothing tested");
+        return;
+    }
     dstcalib::allocator::keep_freed_memory();
     let kept = faults_per_frame(20);
     eprintln!("page faults per frame: {default} with glibc's defaults, {kept} with the policy");

@@ -110,6 +110,9 @@ fn bench_writes_every_figure_and_the_peers_agree() {
         let o = v[format!("{net}_ort_ms")].as_f64().unwrap();
         let r = v[format!("{net}_tract_over_ort")].as_f64().unwrap();
         assert!(t > 0.0 && o > 0.0 && (r - t / o).abs() < 1e-9 * r, "{net}: {t} {o} {r}");
+        let (tf, of) = (v[format!("{net}_min_ms")].as_f64().unwrap(), v[format!("{net}_ort_min_ms")].as_f64().unwrap());
+        let rf = v[format!("{net}_tract_over_ort_fastest")].as_f64().unwrap();
+        assert!(tf > 0.0 && tf <= t && of > 0.0 && (rf - tf / of).abs() < 1e-9 * rf, "{net} fastest: {tf} {of} {rf}");
         let diff = v[format!("{net}_output_rel_diff")].as_f64().unwrap();
         assert!(diff < 1e-3, "{net}: tract and onnxruntime outputs differ by {diff} (relative)");
     }

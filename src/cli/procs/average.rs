@@ -281,7 +281,7 @@ impl Results<'_> {
         if state == WindowState::Inconclusive {
             // Short: the wire's reason field holds 160 bytes.
             reason = format!(
-                "estimate stands: this window's check is within noise (change {:+.4}, noise {CHECK_NOISE})",
+                "estimate stands: this window's check is within noise (change {:+.5}, noise {CHECK_NOISE})",
                 report.check_gain
             );
         }

@@ -35,7 +35,11 @@ fn state_of(verdict: Verdict, check_gain: f64, has_estimate: bool) -> WindowStat
     match (verdict, has_estimate) {
         (Verdict::Converged, _) => WindowState::Converged,
         (_, false) => WindowState::Refused,
-        (Verdict::FailedIndependentCheck, true) if check_gain >= -CHECK_NOISE => WindowState::Inconclusive,
+        // A failed check with a gain of 0 or more (one-window `calibrate` refuses ties) is not
+        // the stream's noise case.
+        (Verdict::FailedIndependentCheck, true) if (-CHECK_NOISE..0.0).contains(&check_gain) => {
+            WindowState::Inconclusive
+        }
         (_, true) => WindowState::Degraded,
     }
 }
@@ -108,6 +112,7 @@ mod tests {
         assert_eq!(state_of(fail, -0.0005, true), WindowState::Inconclusive);
         assert_eq!(state_of(fail, -CHECK_NOISE, true), WindowState::Inconclusive);
         assert_eq!(state_of(fail, -0.01, true), WindowState::Degraded);
+        assert_eq!(state_of(fail, 0.0005, true), WindowState::Degraded);
         assert_eq!(state_of(fail, f64::NEG_INFINITY, true), WindowState::Degraded);
         assert_eq!(state_of(fail, f64::NAN, true), WindowState::Degraded);
         assert_eq!(state_of(fail, -0.0005, false), WindowState::Refused);
