@@ -8,7 +8,7 @@ use dstcalib::sources::open_source;
 use std::time::Instant;
 
 fn main() {
-    // As every dstcalib process does (the allocator keeps freed memory; tract\'s kernels).
+    // As every dstcalib process does (the allocator keeps freed memory; tract's kernels).
     dstcalib::tune_process();
     let data = std::path::PathBuf::from(std::env::var_os("DSTCALIB_DATA").expect("set DSTCALIB_DATA"));
     let src = open_source(&format!("kitti-raw:{}", data.join("kitti_raw_2011_09_26").display()), None).unwrap();

@@ -15,7 +15,7 @@ use rand::SeedableRng;
 use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {
-    // As every dstcalib process does (the allocator keeps freed memory; tract\'s kernels).
+    // As every dstcalib process does (the allocator keeps freed memory; tract's kernels).
     dstcalib::tune_process();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())

@@ -12,7 +12,7 @@ use dstcalib::stages::{rgb_view, DepthStage, InferStage, RefineStage};
 use std::time::Instant;
 
 fn main() -> anyhow::Result<()> {
-    // As every dstcalib process does (the allocator keeps freed memory; tract\'s kernels).
+    // As every dstcalib process does (the allocator keeps freed memory; tract's kernels).
     dstcalib::tune_process();
     let runs: usize = std::env::args().nth(1).map_or(Ok(50), |s| s.parse())?;
     let src = dstcalib::sources::open_source("synth:kitti-left,frames=5", None)?;

@@ -21,7 +21,7 @@ use dstcalib::transport::Policy;
 use rand::SeedableRng;
 
 fn main() -> anyhow::Result<()> {
-    // As every dstcalib process does (the allocator keeps freed memory; tract\'s kernels).
+    // As every dstcalib process does (the allocator keeps freed memory; tract's kernels).
     dstcalib::tune_process();
     let arg = |i: usize, d: f64| std::env::args().nth(i).and_then(|s| s.parse().ok()).unwrap_or(d);
     let (seeds, frames, deg, m, depth_seed) =
@@ -58,8 +58,11 @@ fn main() -> anyhow::Result<()> {
         let states: Vec<WindowState> = run
             .reports
             .iter()
-            .enumerate()
-            .map(|(k, r)| window_state(r, run.reports[..k].iter().any(|p| p.verdict == Verdict::Converged)))
+            .scan(false, |converged_before, r| {
+                let s = window_state(r, *converged_before);
+                *converged_before |= r.verdict == Verdict::Converged;
+                Some(s)
+            })
             .collect();
         let degraded = states.iter().filter(|s| **s == WindowState::Degraded).count();
         let inconclusive = states.iter().filter(|s| **s == WindowState::Inconclusive).count();

@@ -4,7 +4,7 @@ use dstcalib::synth::{rig_preset, SynthFrame, World};
 use std::time::Instant;
 
 fn main() {
-    // As every dstcalib process does (the allocator keeps freed memory; tract\'s kernels).
+    // As every dstcalib process does (the allocator keeps freed memory; tract's kernels).
     dstcalib::tune_process();
     let world = World::new(rig_preset("kitti-left").expect("preset"), 0);
     let mut f = SynthFrame::default();

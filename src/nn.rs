@@ -81,22 +81,21 @@ impl Network {
             });
         }
         let t = Tensor::from_shape(shape, data).map_err(|e| NetworkError::Run(format!("{e:#}")))?;
+        let fresh = || TypedSimpleState::new(&self.plan).map_err(|e| NetworkError::Run(format!("{e:#}")));
         let mut state = match self.state.lock() {
             Ok(s) => s,
             // A run that panicked inside tract: its state is not to be trusted.
             Err(poisoned) => {
-                let mut s = poisoned.into_inner();
-                *s = TypedSimpleState::new(&self.plan).map_err(|e| NetworkError::Run(format!("{e:#}")))?;
                 self.state.clear_poison();
+                let mut s = poisoned.into_inner();
+                *s = fresh()?;
                 s
             }
         };
         let out = state.run(tvec!(t.into()));
         if out.is_err() {
             // tract clears a run's values only when it succeeds: start the next one afresh.
-            if let Ok(fresh) = TypedSimpleState::new(&self.plan) {
-                *state = fresh;
-            }
+            *state = fresh()?;
         }
         drop(state);
         clear_upper_vector_state();

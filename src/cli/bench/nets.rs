@@ -12,6 +12,7 @@ use dstcalib::calibrate::SensorFrame;
 use dstcalib::depth::{DepthModel, ModelCard, RelativeDepth};
 use dstcalib::nn::{deterministic_input, Network};
 use serde_json::{json, Map, Value};
+use std::collections::hash_map::Entry;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -76,9 +77,9 @@ fn time_tract(net: &Net, runs: usize) -> anyhow::Result<(f64, f64, f64, Vec<f32>
         std::hint::black_box(network.run(&net.shape, &input)?);
         ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    let fastest = ms.iter().copied().fold(f64::INFINITY, f64::min);
     let (median, p90) = median_p90(&mut ms);
-    Ok((median, p90, fastest, first))
+    // median_p90 sorted the runs.
+    Ok((median, p90, ms.first().copied().unwrap_or(f64::NAN), first))
 }
 
 /// One network on onnxruntime: median ms, its first output, the onnxruntime version.
@@ -205,11 +206,9 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
     let peer = match before {
         Some(mut before) => {
             for (key, after) in ort_peer(a, &paths)? {
-                match before.get_mut(&key) {
-                    Some(b) => b.keep_better(after),
-                    None => {
-                        before.insert(key, after);
-                    }
+                match before.entry(key) {
+                    Entry::Occupied(mut b) => b.get_mut().keep_better(after),
+                    Entry::Vacant(slot) => drop(slot.insert(after)),
                 }
             }
             Some(before)
