@@ -13,11 +13,16 @@ pub struct DiffMapConfig {
     pub e_tar_m: f32,
     /// Per-channel scale so the network sees O(1) values (default 1/80 m each).
     pub channel_scale: [f32; 3],
+    /// [Δ]+ clamped to ±this many metres before scaling (none: unclamped, as models trained
+    /// before it existed). Occlusion edges and sky give |Δ| of tens of metres; unclamped they
+    /// drown the decimetre differences that carry the translation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delta_clip_m: Option<f32>,
 }
 
 impl Default for DiffMapConfig {
     fn default() -> Self {
-        Self { e_tar_m: 0.1, channel_scale: [1.0 / 80.0; 3] }
+        Self { e_tar_m: 0.1, channel_scale: [1.0 / 80.0; 3], delta_clip_m: None }
     }
 }
 
@@ -48,7 +53,11 @@ fn difference_pixel(l: f32, c: f32, config: &DiffMapConfig) -> [f32; 3] {
     }
     let delta = l - c;
     if delta.abs() > config.e_tar_m {
-        [l * s0, delta * s1, 0.0]
+        let clipped = match config.delta_clip_m {
+            Some(c) => delta.clamp(-c, c),
+            None => delta,
+        };
+        [l * s0, clipped * s1, 0.0]
     } else {
         [l * s0, 0.0, delta * s2]
     }
@@ -150,7 +159,7 @@ mod tests {
     fn channels_split_by_e_tar() {
         let ldp = [0.0, 10.0, 10.0, 10.0];
         let cdp = [5.0, 0.0, 10.05, 9.0];
-        let cfg = DiffMapConfig { e_tar_m: 0.1, channel_scale: [1.0; 3] };
+        let cfg = DiffMapConfig { e_tar_m: 0.1, channel_scale: [1.0; 3], delta_clip_m: None };
         let mut out = [9.0f32; 12];
         difference_map(&ldp, &cdp, &cfg, &mut out);
         // No LiDAR: zero everywhere.
@@ -162,6 +171,22 @@ mod tests {
         assert!((out[10] + 0.05).abs() < 1e-5);
         // Large difference goes to [Δ]+.
         assert!((out[7] - 1.0).abs() < 1e-6 && out[11] == 0.0);
+    }
+
+    /// The clamp bounds [Δ]+ only (catches it applied to L, to [Δ]-, or before the e_tar
+    /// split, which would move a clamped difference into [Δ]-).
+    #[test]
+    fn the_clip_bounds_only_the_large_differences() {
+        let ldp = [30.0, 10.0, 10.0];
+        let cdp = [5.0, 12.5, 10.05];
+        let cfg = DiffMapConfig { e_tar_m: 0.1, channel_scale: [1.0; 3], delta_clip_m: Some(2.0) };
+        let mut out = [9.0f32; 9];
+        difference_map(&ldp, &cdp, &cfg, &mut out);
+        assert_eq!(&out[..3], &[30.0, 10.0, 10.0], "L is never clamped");
+        assert_eq!(&out[3..6], &[2.0, -2.0, 0.0], "[Δ]+ within ±2 m");
+        assert!((out[8] + 0.05).abs() < 1e-5 && out[6] == 0.0 && out[7] == 0.0, "[Δ]- untouched: {out:?}");
+        let legacy: DiffMapConfig = serde_json::from_str(r#"{"e_tar_m":0.1,"channel_scale":[1,1,1]}"#).unwrap();
+        assert_eq!(legacy.delta_clip_m, None, "models without the key stay unclamped");
     }
 
     /// The sparse form the training data uses gives the dense map bit for bit (catches a

@@ -33,7 +33,7 @@ enum Command {
         steps: usize,
         #[arg(long, default_value_t = 8)]
         batch: usize,
-        #[arg(long, default_value_t = 5e-4)]
+        #[arg(long, default_value_t = 1e-3)]
         lr: f64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -42,6 +42,9 @@ enum Command {
         /// Continue from the checkpoint in --out (same flags).
         #[arg(long)]
         resume: bool,
+        /// Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule).
+        #[arg(long)]
+        init: Option<PathBuf>,
     },
     /// Errors of a checkpoint's corrections on dataset folders (e_r, e_t, per axis).
     Validate {
@@ -93,7 +96,7 @@ fn open_all(dirs: &[PathBuf]) -> Result<Vec<Dataset>> {
 fn main() -> Result<()> {
     dstcalib::tune_process();
     match Cli::parse().command {
-        Command::Train { data, val, out, steps, batch, lr, seed, checkpoint_every, resume } => {
+        Command::Train { data, val, out, steps, batch, lr, seed, checkpoint_every, resume, init } => {
             if batch == 0 || steps == 0 {
                 bail!("--batch and --steps must be at least 1");
             }
@@ -103,6 +106,7 @@ fn main() -> Result<()> {
                 lr_max: lr,
                 seed,
                 checkpoint_every: checkpoint_every.max(1),
+                init_from: init,
                 ..Default::default()
             };
             let datasets = open_all(&data)?;

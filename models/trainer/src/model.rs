@@ -27,6 +27,14 @@ impl<'a> Params<'a> {
         }
     }
 
+    /// A variable of `shape` set to `value` everywhere, with its Var (to set it outside the
+    /// optimiser: batch normalisation's running statistics).
+    fn constant(&mut self, shape: &[usize], name: &str, value: f64) -> Result<(Tensor, candle_core::Var)> {
+        let t = self.vb.get_with_hints(shape, name, Init::Const(value))?;
+        let var = self.vm.data().lock().expect("varmap lock")[name].clone();
+        Ok((t, var))
+    }
+
     /// A variable of `shape` drawn from N(0, std²) (zeros when std is 0).
     fn get(&mut self, shape: &[usize], name: &str, std: f64) -> Result<Tensor> {
         let t = self.vb.get_with_hints(shape, name, Init::Const(0.0))?;
@@ -63,6 +71,10 @@ pub struct SbConfig {
     /// outputs stay O(1) for perturbations of a few degrees and tenths of a metre.
     pub rotation_scale: f32,
     pub translation_scale: f32,
+    /// Batch normalisation after the backbone's convolutions (folded into them at export).
+    /// Models trained before it existed have none.
+    #[serde(default)]
+    pub batch_norm: bool,
 }
 
 impl Default for SbConfig {
@@ -75,6 +87,7 @@ impl Default for SbConfig {
             hidden: 256,
             rotation_scale: 0.1,
             translation_scale: 0.5,
+            batch_norm: true,
         }
     }
 }
@@ -128,6 +141,96 @@ impl Conv {
     }
 }
 
+/// Batch normalisation over (B, H, W) per channel. Training normalises by the batch's
+/// statistics and moves the running ones (momentum 0.1); evaluation and export use the
+/// running ones, and export folds them into the convolution before (no node of its own).
+pub struct BatchNorm {
+    gamma: Tensor,
+    beta: Tensor,
+    mean: (Tensor, candle_core::Var),
+    var: (Tensor, candle_core::Var),
+}
+
+const BN_EPS: f64 = 1e-5;
+const BN_MOMENTUM: f64 = 0.1;
+
+impl BatchNorm {
+    fn new(vb: &mut Params, name: &str, c: usize) -> Result<Self> {
+        Ok(Self {
+            gamma: vb.constant(&[c], &format!("{name}.gamma"), 1.0)?.0,
+            beta: vb.constant(&[c], &format!("{name}.beta"), 0.0)?.0,
+            mean: vb.constant(&[c], &format!("{name}.running_mean"), 0.0)?,
+            var: vb.constant(&[c], &format!("{name}.running_var"), 1.0)?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let c = x.dim(1)?;
+        let (mean, var) = if train {
+            let mean = x.mean_keepdim(3)?.mean_keepdim(2)?.mean_keepdim(0)?; // (1, C, 1, 1)
+            let var = x.broadcast_sub(&mean)?.sqr()?.mean_keepdim(3)?.mean_keepdim(2)?.mean_keepdim(0)?;
+            let (m, v) = (mean.flatten_all()?.detach(), var.flatten_all()?.detach());
+            let n = (x.elem_count() / c) as f64;
+            let unbiased = (&v * (n / (n - 1.0).max(1.0)))?;
+            self.mean.1.set(&((self.mean.0.detach() * (1.0 - BN_MOMENTUM))? + (m * BN_MOMENTUM)?)?)?;
+            self.var.1.set(&((self.var.0.detach() * (1.0 - BN_MOMENTUM))? + (unbiased * BN_MOMENTUM)?)?)?;
+            (mean, var)
+        } else {
+            (self.mean.0.reshape((1, c, 1, 1))?, self.var.0.reshape((1, c, 1, 1))?)
+        };
+        let y = x.broadcast_sub(&mean)?.broadcast_div(&(var + BN_EPS)?.sqrt()?)?;
+        y.broadcast_mul(&self.gamma.reshape((1, c, 1, 1))?)?.broadcast_add(&self.beta.reshape((1, c, 1, 1))?)
+    }
+
+    /// The convolution with this normalisation folded in: w' = w s, b' = (b - mean) s + beta,
+    /// s = gamma / sqrt(var + eps), per output channel.
+    fn fold(&self, conv: &Conv) -> Result<Conv> {
+        let s = self.gamma.div(&(self.var.0.detach() + BN_EPS)?.sqrt()?)?;
+        let w = conv.w.broadcast_mul(&s.reshape(((), 1, 1, 1))?)?;
+        let b = conv.b.sub(&self.mean.0)?.mul(&s)?.add(&self.beta)?;
+        Ok(Conv { name: conv.name.clone(), w, b, stride: conv.stride, pad: conv.pad })
+    }
+}
+
+/// A convolution, optionally batch-normalised.
+pub struct ConvBn {
+    conv: Conv,
+    bn: Option<BatchNorm>,
+}
+
+impl ConvBn {
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        vb: &mut Params,
+        name: &str,
+        cin: usize,
+        cout: usize,
+        k: (usize, usize),
+        stride: (usize, usize),
+        pad: usize,
+        bn: bool,
+    ) -> Result<Self> {
+        let conv = Conv::new(vb, name, cin, cout, k, stride, pad, false)?;
+        let bn = if bn { Some(BatchNorm::new(vb, &format!("{name}.bn"), cout)?) } else { None };
+        Ok(Self { conv, bn })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.conv.forward(x)?;
+        match &self.bn {
+            Some(bn) => bn.forward(&y, train),
+            None => Ok(y),
+        }
+    }
+
+    fn export(&self, g: &mut OnnxBuilder, x: &str) -> anyhow::Result<String> {
+        match &self.bn {
+            Some(bn) => bn.fold(&self.conv)?.export(g, x),
+            None => self.conv.export(g, x),
+        }
+    }
+}
+
 /// A fully connected layer: weight (out, in), bias (out).
 pub struct Dense {
     pub name: String,
@@ -154,20 +257,20 @@ impl Dense {
 /// x + conv(relu(conv(x))), then ReLU; the second conv starts at zero (the block starts as
 /// the identity, which lets an unnormalised stack train).
 pub struct Residual {
-    a: Conv,
+    a: ConvBn,
     b: Conv,
 }
 
 impl Residual {
-    fn new(vb: &mut Params, name: &str, c: usize) -> Result<Self> {
+    fn new(vb: &mut Params, name: &str, c: usize, bn: bool) -> Result<Self> {
         Ok(Self {
-            a: Conv::new(vb, &format!("{name}.a"), c, c, (3, 3), (1, 1), 1, false)?,
+            a: ConvBn::new(vb, &format!("{name}.a"), c, c, (3, 3), (1, 1), 1, bn)?,
             b: Conv::new(vb, &format!("{name}.b"), c, c, (3, 3), (1, 1), 1, true)?,
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        (x + self.b.forward(&self.a.forward(x)?.relu()?)?)?.relu()
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        (x + self.b.forward(&self.a.forward(x, train)?.relu()?)?)?.relu()
     }
 
     fn export(&self, g: &mut OnnxBuilder, x: &str) -> anyhow::Result<String> {
@@ -232,11 +335,11 @@ impl Cbam {
 
 pub struct SbNet {
     pub config: SbConfig,
-    stem: Conv,
-    down8: Conv,
-    down16: Conv,
+    stem: ConvBn,
+    down8: ConvBn,
+    down16: ConvBn,
     res16: Residual,
-    down32: Conv,
+    down32: ConvBn,
     res32: Residual,
     cbam: Cbam,
     /// 5 x 5 block processing: one conv whose windows are the blocks of the stride-32 map.
@@ -282,13 +385,14 @@ impl SbNet {
             candle_core::bail!("block strides {s:?}: the column stride must be a multiple of the row stride");
         }
         let flat = config.block_channels * 25;
+        let bn = config.batch_norm;
         Ok(Self {
-            stem: Conv::new(vb, "stem", 3, c1, (4, 4), (4, 4), 0, false)?,
-            down8: Conv::new(vb, "down8", c1, c2, (3, 3), (2, 2), 1, false)?,
-            down16: Conv::new(vb, "down16", c2, c3, (3, 3), (2, 2), 1, false)?,
-            res16: Residual::new(vb, "res16", c3)?,
-            down32: Conv::new(vb, "down32", c3, c4, (3, 3), (2, 2), 1, false)?,
-            res32: Residual::new(vb, "res32", c4)?,
+            stem: ConvBn::new(vb, "stem", 3, c1, (4, 4), (4, 4), 0, bn)?,
+            down8: ConvBn::new(vb, "down8", c1, c2, (3, 3), (2, 2), 1, bn)?,
+            down16: ConvBn::new(vb, "down16", c2, c3, (3, 3), (2, 2), 1, bn)?,
+            res16: Residual::new(vb, "res16", c3, bn)?,
+            down32: ConvBn::new(vb, "down32", c3, c4, (3, 3), (2, 2), 1, bn)?,
+            res32: Residual::new(vb, "res32", c4, bn)?,
             cbam: Cbam::new(vb, "cbam", c4)?,
             blocks: Conv::new(vb, "blocks", c4, config.block_channels, k, s, 0, false)?,
             fc: Dense::new(vb, "fc", flat, config.hidden, 2f64.sqrt())?,
@@ -307,14 +411,25 @@ impl SbNet {
         Ok((vm, net))
     }
 
-    /// (B, 3, H, W) -> rotation (B, 3) radians, translation (B, 3) metres.
+    /// (B, 3, H, W) -> rotation (B, 3) radians, translation (B, 3) metres; evaluation mode
+    /// (batch normalisation by its running statistics, as the export computes).
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let x = self.stem.forward(x)?.relu()?;
-        let x = self.down8.forward(&x)?.relu()?;
-        let x = self.down16.forward(&x)?.relu()?;
-        let x = self.res16.forward(&x)?;
-        let x = self.down32.forward(&x)?.relu()?;
-        let x = self.res32.forward(&x)?;
+        self.forward_mode(x, false)
+    }
+
+    /// [`SbNet::forward`] in training mode: batch normalisation by the batch's statistics,
+    /// whose running averages it moves.
+    pub fn forward_train(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.forward_mode(x, true)
+    }
+
+    fn forward_mode(&self, x: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let x = self.stem.forward(x, train)?.relu()?;
+        let x = self.down8.forward(&x, train)?.relu()?;
+        let x = self.down16.forward(&x, train)?.relu()?;
+        let x = self.res16.forward(&x, train)?;
+        let x = self.down32.forward(&x, train)?.relu()?;
+        let x = self.res32.forward(&x, train)?;
         let x = self.cbam.forward(&x)?;
         let x = self.blocks.forward(&x)?.relu()?;
         let h = x.flatten_from(1)?;
@@ -375,5 +490,42 @@ impl Module for SbNet {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (r, t) = SbNet::forward(self, x)?;
         Tensor::cat(&[r, t], D::Minus1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rand_input(b: usize) -> Tensor {
+        Tensor::randn(0.5f32, 1.0, (b, 3, 256, 512), &Device::Cpu).unwrap()
+    }
+
+    /// Training mode moves the running statistics, evaluation mode does not and reads them
+    /// (catches statistics that never update, so an exported model normalises by (0, 1), or an
+    /// evaluation pass that updates them).
+    #[test]
+    fn training_moves_the_running_statistics_and_evaluation_reads_them() {
+        let (vm, net) = SbNet::init(SbConfig::default(), 1).unwrap();
+        let stat = |name: &str| vm.data().lock().unwrap()[name].as_tensor().to_vec1::<f32>().unwrap();
+        let before = stat("stem.bn.running_mean");
+        let x = rand_input(2);
+        let eval0 = net.forward(&x).unwrap().0.to_vec2::<f32>().unwrap();
+        assert_eq!(stat("stem.bn.running_mean"), before, "an evaluation pass moved the statistics");
+        net.forward_train(&x).unwrap();
+        let after = stat("stem.bn.running_mean");
+        assert!(after.iter().zip(&before).any(|(a, b)| (a - b).abs() > 1e-4), "running mean did not move");
+        let eval1 = net.forward(&x).unwrap().0.to_vec2::<f32>().unwrap();
+        assert_ne!(eval0, eval1, "evaluation ignores the running statistics");
+    }
+
+    /// A checkpoint written before batch normalisation existed reads as a network without it.
+    #[test]
+    fn configs_without_the_key_have_no_batch_norm() {
+        let legacy = r#"{"height":256,"width":512,"widths":[24,48,64,128],"block_channels":32,"hidden":256,
+            "rotation_scale":0.1,"translation_scale":0.5}"#;
+        let c: SbConfig = serde_json::from_str(legacy).unwrap();
+        assert!(!c.batch_norm);
+        assert!(SbConfig::default().batch_norm, "new runs normalise");
     }
 }

@@ -32,22 +32,27 @@ pub struct TrainConfig {
     pub cloud_points: usize,
     pub seed: u64,
     pub checkpoint_every: usize,
+    /// A checkpoint whose weights start the run (fine-tuning; a fresh optimiser and schedule).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<PathBuf>,
 }
 
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             net: SbConfig::default(),
-            // L in tens of metres, [Δ]+ in metres, [Δ]- within ±e_tar: each O(1) for the network.
-            diffmap: DiffMapConfig { e_tar_m: 0.1, channel_scale: [1.0 / 80.0, 0.5, 10.0] },
+            // L in tens of metres, [Δ]+ in metres (clamped to ±2 m), [Δ]- within ±e_tar: each
+            // O(1) for the network.
+            diffmap: DiffMapConfig { e_tar_m: 0.1, channel_scale: [1.0 / 80.0, 0.5, 10.0], delta_clip_m: Some(2.0) },
             steps: 2000,
             batch: 8,
-            lr_max: 5e-4,
+            lr_max: 1e-3,
             warmup: 0.3,
             weight_decay: 1e-4,
             cloud_points: 64,
             seed: 0,
             checkpoint_every: 200,
+            init_from: None,
         }
     }
 }
@@ -321,7 +326,19 @@ pub fn train(
         }
         (state, vm, net)
     } else {
-        let (vm, net) = SbNet::init(config.net, config.seed)?;
+        let (mut vm, net) = SbNet::init(config.net, config.seed)?;
+        if let Some(from) = &config.init_from {
+            let (init, _, _) = load_checkpoint(from).with_context(|| format!("--init {}", from.display()))?;
+            if init.config.net != config.net {
+                bail!(
+                    "--init {}: another network ({:?}) than this run's ({:?})",
+                    from.display(),
+                    init.config.net,
+                    config.net
+                );
+            }
+            vm.load(from.join(MODEL_FILE)).with_context(|| format!("reading {}", from.join(MODEL_FILE).display()))?;
+        }
         let state = CheckpointState {
             config: config.clone(),
             step: 0,
@@ -360,7 +377,7 @@ pub fn train(
             order[at..(at + config.batch).min(order.len())].iter().map(|&i| &records[i]).collect();
         let x = batch_input(&batch, &vc, &config.diffmap, &mut buf)?;
         let y = Targets::of(&batch, config.cloud_points, &Device::Cpu)?;
-        let (r, t) = net.forward(&x)?;
+        let (r, t) = net.forward_train(&x)?;
         let l = loss(&r, &t, &y)?;
         let total: f32 = l.total.to_scalar()?;
         if !total.is_finite() {

@@ -11,7 +11,7 @@ use dstcalib::geometry::PinholeCamera;
 use dstcalib::nn::{Network, NetworkError};
 use dstcalib::sources::open_source;
 use dstcalib::PointXYZI;
-use dstcalib_trainer::model::SbNet;
+use dstcalib_trainer::model::{SbConfig, SbNet};
 use dstcalib_trainer::train::{load_checkpoint, train, TrainConfig};
 use rand::SeedableRng;
 
@@ -152,6 +152,21 @@ fn a_few_steps_lower_the_loss_and_the_checkpoint_exports() {
     let got = Network::load(&path, &[1, 3, 256, 512]).unwrap().run(&[1, 3, 256, 512], &x).unwrap();
     let diff = want.iter().zip(&got[0].values).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
     assert!(diff <= 1e-4, "{want:?} vs {:?}", got[0].values);
+    // --init: a run started from this checkpoint starts from its weights (catches the
+    // initialisation ignored, a fresh seeded network trained instead).
+    let tuned = dir.path().join("tuned");
+    let config = TrainConfig { steps: 1, lr_max: 1e-12, init_from: Some(out.clone()), ..config };
+    train(std::slice::from_ref(&ds), None, &tuned, &config, false, |_, _, _| {}).unwrap();
+    let a = candle_core::safetensors::load(out.join("model.safetensors"), &Device::Cpu).unwrap();
+    let b = candle_core::safetensors::load(tuned.join("model.safetensors"), &Device::Cpu).unwrap();
+    for name in ["stem.weight", "fc.weight", "trans_out.weight"] {
+        let d = (&a[name] - &b[name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-6, "{name} differs by {d} after --init");
+    }
+    let other = TrainConfig { net: SbConfig { hidden: 128, ..config.net }, ..config };
+    let err =
+        train(std::slice::from_ref(&ds), None, &dir.path().join("other"), &other, false, |_, _, _| {}).unwrap_err();
+    assert!(format!("{err:#}").contains("another network"), "{err:#}");
 }
 
 /// The exported file also loads and runs in onnxruntime (tools/ort_bench.py, the peer of
