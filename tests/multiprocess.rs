@@ -147,4 +147,11 @@ fn stage_processes_match_single_process_calibrate() {
         serde_json::from_str(&std::fs::read_to_string(single.join("result.json")).unwrap()).unwrap();
     assert_eq!(v["report"]["frames_used"], s["frames_used"], "frames lost between processes");
     assert_eq!(v["report"]["verdict"], s["verdict"]);
+    // The report says what the wire published, not only the window's own verdict.
+    let state = v["state"].as_str().unwrap_or_default();
+    assert!(
+        ["converged", "converged (estimate stands)", "degraded", "refused"].contains(&state),
+        "state {state:?}: {v}"
+    );
+    assert!(v["published_reason"].as_str().is_some_and(|r| !r.is_empty()), "{v}");
 }

@@ -330,12 +330,19 @@ impl Results<'_> {
             }
         }
         if let Some(path) = self.out {
-            let json = serde_json::json!({ "window": self.windows, "report": report });
+            // The published state and reason beside the window's own verdict: an inconclusive
+            // window's report says "not published", the wire says the estimate stands.
+            let json = serde_json::json!({
+                "window": self.windows,
+                "state": state_name(state),
+                "published_reason": reason,
+                "report": report,
+            });
             if let Err(err) = crate::cli::write_atomic(path, serde_json::to_string_pretty(&json)?.as_bytes()) {
                 tracing::warn!("the window report was not written: {err:#}");
             }
         }
-        tracing::info!(window = self.windows, verdict = ?report.verdict, "{}", report.reason);
+        tracing::info!(window = self.windows, state = state_name(state), verdict = ?report.verdict, "{reason}");
         status.beat(true);
         Ok(())
     }
@@ -360,4 +367,14 @@ fn process_push(stage: &mut AverageStage, status: &mut Status, input: AverageInp
         status.reject(&e);
     }
     (stage.pending() >= stage.config.frames.max(1)).then_some(())
+}
+
+/// The wire's name of a window's state (what `--out` and the log say).
+fn state_name(state: WindowState) -> &'static str {
+    match state {
+        WindowState::Converged => "converged",
+        WindowState::Inconclusive => "converged (estimate stands)",
+        WindowState::Degraded => "degraded",
+        WindowState::Refused => "refused",
+    }
 }
