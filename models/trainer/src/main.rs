@@ -3,6 +3,8 @@
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use dstcalib::dataset::Dataset;
+use dstcalib::diffmap::DiffMapConfig;
+use dstcalib_trainer::model::SbConfig;
 use dstcalib_trainer::train::{load_checkpoint, load_records, train, validate, TrainConfig};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -45,6 +47,14 @@ enum Command {
         /// Start from this checkpoint's weights (fine-tuning: a fresh optimiser and schedule).
         #[arg(long)]
         init: Option<PathBuf>,
+        /// Batch normalisation after the backbone's convolutions (folded at export; it did not
+        /// help in session 15's probes, models/README).
+        #[arg(long)]
+        batch_norm: bool,
+        /// Clamp [Δ]+ to ±M metres; 0: unclamped (as models before session 15, which then did not
+        /// learn translation at all: models/README).
+        #[arg(long, default_value_t = 2.0)]
+        delta_clip: f32,
     },
     /// Errors of a checkpoint's corrections on dataset folders (e_r, e_t, per axis).
     Validate {
@@ -96,7 +106,24 @@ fn open_all(dirs: &[PathBuf]) -> Result<Vec<Dataset>> {
 fn main() -> Result<()> {
     dstcalib::tune_process();
     match Cli::parse().command {
-        Command::Train { data, val, out, steps, batch, lr, seed, checkpoint_every, resume, init } => {
+        Command::Train {
+            data,
+            val,
+            out,
+            steps,
+            batch,
+            lr,
+            seed,
+            checkpoint_every,
+            resume,
+            init,
+            batch_norm,
+            delta_clip,
+        } => {
+            if !(delta_clip >= 0.0 && delta_clip.is_finite()) {
+                bail!("--delta-clip {delta_clip}: give a clamp in metres (0 for none)");
+            }
+            let defaults = TrainConfig::default();
             if batch == 0 || steps == 0 {
                 bail!("--batch and --steps must be at least 1");
             }
@@ -107,7 +134,9 @@ fn main() -> Result<()> {
                 seed,
                 checkpoint_every: checkpoint_every.max(1),
                 init_from: init,
-                ..Default::default()
+                net: SbConfig { batch_norm, ..defaults.net },
+                diffmap: DiffMapConfig { delta_clip_m: (delta_clip > 0.0).then_some(delta_clip), ..defaults.diffmap },
+                ..defaults
             };
             let datasets = open_all(&data)?;
             let val_records = if val.is_empty() { None } else { Some(load_records(&open_all(&val)?)?.0) };

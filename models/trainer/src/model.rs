@@ -72,7 +72,7 @@ pub struct SbConfig {
     pub rotation_scale: f32,
     pub translation_scale: f32,
     /// Batch normalisation after the backbone's convolutions (folded into them at export).
-    /// Models trained before it existed have none.
+    /// Off by default: in session 15's probes it did not help (models/README).
     #[serde(default)]
     pub batch_norm: bool,
 }
@@ -87,7 +87,7 @@ impl Default for SbConfig {
             hidden: 256,
             rotation_scale: 0.1,
             translation_scale: 0.5,
-            batch_norm: true,
+            batch_norm: false,
         }
     }
 }
@@ -506,7 +506,7 @@ mod tests {
     /// evaluation pass that updates them).
     #[test]
     fn training_moves_the_running_statistics_and_evaluation_reads_them() {
-        let (vm, net) = SbNet::init(SbConfig::default(), 1).unwrap();
+        let (vm, net) = SbNet::init(SbConfig { batch_norm: true, ..Default::default() }, 1).unwrap();
         let stat = |name: &str| vm.data().lock().unwrap()[name].as_tensor().to_vec1::<f32>().unwrap();
         let before = stat("stem.bn.running_mean");
         let x = rand_input(2);
@@ -526,6 +526,5 @@ mod tests {
             "rotation_scale":0.1,"translation_scale":0.5}"#;
         let c: SbConfig = serde_json::from_str(legacy).unwrap();
         assert!(!c.batch_norm);
-        assert!(SbConfig::default().batch_norm, "new runs normalise");
     }
 }

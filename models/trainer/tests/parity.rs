@@ -136,8 +136,16 @@ fn a_few_steps_lower_the_loss_and_the_checkpoint_exports() {
     .unwrap();
     let ds = Dataset::open(&data).unwrap();
     let out = dir.path().join("ckpt");
-    let config =
-        TrainConfig { steps: 40, batch: 4, lr_max: 2e-3, checkpoint_every: 20, cloud_points: 32, ..Default::default() };
+    // With batch normalisation: the checkpoint must carry its running statistics to the export.
+    let config = TrainConfig {
+        steps: 40,
+        batch: 4,
+        lr_max: 2e-3,
+        checkpoint_every: 20,
+        cloud_points: 32,
+        net: SbConfig { batch_norm: true, ..Default::default() },
+        ..Default::default()
+    };
     let state = train(std::slice::from_ref(&ds), None, &out, &config, false, |_, _, _| {}).unwrap();
     let first = state.history.first().unwrap().1;
     let last = state.history.last().unwrap().1;

@@ -23,7 +23,13 @@ pub fn state() -> CheckpointState {
 /// wrong export of them), biases N(0, bias_std²), outputs multiplied by `output_scale` so they
 /// are O(1).
 pub fn random_net(seed: u64, output_scale: f32, bias_std: f32) -> SbNet {
-    let config = SbConfig { rotation_scale: output_scale, translation_scale: output_scale, ..Default::default() };
+    // With batch normalisation: its fold into the convolutions is part of what is compared.
+    let config = SbConfig {
+        rotation_scale: output_scale,
+        translation_scale: output_scale,
+        batch_norm: true,
+        ..Default::default()
+    };
     let (vm, net) = SbNet::init(config, seed).unwrap();
     for (name, var) in vm.data().lock().unwrap().iter() {
         let dims = var.dims().to_vec();
