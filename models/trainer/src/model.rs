@@ -29,10 +29,9 @@ impl<'a> Params<'a> {
 
     /// A variable of `shape` set to `value` everywhere, with its Var (to set it outside the
     /// optimiser: batch normalisation's running statistics).
-    fn constant(&mut self, shape: &[usize], name: &str, value: f64) -> Result<(Tensor, candle_core::Var)> {
-        let t = self.vb.get_with_hints(shape, name, Init::Const(value))?;
-        let var = self.vm.data().lock().expect("varmap lock")[name].clone();
-        Ok((t, var))
+    fn constant(&mut self, shape: &[usize], name: &str, value: f64) -> Result<candle_core::Var> {
+        self.vb.get_with_hints(shape, name, Init::Const(value))?;
+        Ok(self.vm.data().lock().expect("varmap lock")[name].clone())
     }
 
     /// A variable of `shape` drawn from N(0, std²) (zeros when std is 0).
@@ -120,6 +119,12 @@ impl Conv {
         Ok(Self { name: name.into(), w, b, stride, pad })
     }
 
+    /// This convolution, followed by batch normalisation over its outputs when `bn`.
+    fn with_bn(self, vb: &mut Params, bn: bool) -> Result<ConvBn> {
+        let bn = if bn { Some(BatchNorm::new(vb, &format!("{}.bn", self.name), self.w.dim(0)?)?) } else { None };
+        Ok(ConvBn { conv: self, bn })
+    }
+
     pub(crate) fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (sy, sx) = self.stride;
         let y = if sy == sx {
@@ -147,8 +152,8 @@ impl Conv {
 pub struct BatchNorm {
     gamma: Tensor,
     beta: Tensor,
-    mean: (Tensor, candle_core::Var),
-    var: (Tensor, candle_core::Var),
+    mean: candle_core::Var,
+    var: candle_core::Var,
 }
 
 const BN_EPS: f64 = 1e-5;
@@ -157,8 +162,8 @@ const BN_MOMENTUM: f64 = 0.1;
 impl BatchNorm {
     fn new(vb: &mut Params, name: &str, c: usize) -> Result<Self> {
         Ok(Self {
-            gamma: vb.constant(&[c], &format!("{name}.gamma"), 1.0)?.0,
-            beta: vb.constant(&[c], &format!("{name}.beta"), 0.0)?.0,
+            gamma: vb.constant(&[c], &format!("{name}.gamma"), 1.0)?.as_tensor().clone(),
+            beta: vb.constant(&[c], &format!("{name}.beta"), 0.0)?.as_tensor().clone(),
             mean: vb.constant(&[c], &format!("{name}.running_mean"), 0.0)?,
             var: vb.constant(&[c], &format!("{name}.running_var"), 1.0)?,
         })
@@ -172,11 +177,11 @@ impl BatchNorm {
             let (m, v) = (mean.flatten_all()?.detach(), var.flatten_all()?.detach());
             let n = (x.elem_count() / c) as f64;
             let unbiased = (&v * (n / (n - 1.0).max(1.0)))?;
-            self.mean.1.set(&((self.mean.0.detach() * (1.0 - BN_MOMENTUM))? + (m * BN_MOMENTUM)?)?)?;
-            self.var.1.set(&((self.var.0.detach() * (1.0 - BN_MOMENTUM))? + (unbiased * BN_MOMENTUM)?)?)?;
+            self.mean.set(&((self.mean.detach() * (1.0 - BN_MOMENTUM))? + (m * BN_MOMENTUM)?)?)?;
+            self.var.set(&((self.var.detach() * (1.0 - BN_MOMENTUM))? + (unbiased * BN_MOMENTUM)?)?)?;
             (mean, var)
         } else {
-            (self.mean.0.reshape((1, c, 1, 1))?, self.var.0.reshape((1, c, 1, 1))?)
+            (self.mean.reshape((1, c, 1, 1))?, self.var.reshape((1, c, 1, 1))?)
         };
         let y = x.broadcast_sub(&mean)?.broadcast_div(&(var + BN_EPS)?.sqrt()?)?;
         y.broadcast_mul(&self.gamma.reshape((1, c, 1, 1))?)?.broadcast_add(&self.beta.reshape((1, c, 1, 1))?)
@@ -185,9 +190,9 @@ impl BatchNorm {
     /// The convolution with this normalisation folded in: w' = w s, b' = (b - mean) s + beta,
     /// s = gamma / sqrt(var + eps), per output channel.
     fn fold(&self, conv: &Conv) -> Result<Conv> {
-        let s = self.gamma.div(&(self.var.0.detach() + BN_EPS)?.sqrt()?)?;
+        let s = self.gamma.div(&(self.var.detach() + BN_EPS)?.sqrt()?)?;
         let w = conv.w.broadcast_mul(&s.reshape(((), 1, 1, 1))?)?;
-        let b = conv.b.sub(&self.mean.0)?.mul(&s)?.add(&self.beta)?;
+        let b = conv.b.sub(self.mean.as_tensor())?.mul(&s)?.add(&self.beta)?;
         Ok(Conv { name: conv.name.clone(), w, b, stride: conv.stride, pad: conv.pad })
     }
 }
@@ -199,22 +204,6 @@ pub struct ConvBn {
 }
 
 impl ConvBn {
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        vb: &mut Params,
-        name: &str,
-        cin: usize,
-        cout: usize,
-        k: (usize, usize),
-        stride: (usize, usize),
-        pad: usize,
-        bn: bool,
-    ) -> Result<Self> {
-        let conv = Conv::new(vb, name, cin, cout, k, stride, pad, false)?;
-        let bn = if bn { Some(BatchNorm::new(vb, &format!("{name}.bn"), cout)?) } else { None };
-        Ok(Self { conv, bn })
-    }
-
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self.conv.forward(x)?;
         match &self.bn {
@@ -264,7 +253,7 @@ pub struct Residual {
 impl Residual {
     fn new(vb: &mut Params, name: &str, c: usize, bn: bool) -> Result<Self> {
         Ok(Self {
-            a: ConvBn::new(vb, &format!("{name}.a"), c, c, (3, 3), (1, 1), 1, bn)?,
+            a: Conv::new(vb, &format!("{name}.a"), c, c, (3, 3), (1, 1), 1, false)?.with_bn(vb, bn)?,
             b: Conv::new(vb, &format!("{name}.b"), c, c, (3, 3), (1, 1), 1, true)?,
         })
     }
@@ -387,11 +376,11 @@ impl SbNet {
         let flat = config.block_channels * 25;
         let bn = config.batch_norm;
         Ok(Self {
-            stem: ConvBn::new(vb, "stem", 3, c1, (4, 4), (4, 4), 0, bn)?,
-            down8: ConvBn::new(vb, "down8", c1, c2, (3, 3), (2, 2), 1, bn)?,
-            down16: ConvBn::new(vb, "down16", c2, c3, (3, 3), (2, 2), 1, bn)?,
+            stem: Conv::new(vb, "stem", 3, c1, (4, 4), (4, 4), 0, false)?.with_bn(vb, bn)?,
+            down8: Conv::new(vb, "down8", c1, c2, (3, 3), (2, 2), 1, false)?.with_bn(vb, bn)?,
+            down16: Conv::new(vb, "down16", c2, c3, (3, 3), (2, 2), 1, false)?.with_bn(vb, bn)?,
             res16: Residual::new(vb, "res16", c3, bn)?,
-            down32: ConvBn::new(vb, "down32", c3, c4, (3, 3), (2, 2), 1, bn)?,
+            down32: Conv::new(vb, "down32", c3, c4, (3, 3), (2, 2), 1, false)?.with_bn(vb, bn)?,
             res32: Residual::new(vb, "res32", c4, bn)?,
             cbam: Cbam::new(vb, "cbam", c4)?,
             blocks: Conv::new(vb, "blocks", c4, config.block_channels, k, s, 0, false)?,
