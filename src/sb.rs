@@ -33,6 +33,10 @@ pub struct EvalModule {
     /// How Q is built for this module (`dstcalib.sb.camera_cloud`; models exported before the
     /// key existed were trained on a stride-2 Q).
     pub camera_cloud: crate::stages::InferConfig,
+    /// Where the virtual camera sits relative to the real one (METHOD §4's T_cam; identity in
+    /// deployment). Evaluations move it to test the paper's double-sided protocol, where the
+    /// initial extrinsic and the virtual camera are both perturbed (`eval --second-draw`).
+    pub virtual_from_camera: Se3,
     net: Network,
     ldp: ZBuffer,
     cdp: ZBuffer,
@@ -121,22 +125,29 @@ impl EvalModule {
             virtual_camera,
             diffmap,
             camera_cloud,
+            virtual_from_camera: Se3::identity(),
             net,
         })
     }
 
     /// The network's correction ΔT for a scan `points` (LiDAR frame) at `camera_from_lidar`
-    /// against the camera depth cloud `q` (camera frame).
+    /// against the camera depth cloud `q` (camera frame), in the camera frame.
+    ///
+    /// Both clouds are rendered from the virtual camera at V = `virtual_from_camera`: the LDP
+    /// at V * T, the CDP at V. The network answers in the virtual camera's frame (ΔT_v with
+    /// ΔT_v * V * T = V * T_gt, METHOD §4's T_gt), so the camera-frame correction is
+    /// V^-1 * ΔT_v * V.
     pub fn correction(
         &mut self,
         points: &[PointXYZI],
         q: &[PointXYZI],
         camera_from_lidar: &Se3,
     ) -> Result<Se3, SbError> {
+        let virt = self.virtual_from_camera;
         self.ldp.clear();
         self.cdp.clear();
-        project_zbuffer(points, camera_from_lidar, &self.virtual_camera, &mut self.ldp);
-        project_zbuffer(q, &Se3::identity(), &self.virtual_camera, &mut self.cdp);
+        project_zbuffer(points, &(virt * *camera_from_lidar), &self.virtual_camera, &mut self.ldp);
+        project_zbuffer(q, &virt, &self.virtual_camera, &mut self.cdp);
         difference_map(&self.ldp.depth_m, &self.cdp.depth_m, &self.diffmap, &mut self.input);
         let (w, h) = (self.virtual_camera.width as usize, self.virtual_camera.height as usize);
         let out = self.net.run(&[1, 3, h, w], &self.input)?;
@@ -146,10 +157,11 @@ impl EvalModule {
             return Err(SbError::NotFinite(xi));
         }
         let f = |x: f32| f64::from(x);
-        Ok(Se3::from_rotation_vector(
+        let in_virtual = Se3::from_rotation_vector(
             Vector3::new(f(xi[0]), f(xi[1]), f(xi[2])),
             Vector3::new(f(xi[3]), f(xi[4]), f(xi[5])),
-        ))
+        );
+        Ok(virt.inverse() * in_virtual * virt)
     }
 
     /// SB on one frame: `iterations` >= 1 rounds of T <- ΔT * T from `init`.

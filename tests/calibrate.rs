@@ -244,6 +244,52 @@ fn eval_writes_the_documented_json() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("expected pe, sb, sb-star or pe-sb-star"));
 }
 
+/// `eval --double --second-draw virtual-camera` (METHOD §0's test-time double-sided protocol):
+/// the initial error is the first draw alone (the same trials as without --double), the second
+/// moves the module's virtual camera, and the shipped module still corrects the misalignment.
+/// Bugs caught: the second draw composed into the initial extrinsic anyway; the camera side
+/// rendered at the real camera while the LiDAR side is rendered from the moved virtual camera
+/// (measured with that bug on these 12 trials: 1.648° -> 1.675°, against 0.996° when right);
+/// the pose estimator accepting a virtual camera it never renders.
+#[test]
+fn eval_moves_the_virtual_camera_by_the_second_draw() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |extra: &[&str], name: &str| -> serde_json::Value {
+        let json = tmp.path().join(name);
+        let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+            .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
+            .args(["--sb-iterations", "1", "--trials", "12", "--window", "12", "--json"])
+            .arg(&json)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap()
+    };
+    let moved = run(&["--double", "--second-draw", "virtual-camera"], "moved.json");
+    let single = run(&[], "single.json");
+    let composed = run(&["--double"], "composed.json");
+    let init = |v: &serde_json::Value| v["init_e_r_deg"]["mean"].as_f64().unwrap();
+    let fin = |v: &serde_json::Value| v["e_r_deg"]["mean"].as_f64().unwrap();
+    assert_eq!(moved["second_draw"], "virtual-camera");
+    assert_eq!(composed["second_draw"], "init");
+    assert!((init(&moved) - init(&single)).abs() < 1e-9, "{} vs {}", init(&moved), init(&single));
+    assert!(init(&composed) > init(&single) + 0.3, "{} vs {}", init(&composed), init(&single));
+    assert!(fin(&moved) < 0.8 * init(&moved), "{} -> {}", init(&moved), fin(&moved));
+    for (extra, why) in [
+        (&["--second-draw", "virtual-camera"][..], "add --double"),
+        (&["--double", "--second-draw", "virtual-camera", "--pathway", "pe"][..], "renders no virtual camera"),
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+            .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--trials", "1"])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains(why), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+}
+
 /// Real KITTI, real PyDNet (depth too poor for the Chamfer estimator), the paper's
 /// perturbation file: no trial may be published as converged with a larger rotation or
 /// translation error than it started with, and the depth-free rotation should improve most

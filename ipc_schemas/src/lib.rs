@@ -212,6 +212,17 @@ pub const STATE_CONVERGED: u32 = 1;
 pub const STATE_DEGRADED: u32 = 2;
 pub const STATE_REFUSED: u32 = 3;
 
+/// The name of an [`Extrinsic::state`] code, as logs and JSON reports spell it.
+pub fn state_text(state: u32) -> &'static str {
+    match state {
+        STATE_WARMING_UP => "warming up",
+        STATE_CONVERGED => "converged",
+        STATE_DEGRADED => "degraded",
+        STATE_REFUSED => "refused",
+        _ => "unknown state",
+    }
+}
+
 /// `calib/extrinsic` (fixed size, no slice): the current best camera_from_lidar, fed back to
 /// refine and infer and read by other stacks.
 #[repr(C)]
@@ -367,6 +378,13 @@ pub fn layout_table() -> Vec<(&'static str, usize)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Catches a state named by the wrong word: a warming-up estimate once printed as "refused".
+    #[test]
+    fn every_state_has_its_own_name() {
+        let names = [STATE_WARMING_UP, STATE_CONVERGED, STATE_DEGRADED, STATE_REFUSED, 99].map(state_text);
+        assert_eq!(names, ["warming up", "converged", "degraded", "refused", "unknown state"]);
+    }
 
     #[test]
     fn non_finite_points_are_detected() {

@@ -4,7 +4,7 @@
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::calibrate::{calibrate, CalibrateOptions};
-use dstcalib::geometry::{sample_perturbation, PerturbRange, Perturbation};
+use dstcalib::geometry::{sample_perturbation, PerturbRange, Perturbation, Se3};
 use dstcalib::metrics::ExtrinsicError;
 use dstcalib::pose::Verdict;
 use dstcalib::sources::open_source;
@@ -31,9 +31,16 @@ pub struct EvalArgs {
     /// Initial error range DEG,M (per axis, METHOD §0 weights).
     #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
     pub init_range: String,
-    /// Compose two draws (the paper's 2*[...] setting).
+    /// Two draws (the paper's 2*[...] setting); --second-draw says where the second goes.
     #[arg(long)]
     pub double: bool,
+    /// With --double: `init` composes both draws into the initial extrinsic (the harder test,
+    /// every number before session 16); `virtual-camera` perturbs the initial extrinsic by the
+    /// first and the learned module's virtual camera by the second, METHOD §0's test-time
+    /// reading of the double-sided protocol (the misalignment then has the training pairs'
+    /// range). The pose estimator renders no virtual camera, so `pe` takes only `init`.
+    #[arg(long, default_value = "init", value_parser = ["init", "virtual-camera"])]
+    pub second_draw: String,
     #[arg(long, default_value_t = 10)]
     pub trials: usize,
     /// Frames per calibration window.
@@ -118,6 +125,13 @@ fn stats(v: &[f64]) -> serde_json::Value {
 pub fn run(args: &EvalArgs) -> Result<()> {
     let mut module = args.sb.module_for(&args.pathway, &["pe", "sb", "sb-star", "pe-sb-star"])?;
     let sb_opts = args.sb.options();
+    let virtual_draw = args.second_draw == "virtual-camera";
+    if virtual_draw && !args.double {
+        bail!("--second-draw virtual-camera places the second of two draws: add --double");
+    }
+    if virtual_draw && module.is_none() {
+        bail!("--second-draw virtual-camera: the pose estimator (--pathway pe) renders no virtual camera; use init");
+    }
     let range = PerturbRange::parse(&args.init_range).map_err(anyhow::Error::msg).context("--init-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
@@ -160,18 +174,22 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let mut per_trial = Vec::new();
     let mut seconds = 0.0;
     for k in 0..args.trials {
-        let delta = match &csv {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed.wrapping_add(k as u64));
+        let first = match &csv {
             Some(rows) => rows[k].to_se3(),
-            None => {
-                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed.wrapping_add(k as u64));
-                let a = sample_perturbation(&mut rng, range).to_se3();
-                if args.double {
-                    sample_perturbation(&mut rng, range).to_se3() * a
-                } else {
-                    a
-                }
-            }
+            None => sample_perturbation(&mut rng, range).to_se3(),
         };
+        // The second draw follows the first in the same stream (with a CSV, the trial's own
+        // stream), so `init` trials are those of every earlier report.
+        let second = args.double.then(|| sample_perturbation(&mut rng, range).to_se3());
+        let (delta, virtual_from_camera) = match (second, virtual_draw) {
+            (Some(b), true) => (first, b),
+            (Some(b), false) if csv.is_none() => (b * first, Se3::identity()),
+            _ => (first, Se3::identity()),
+        };
+        if let Some(m) = module.as_mut() {
+            m.virtual_from_camera = virtual_from_camera;
+        }
         let init = delta * reference;
         if let (Some(m), "pe-sb-star") = (module.as_mut(), args.pathway.as_str()) {
             let both = dstcalib::sb::calibrate_pe_sb_star(
@@ -253,7 +271,14 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "sb_iterations": module.as_ref().map(|_| sb_opts.iterations),
         "sb_keep": module.as_ref().map(|_| sb_opts.keep_fraction),
         "source": source.describe(),
-        "init_range": format!("{}[±{}°, ±{} m]", if args.double { "2*" } else { "" }, range.rotation_deg, range.translation_m),
+        "init_range": format!(
+            "{}[±{}°, ±{} m]{}",
+            if args.double { "2*" } else { "" },
+            range.rotation_deg,
+            range.translation_m,
+            if virtual_draw { " (second draw on the virtual camera)" } else { "" }
+        ),
+        "second_draw": args.double.then_some(args.second_draw.as_str()),
         "e_r_deg": stats(&col(|e| e.e_r_deg)),
         "e_t_m": stats(&col(|e| e.e_t_m)),
         "per_axis": {

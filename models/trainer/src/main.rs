@@ -53,7 +53,7 @@ enum Command {
         batch_norm: bool,
         /// Clamp [Δ]+ to ±M metres; 0: unclamped (as models before session 15, which then did not
         /// learn translation at all: models/README).
-        #[arg(long, default_value_t = 2.0)]
+        #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
         delta_clip: f32,
     },
     /// Errors of a checkpoint's corrections on dataset folders (e_r, e_t, per axis).

@@ -15,7 +15,7 @@ pub use supervisor::{extrinsic_se3, Event, Supervisor};
 use anyhow::Result;
 use clap::Args;
 use dstcalib::metrics::extrinsic_error;
-use ipc_schemas::{reason_text, STATE_CONVERGED, STATE_DEGRADED};
+use ipc_schemas::reason_text;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -49,11 +49,7 @@ pub fn print_event(sup: &Supervisor, e: &Event, t0: Instant) {
             println!("  [{t:>6.1} s] removed the shared memory of dead node(s): {}", nodes.join(", "))
         }
         Event::Estimate(e) => {
-            let state = match e.state {
-                STATE_CONVERGED => "converged",
-                STATE_DEGRADED => "degraded",
-                _ => "refused",
-            };
+            let state = ipc_schemas::state_text(e.state);
             let err = sup.truth.map(|g| extrinsic_error(&extrinsic_se3(e), &g));
             println!(
                 "  window {:>3} [{t:>6.1} s] {state:<9} frames {:>3}  {}  {}",

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use dstcalib::geometry::Se3;
 use dstcalib::metrics::extrinsic_error;
 use dstcalib::transport::ipc::{cleanup_prefix, remove_dead_nodes, IpcNode, ValueSubscriber};
-use ipc_schemas::{reason_text, Extrinsic, Stream, STATE_CONVERGED, STATE_DEGRADED};
+use ipc_schemas::{reason_text, Extrinsic, Stream, STATE_CONVERGED};
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -466,7 +466,7 @@ impl Drop for Supervisor {
 fn window_json(e: &Extrinsic) -> serde_json::Value {
     serde_json::json!({
         "seq": e.seq,
-        "state": match e.state { STATE_CONVERGED => "converged", STATE_DEGRADED => "degraded", _ => "refused" },
+        "state": ipc_schemas::state_text(e.state),
         "quaternion_wxyz": e.quaternion_wxyz,
         "translation_m": e.translation_m,
         "spread_rotation_deg": e.spread_rotation_deg,
