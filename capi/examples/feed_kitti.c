@@ -114,8 +114,7 @@ int main(int argc, char **argv) {
         if (dstcalib_wait_ms(node, 100) == DSTCALIB_TERMINATE) break;
     }
     if (!got) { fprintf(stderr, "feed_kitti: no estimate within %.0f s\n", timeout_s); return 1; }
-    const char *state = e.state == DSTCALIB_STATE_CONVERGED ? "converged"
-                      : e.state == DSTCALIB_STATE_DEGRADED  ? "degraded" : "refused";
+    const char *state = dstcalib_state_text(e.state);
     char reason[DSTCALIB_REASON_BYTES + 1];
     memcpy(reason, e.reason, DSTCALIB_REASON_BYTES);
     reason[DSTCALIB_REASON_BYTES] = 0;

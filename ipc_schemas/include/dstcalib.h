@@ -33,6 +33,18 @@ extern "C" {
 #define DSTCALIB_STATE_DEGRADED 2u
 #define DSTCALIB_STATE_REFUSED 3u
 
+/* The name of a dstcalib_extrinsic state, as dstcalib's logs and JSON spell it
+ * (ipc_schemas::state_text). */
+static inline const char *dstcalib_state_text(uint32_t state) {
+    switch (state) {
+    case DSTCALIB_STATE_WARMING_UP: return "warming up";
+    case DSTCALIB_STATE_CONVERGED: return "converged";
+    case DSTCALIB_STATE_DEGRADED: return "degraded";
+    case DSTCALIB_STATE_REFUSED: return "refused";
+    default: return "unknown state";
+    }
+}
+
 /* iceoryx2 type name "dstcalib/PointXYZI/v1". LiDAR frame, metres. */
 typedef struct dstcalib_point_xyzi {
     float x;

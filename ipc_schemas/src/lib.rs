@@ -212,7 +212,8 @@ pub const STATE_CONVERGED: u32 = 1;
 pub const STATE_DEGRADED: u32 = 2;
 pub const STATE_REFUSED: u32 = 3;
 
-/// The name of an [`Extrinsic::state`] code, as logs and JSON reports spell it.
+/// The name of an [`Extrinsic::state`] code, as logs and JSON reports spell it (C:
+/// `dstcalib_state_text` in `include/dstcalib.h`, the same words).
 pub fn state_text(state: u32) -> &'static str {
     match state {
         STATE_WARMING_UP => "warming up",

@@ -50,3 +50,29 @@ fn c_header_matches_rust_layouts() {
     assert_eq!(got["reason"], ipc_schemas::REASON_BYTES);
     assert!(table.len() > 50, "the table covers every field ({} entries)", table.len());
 }
+
+/// `dstcalib_state_text` (C) names every state code as `state_text` (Rust) does. Bug caught: a
+/// C stack printing a warming-up estimate as "refused" (the C example once did) or a state added
+/// on one side only.
+#[test]
+fn c_state_names_match_rust() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("states.c");
+    std::fs::write(
+        &src,
+        "#include <stdio.h>\n#include \"dstcalib.h\"\nint main(void) {\n  for (uint32_t s = 0; s < 5; s++) printf(\"%s\\n\", dstcalib_state_text(s));\n  return 0;\n}\n",
+    )
+    .unwrap();
+    let exe = dir.path().join("states");
+    let include = concat!(env!("CARGO_MANIFEST_DIR"), "/include");
+    let out = Command::new("gcc")
+        .args(["-std=c11", "-Wall", "-Werror", "-I", include, "-o"])
+        .arg(&exe)
+        .arg(&src)
+        .output()
+        .expect("gcc must be installed for this test");
+    assert!(out.status.success(), "gcc failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(Command::new(&exe).output().unwrap().stdout).unwrap();
+    let rust: Vec<&str> = (0..5).map(ipc_schemas::state_text).collect();
+    assert_eq!(text.lines().collect::<Vec<_>>(), rust);
+}
