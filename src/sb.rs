@@ -164,17 +164,21 @@ impl EvalModule {
         Ok(virt.inverse() * in_virtual * virt)
     }
 
-    /// SB on one frame: `iterations` >= 1 rounds of T <- ΔT * T from `init`.
+    /// SB on one frame: `iterations` >= 1 rounds of T <- ΔT * T from `init`; the rounds that
+    /// `translation` leaves out correct the rotation only (T's translation is kept).
     pub fn estimate(
         &mut self,
         points: &[PointXYZI],
         q: &[PointXYZI],
         init: &Se3,
         iterations: usize,
+        translation: SbTranslation,
     ) -> Result<Se3, SbError> {
         let mut t = *init;
-        for _ in 0..iterations.max(1) {
-            t = self.correction(points, q, &t)? * t;
+        let n = iterations.max(1);
+        for round in 0..n {
+            let full = self.correction(points, q, &t)? * t;
+            t = if translation.moves_in(round, n) { full } else { Se3::from_parts(full.rotation(), t.translation()) };
         }
         Ok(t)
     }
@@ -204,11 +208,39 @@ pub struct SbReport {
     pub checks: Vec<crate::pose::CheckFrame>,
 }
 
+/// Which of SB's rounds per frame may move the translation; the others correct the rotation
+/// only. Each round adds the translation head's bias once (models/README, session 16: ~0.02 m
+/// of y per round on kitti-right), so fewer translating rounds can be more accurate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum SbTranslation {
+    /// Every round (the network's full correction each time).
+    #[default]
+    Every,
+    /// The first round only; later rounds refine the rotation at that translation.
+    First,
+    /// The last round only: the rotation first, then translation from the aligned rendering.
+    Last,
+}
+
+impl SbTranslation {
+    /// Whether round `round` (0-based) of `rounds` may move the translation.
+    pub fn moves_in(self, round: usize, rounds: usize) -> bool {
+        match self {
+            Self::Every => true,
+            Self::First => round == 0,
+            Self::Last => round + 1 == rounds,
+        }
+    }
+}
+
 /// How the learned pathways run the module.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SbOptions {
     /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
     pub iterations: usize,
+    /// Which rounds move the translation.
+    pub translation: SbTranslation,
     /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
     pub keep_fraction: f64,
     /// PE+SB*: the weight of L_eva' (squared; 1° counts as 0.1 m).
@@ -217,7 +249,7 @@ pub struct SbOptions {
 
 impl Default for SbOptions {
     fn default() -> Self {
-        Self { iterations: 3, keep_fraction: 0.3, prior_weight: 1.0 }
+        Self { iterations: 3, translation: SbTranslation::Every, keep_fraction: 0.3, prior_weight: 1.0 }
     }
 }
 
@@ -236,6 +268,7 @@ pub fn calibrate_sb(
     use crate::calibrate::{check_frame_indices, front_stages, SensorFrame};
     use crate::stages::{DepthStage, InferStage, RefineStage};
     let (iterations, keep_fraction) = (sb.iterations, sb.keep_fraction);
+    let translation = sb.translation;
     let start = std::time::Instant::now();
     let check_at = check_frame_indices(frames);
     let (mut checks, mut reference) = (Vec::new(), None);
@@ -267,7 +300,7 @@ pub fn calibrate_sb(
                 continue;
             }
         };
-        let t = module.estimate(&f.points, &q, init, iterations)?;
+        let t = module.estimate(&f.points, &q, init, iterations, translation)?;
         let score = if frames.len() > 1 { module.self_consistency(&f.points, &q, &t)? } else { 1.0 };
         per_frame.push(FrameEstimate { camera_from_lidar: t, score });
     }

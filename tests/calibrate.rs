@@ -276,9 +276,15 @@ fn eval_moves_the_virtual_camera_by_the_second_draw() {
     assert!((init(&moved) - init(&single)).abs() < 1e-9, "{} vs {}", init(&moved), init(&single));
     assert!(init(&composed) > init(&single) + 0.3, "{} vs {}", init(&composed), init(&single));
     assert!(fin(&moved) < 0.8 * init(&moved), "{} -> {}", init(&moved), fin(&moved));
+    // A CSV gives each trial its whole initial error: --double without the virtual camera was
+    // silently ignored (bug caught), now it is refused.
+    let csv = tmp.path().join("p.csv");
+    std::fs::write(&csv, "id,tx,ty,tz,rx,ry,rz\n0,0.05,0.02,0.0,0.005,0.02,-0.01\n").unwrap();
+    let csv = csv.display().to_string();
     for (extra, why) in [
         (&["--second-draw", "virtual-camera"][..], "add --double"),
         (&["--double", "--second-draw", "virtual-camera", "--pathway", "pe"][..], "renders no virtual camera"),
+        (&["--double", "--perturbations", csv.as_str()][..], "nothing to compose"),
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
             .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--trials", "1"])

@@ -132,6 +132,12 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     if virtual_draw && module.is_none() {
         bail!("--second-draw virtual-camera: the pose estimator (--pathway pe) renders no virtual camera; use init");
     }
+    if args.perturbations.is_some() && args.double && !virtual_draw {
+        bail!(
+            "--perturbations gives each trial its whole initial error, so --double has nothing to \
+             compose: drop --double, or add --second-draw virtual-camera to perturb the virtual camera too"
+        );
+    }
     let range = PerturbRange::parse(&args.init_range).map_err(anyhow::Error::msg).context("--init-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
@@ -184,8 +190,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         let second = args.double.then(|| sample_perturbation(&mut rng, range).to_se3());
         let (delta, virtual_from_camera) = match (second, virtual_draw) {
             (Some(b), true) => (first, b),
-            (Some(b), false) if csv.is_none() => (b * first, Se3::identity()),
-            _ => (first, Se3::identity()),
+            (Some(b), false) => (b * first, Se3::identity()),
+            (None, _) => (first, Se3::identity()),
         };
         if let Some(m) = module.as_mut() {
             m.virtual_from_camera = virtual_from_camera;
@@ -269,6 +275,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "pathway": args.pathway,
         "sb_model": module.as_ref().map(|m| m.path.display().to_string()),
         "sb_iterations": module.as_ref().map(|_| sb_opts.iterations),
+        "sb_translation": module.as_ref().map(|_| sb_opts.translation),
         "sb_keep": module.as_ref().map(|_| sb_opts.keep_fraction),
         "source": source.describe(),
         "init_range": format!(

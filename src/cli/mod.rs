@@ -147,6 +147,10 @@ pub struct SbArgs {
     /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
     #[arg(long, default_value_t = 3)]
     pub sb_iterations: usize,
+    /// Which of those rounds move the translation (the others correct the rotation only):
+    /// every, first or last.
+    #[arg(long, value_enum, default_value_t = dstcalib::sb::SbTranslation::Every)]
+    pub sb_translation: dstcalib::sb::SbTranslation,
     /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
     #[arg(long, default_value_t = 0.3)]
     pub sb_keep: f64,
@@ -177,6 +181,7 @@ impl SbArgs {
     pub fn options(&self) -> dstcalib::sb::SbOptions {
         dstcalib::sb::SbOptions {
             iterations: self.sb_iterations.max(1),
+            translation: self.sb_translation,
             keep_fraction: self.sb_keep,
             prior_weight: self.sb_prior,
         }

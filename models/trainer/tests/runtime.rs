@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor};
 use dstcalib::calibrate::SensorFrame;
 use dstcalib::diffmap::difference_map;
 use dstcalib::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
-use dstcalib::sb::{EvalModule, SbError};
+use dstcalib::sb::{EvalModule, SbError, SbTranslation};
 use dstcalib::sources::open_source;
 use dstcalib_trainer::model::SbNet;
 use dstcalib_trainer::onnx::{encode, OnnxBuilder};
@@ -64,8 +64,18 @@ fn the_runtime_correction_is_the_trainers_output_on_the_rendered_frame() {
     // Two iterations compose two corrections: T2 = ΔT(T1) ΔT(T0) T0.
     let t1 = got * at;
     let d1 = module.correction(&f.points, &q, &t1).unwrap();
-    let t2 = module.estimate(&f.points, &q, &at, 2).unwrap();
+    let t2 = module.estimate(&f.points, &q, &at, 2, SbTranslation::Every).unwrap();
     assert!((d1 * t1).compose(&t2.inverse()).angle_deg() < 1e-6);
+    // Translation in the first round only: the second round's rotation at T1's translation.
+    let first = module.estimate(&f.points, &q, &at, 2, SbTranslation::First).unwrap();
+    assert!((first.translation() - t1.translation()).norm() < 1e-9, "{first:?} vs {t1:?}");
+    assert!(first.rotation().angle_to(&t2.rotation()) < 1e-9, "{first:?} vs {t2:?}");
+    // In the last round only: the first round's rotation at the initial translation, then all.
+    let r1 = Se3::from_parts(t1.rotation(), at.translation());
+    let last = module.estimate(&f.points, &q, &at, 2, SbTranslation::Last).unwrap();
+    let want_last = module.correction(&f.points, &q, &r1).unwrap() * r1;
+    assert!(want_last.compose(&last.inverse()).angle_deg() < 1e-6);
+    assert!((want_last.translation() - last.translation()).norm() < 1e-9);
 }
 
 /// A file without the module's metadata (the shared PyDNet depth network) and one with an
