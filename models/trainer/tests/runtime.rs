@@ -150,3 +150,30 @@ fn the_shipped_module_loads() {
     assert!(m.camera_cloud.q_stride >= 1);
     assert!(m.path.display().to_string().starts_with("shipped:"));
 }
+
+/// The multi-rig module beside the shipped one (`models/sb_multi_double.onnx`, `--sb-model`)
+/// loads, takes the shipped module's input, and answers a finite correction (bug caught: a
+/// committed model file the runtime cannot read, found only by the user who needs it).
+#[test]
+fn the_multi_rig_module_loads_and_answers() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../sb_multi_double.onnx");
+    let mut m = EvalModule::load(&path).unwrap();
+    let shipped = EvalModule::shipped().unwrap();
+    assert_eq!(
+        (m.virtual_camera.width, m.virtual_camera.height),
+        (shipped.virtual_camera.width, shipped.virtual_camera.height)
+    );
+    assert_eq!(m.camera_cloud.q_stride, dstcalib::dataset::DEFAULT_Q_STRIDE);
+    // The run-time path (camera depth simulated, refined by DAR at the start, Q as trained), a
+    // window of a world never in training, ~2° off in rotation: SB* must bring it closer.
+    let source = open_source("synth:kitti-left,seed=7,frames=6", None).unwrap();
+    let reference = SensorFrame::load(source.as_ref(), 0).unwrap().reference.unwrap();
+    let at =
+        Se3::from_rotation_vector(nalgebra::Vector3::new(0.02, -0.03, 0.01), nalgebra::Vector3::zeros()) * reference;
+    let mut depth = dstcalib::depth::DepthSource::simulated("simulated:good", 0).unwrap();
+    let sb = dstcalib::sb::SbOptions::default();
+    let r = dstcalib::sb::calibrate_sb(source.as_ref(), &[0, 1, 2, 3, 4, 5], &at, &mut depth, &mut m, &sb).unwrap();
+    let before = at.compose(&reference.inverse()).angle_deg();
+    let after = r.estimate.compose(&reference.inverse()).angle_deg();
+    assert!(after < 0.7 * before, "{before:.3}° -> {after:.3}°");
+}
