@@ -268,7 +268,6 @@ pub fn calibrate_sb(
     use crate::calibrate::{check_frame_indices, front_stages, SensorFrame};
     use crate::stages::{DepthStage, InferStage, RefineStage};
     let (iterations, keep_fraction) = (sb.iterations, sb.keep_fraction);
-    let translation = sb.translation;
     let start = std::time::Instant::now();
     let check_at = check_frame_indices(frames);
     let (mut checks, mut reference) = (Vec::new(), None);
@@ -300,7 +299,7 @@ pub fn calibrate_sb(
                 continue;
             }
         };
-        let t = module.estimate(&f.points, &q, init, iterations, translation)?;
+        let t = module.estimate(&f.points, &q, init, iterations, sb.translation)?;
         let score = if frames.len() > 1 { module.self_consistency(&f.points, &q, &t)? } else { 1.0 };
         per_frame.push(FrameEstimate { camera_from_lidar: t, score });
     }

@@ -145,11 +145,11 @@ pub struct SbArgs {
     #[arg(long)]
     pub sb_model: Option<std::path::PathBuf>,
     /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().iterations)]
     pub sb_iterations: usize,
     /// Which of those rounds move the translation (the others correct the rotation only):
     /// every, first or last.
-    #[arg(long, value_enum, default_value_t = dstcalib::sb::SbTranslation::Every)]
+    #[arg(long, value_enum, default_value_t = dstcalib::sb::SbOptions::default().translation)]
     pub sb_translation: dstcalib::sb::SbTranslation,
     /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
     #[arg(long, default_value_t = 0.3)]

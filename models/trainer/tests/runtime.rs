@@ -152,8 +152,9 @@ fn the_shipped_module_loads() {
 }
 
 /// The multi-rig module beside the shipped one (`models/sb_multi_double.onnx`, `--sb-model`)
-/// loads, takes the shipped module's input, and answers a finite correction (bug caught: a
-/// committed model file the runtime cannot read, found only by the user who needs it).
+/// loads, takes the shipped module's input, and corrects a rotation error on the run-time path
+/// (bugs caught: a committed model file the runtime cannot read, or one that does not help,
+/// found only by the user who needs it).
 #[test]
 fn the_multi_rig_module_loads_and_answers() {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../sb_multi_double.onnx");
