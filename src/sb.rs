@@ -35,8 +35,12 @@ pub struct EvalModule {
     pub camera_cloud: crate::stages::InferConfig,
     /// Where the virtual camera sits relative to the real one (METHOD §4's T_cam; identity in
     /// deployment). Evaluations move it to test the paper's double-sided protocol, where the
-    /// initial extrinsic and the virtual camera are both perturbed (`eval --second-draw`).
-    pub virtual_from_camera: Se3,
+    /// initial extrinsic and the virtual camera are both perturbed (`eval --second-draw`); set
+    /// with [`Self::set_virtual_from_camera`], which moves the refiner's too.
+    virtual_from_camera: Se3,
+    /// A second module for the rounds after the first (a cascade: trained at a smaller rotation
+    /// range, where the translation is what remains); None: this module runs every round.
+    refiner: Option<Box<EvalModule>>,
     net: Network,
     ldp: ZBuffer,
     cdp: ZBuffer,
@@ -126,8 +130,53 @@ impl EvalModule {
             diffmap,
             camera_cloud,
             virtual_from_camera: Se3::identity(),
+            refiner: None,
             net,
         })
+    }
+
+    /// This module for SB's first round and `fine` for the rounds after it (and for SB*'s
+    /// self-consistency score, which asks the last round's module). Both must read the same
+    /// camera depth cloud, which the front stages build once per frame.
+    pub fn with_refiner(mut self, fine: EvalModule) -> Result<Self, SbError> {
+        if fine.camera_cloud != self.camera_cloud {
+            return Err(SbError::Metadata {
+                path: fine.path.clone(),
+                why: format!(
+                    "its camera depth cloud ({:?}) is not the first module's ({:?}, {}): export both from datasets built the same way",
+                    fine.camera_cloud,
+                    self.camera_cloud,
+                    self.path.display()
+                ),
+            });
+        }
+        let mut fine = fine;
+        fine.virtual_from_camera = self.virtual_from_camera;
+        self.refiner = Some(Box::new(fine));
+        Ok(self)
+    }
+
+    /// The refiner's file, when there is one.
+    pub fn refiner_path(&self) -> Option<&Path> {
+        self.refiner.as_deref().map(|r| r.path.as_path())
+    }
+
+    /// Moves the virtual camera (this module's and the refiner's) to V = `v` relative to the
+    /// real camera.
+    pub fn set_virtual_from_camera(&mut self, v: Se3) {
+        self.virtual_from_camera = v;
+        if let Some(r) = self.refiner.as_deref_mut() {
+            r.virtual_from_camera = v;
+        }
+    }
+
+    /// The module that runs round `round` (0-based) of SB.
+    fn for_round(&mut self, round: usize) -> &mut EvalModule {
+        if round > 0 && self.refiner.is_some() {
+            self.refiner.as_deref_mut().expect("checked above")
+        } else {
+            self
+        }
     }
 
     /// The network's correction ΔT for a scan `points` (LiDAR frame) at `camera_from_lidar`
@@ -164,8 +213,9 @@ impl EvalModule {
         Ok(virt.inverse() * in_virtual * virt)
     }
 
-    /// SB on one frame: `iterations` >= 1 rounds of T <- ΔT * T from `init`; the rounds that
-    /// `translation` leaves out correct the rotation only (T's translation is kept).
+    /// SB on one frame: `iterations` >= 1 rounds of T <- ΔT * T from `init` (rounds after the
+    /// first by the refiner, when there is one); the rounds that `translation` leaves out
+    /// correct the rotation only (T's translation is kept).
     pub fn estimate(
         &mut self,
         points: &[PointXYZI],
@@ -177,7 +227,7 @@ impl EvalModule {
         let mut t = *init;
         let n = iterations.max(1);
         for round in 0..n {
-            let full = self.correction(points, q, &t)? * t;
+            let full = self.for_round(round).correction(points, q, &t)? * t;
             t = if translation.moves_in(round, n) { full } else { Se3::from_parts(full.rotation(), t.translation()) };
         }
         Ok(t)
@@ -186,7 +236,7 @@ impl EvalModule {
     /// The supervised self-consistency score of an estimate (METHOD §8, [`supervised_score`]):
     /// rendered at T_i, a consistent module asks for no further correction.
     pub fn self_consistency(&mut self, points: &[PointXYZI], q: &[PointXYZI], estimate: &Se3) -> Result<f64, SbError> {
-        let again = self.correction(points, q, estimate)? * *estimate;
+        let again = self.for_round(1).correction(points, q, estimate)? * *estimate;
         Ok(supervised_score(estimate, &again))
     }
 }

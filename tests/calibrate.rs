@@ -217,6 +217,34 @@ fn eval_writes_the_documented_json() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("shipped:sb_kitti_double.onnx"));
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sb_json).unwrap()).unwrap();
     assert!(v["e_r_deg"]["mean"].as_f64().unwrap().is_finite());
+    assert!(v["sb_refiner"].is_null());
+    // --sb-refiner adds a second module for the later rounds, named in the report; with one
+    // round it has nothing to run, and one that reads another camera depth cloud than the
+    // first module (the shipped one's is stride 2, the multi-rig one's stride 1): refused,
+    // saying what to do.
+    let multi = concat!(env!("CARGO_MANIFEST_DIR"), "/models/sb_multi_double.onnx");
+    let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+        .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
+        .args(["--trials", "2", "--window", "2", "--sb-model", multi, "--sb-refiner", multi, "--json"])
+        .arg(&sb_json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sb_json).unwrap()).unwrap();
+    assert_eq!(v["sb_refiner"], multi);
+    for (extra, why) in [
+        (&["--sb-iterations", "1", "--sb-model", multi][..], "--sb-iterations 2 or more"),
+        (&[][..], "export both from datasets built the same way"),
+    ] {
+        let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
+            .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
+            .args(["--trials", "1", "--sb-refiner", multi])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!o.status.success());
+        assert!(String::from_utf8_lossy(&o.stderr).contains(why), "{}", String::from_utf8_lossy(&o.stderr));
+    }
     let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
         .args([
             "eval",

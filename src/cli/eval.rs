@@ -194,7 +194,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             (None, _) => (first, Se3::identity()),
         };
         if let Some(m) = module.as_mut() {
-            m.virtual_from_camera = virtual_from_camera;
+            m.set_virtual_from_camera(virtual_from_camera);
         }
         let init = delta * reference;
         if let (Some(m), "pe-sb-star") = (module.as_mut(), args.pathway.as_str()) {
@@ -274,6 +274,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "trials": args.trials,
         "pathway": args.pathway,
         "sb_model": module.as_ref().map(|m| m.path.display().to_string()),
+        "sb_refiner": module.as_ref().and_then(|m| m.refiner_path()).map(|p| p.display().to_string()),
         "sb_iterations": module.as_ref().map(|_| sb_opts.iterations),
         "sb_translation": module.as_ref().map(|_| sb_opts.translation),
         "sb_keep": module.as_ref().map(|_| sb_opts.keep_fraction),

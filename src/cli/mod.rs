@@ -144,6 +144,11 @@ pub struct SbArgs {
     /// one dstcalib ships (models/sb_kitti_double.onnx, inside the binary).
     #[arg(long)]
     pub sb_model: Option<std::path::PathBuf>,
+    /// A second module (same kind of file) for SB's rounds after the first and for SB*'s
+    /// self-consistency score: a cascade, the refiner trained at a smaller rotation range.
+    /// Needs --sb-iterations 2 or more.
+    #[arg(long)]
+    pub sb_refiner: Option<std::path::PathBuf>,
     /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
     #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().iterations)]
     pub sb_iterations: usize,
@@ -174,8 +179,21 @@ impl SbArgs {
             return Ok(None);
         }
         let name = self.sb_model.as_deref().map_or(dstcalib::shipped::SB_NAME.into(), |p| p.display().to_string());
+        if self.sb_refiner.is_some() && self.sb_iterations < 2 {
+            anyhow::bail!(
+                "--sb-refiner runs SB's rounds after the first, and --sb-iterations {} has none: give --sb-iterations 2 or more",
+                self.sb_iterations
+            );
+        }
         eprintln!("loading and optimising {name} ...");
-        Ok(Some(dstcalib::sb::EvalModule::load_or_shipped(self.sb_model.as_deref())?))
+        let module = dstcalib::sb::EvalModule::load_or_shipped(self.sb_model.as_deref())?;
+        Ok(Some(match &self.sb_refiner {
+            None => module,
+            Some(p) => {
+                eprintln!("loading and optimising the refiner {} ...", p.display());
+                module.with_refiner(dstcalib::sb::EvalModule::load(p)?)?
+            }
+        }))
     }
 
     pub fn options(&self) -> dstcalib::sb::SbOptions {

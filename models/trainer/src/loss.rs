@@ -82,8 +82,9 @@ pub struct LossTerms {
 }
 
 /// L_r = |R_cam (ΔR R_lidar)^T - I|_{1,1}, L_t = |t_cam - (ΔR t_lidar + Δt)|,
-/// L_cloud = mean_p |ΔR T_lidar p + Δt - T_cam p|, for the predicted ΔT = (r, t).
-pub fn loss(r: &Tensor, t: &Tensor, y: &Targets) -> Result<LossTerms> {
+/// L_cloud = mean_p |ΔR T_lidar p + Δt - T_cam p|, for the predicted ΔT = (r, t); the total is
+/// L_r + `translation_weight` L_t + L_cloud (METHOD §6 has weight 1).
+pub fn loss(r: &Tensor, t: &Tensor, y: &Targets, translation_weight: f64) -> Result<LossTerms> {
     let b = r.dim(0)?;
     let dr = rodrigues(r)?;
     let drt = dr.transpose(1, 2)?;
@@ -94,7 +95,7 @@ pub fn loss(r: &Tensor, t: &Tensor, y: &Targets) -> Result<LossTerms> {
     let l_t = norm(&y.t_cam.sub(&moved)?)?.mean_all()?;
     let pred = y.p_lidar.matmul(&drt)?.broadcast_add(&t.unsqueeze(1)?)?;
     let l_c = norm(&pred.sub(&y.p_cam)?)?.mean_all()?;
-    let total = l_r.add(&l_t)?.add(&l_c)?;
+    let total = l_r.add(&(&l_t * translation_weight)?)?.add(&l_c)?;
     Ok(LossTerms { rotation: l_r.to_scalar()?, translation: l_t.to_scalar()?, cloud: l_c.to_scalar()?, total })
 }
 
@@ -139,11 +140,11 @@ mod tests {
         let xi = rec.target();
         let r = Tensor::from_vec(xi[..3].to_vec(), (1, 3), &Device::Cpu).unwrap();
         let t = Tensor::from_vec(xi[3..].to_vec(), (1, 3), &Device::Cpu).unwrap();
-        let at = loss(&r, &t, &y).unwrap();
+        let at = loss(&r, &t, &y, 1.0).unwrap();
         assert!(at.total.to_scalar::<f32>().unwrap() < 1e-4, "{}", at.total);
         let inv = dstcalib::dataset::se3_to_xi(&(rec.t_lidar * rec.t_cam.inverse()));
         let r = Tensor::from_vec(inv[..3].to_vec(), (1, 3), &Device::Cpu).unwrap();
         let t = Tensor::from_vec(inv[3..].to_vec(), (1, 3), &Device::Cpu).unwrap();
-        assert!(loss(&r, &t, &y).unwrap().total.to_scalar::<f32>().unwrap() > 0.1);
+        assert!(loss(&r, &t, &y, 1.0).unwrap().total.to_scalar::<f32>().unwrap() > 0.1);
     }
 }

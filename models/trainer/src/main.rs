@@ -55,6 +55,10 @@ enum Command {
         /// learn translation at all: models/README).
         #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
         delta_clip: f32,
+        /// The weight of L_t in the loss (METHOD §6: 1). Higher asks the translation head for
+        /// more where L_cloud's gradient is mostly the rotation's.
+        #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
+        translation_weight: f64,
     },
     /// Errors of a checkpoint's corrections on dataset folders (e_r, e_t, per axis).
     Validate {
@@ -119,7 +123,11 @@ fn main() -> Result<()> {
             init,
             batch_norm,
             delta_clip,
+            translation_weight,
         } => {
+            if !(translation_weight >= 0.0 && translation_weight.is_finite()) {
+                bail!("--translation-weight {translation_weight}: give a weight of 0 or more (1 is METHOD §6's)");
+            }
             if !(delta_clip >= 0.0 && delta_clip.is_finite()) {
                 bail!("--delta-clip {delta_clip}: give a clamp in metres (0 for none)");
             }
@@ -134,6 +142,7 @@ fn main() -> Result<()> {
                 seed,
                 checkpoint_every: checkpoint_every.max(1),
                 init_from: init,
+                translation_weight,
                 net: SbConfig { batch_norm, ..defaults.net },
                 diffmap: DiffMapConfig { delta_clip_m: (delta_clip > 0.0).then_some(delta_clip), ..defaults.diffmap },
                 ..defaults

@@ -35,6 +35,13 @@ pub struct TrainConfig {
     /// A checkpoint whose weights start the run (fine-tuning; a fresh optimiser and schedule).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<PathBuf>,
+    /// The weight of L_t in the loss (METHOD §6: 1; checkpoints written before the field: 1).
+    #[serde(default = "unit_weight")]
+    pub translation_weight: f64,
+}
+
+fn unit_weight() -> f64 {
+    1.0
 }
 
 impl Default for TrainConfig {
@@ -53,6 +60,7 @@ impl Default for TrainConfig {
             seed: 0,
             checkpoint_every: 200,
             init_from: None,
+            translation_weight: 1.0,
         }
     }
 }
@@ -263,7 +271,7 @@ pub fn validate(net: &SbNet, records: &[PairRecord], vc: &PinholeCamera, config:
         let x = batch_input(&refs, vc, &config.diffmap, &mut buf)?;
         let (r, t) = net.forward(&x)?;
         let y = Targets::of(&refs, config.cloud_points, &Device::Cpu)?;
-        v.loss += loss(&r, &t, &y)?.total.to_scalar::<f32>()? * chunk.len() as f32;
+        v.loss += loss(&r, &t, &y, config.translation_weight)?.total.to_scalar::<f32>()? * chunk.len() as f32;
         let r: Vec<Vec<f32>> = r.to_vec2()?;
         let t: Vec<Vec<f32>> = t.to_vec2()?;
         for (k, rec) in chunk.iter().enumerate() {
@@ -378,7 +386,7 @@ pub fn train(
         let x = batch_input(&batch, &vc, &config.diffmap, &mut buf)?;
         let y = Targets::of(&batch, config.cloud_points, &Device::Cpu)?;
         let (r, t) = net.forward_train(&x)?;
-        let l = loss(&r, &t, &y)?;
+        let l = loss(&r, &t, &y, config.translation_weight)?;
         let total: f32 = l.total.to_scalar()?;
         if !total.is_finite() {
             bail!("the loss is {total} at step {step}: lower --lr (the checkpoint before it is in {})", out.display());

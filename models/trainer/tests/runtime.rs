@@ -16,21 +16,12 @@ fn net() -> SbNet {
     common::random_net(7, 5.0, 0.05)
 }
 
-/// The module renders LDP at T and CDP at identity in the metadata's virtual camera with the
-/// metadata's scales, and returns the network's correction as a transform: compared with
-/// candle on a difference map built here from the same frame (catches LDP and CDP swapped,
-/// the trainer's scales ignored in favour of the defaults, rotation and translation outputs
-/// swapped).
-#[test]
-fn the_runtime_correction_is_the_trainers_output_on_the_rendered_frame() {
-    let dir = tempfile::tempdir().unwrap();
-    let net = net();
-    let path = dir.path().join("sb.onnx");
-    dstcalib_trainer::export::export(&net, &common::state(), &path).unwrap();
+/// A synthetic frame, a camera depth cloud Q (the scan itself in the camera frame at the
+/// reference, every other point) and a start off the reference by (1.7°, 0.23 m).
+fn frame_and_camera_cloud() -> (SensorFrame, Vec<dstcalib::PointXYZI>, Se3) {
     let source = open_source("synth:kitti-left,seed=3,frames=1", None).unwrap();
     let f = SensorFrame::load(source.as_ref(), 0).unwrap();
     let reference = f.reference.unwrap();
-    // Q: the scan itself in the camera frame at the reference, every other point.
     let q: Vec<_> = f
         .points
         .iter()
@@ -43,6 +34,21 @@ fn the_runtime_correction_is_the_trainers_output_on_the_rendered_frame() {
     let at =
         Se3::from_rotation_vector(nalgebra::Vector3::new(0.02, -0.03, 0.01), nalgebra::Vector3::new(0.1, -0.2, 0.05))
             * reference;
+    (f, q, at)
+}
+
+/// The module renders LDP at T and CDP at identity in the metadata's virtual camera with the
+/// metadata's scales, and returns the network's correction as a transform: compared with
+/// candle on a difference map built here from the same frame (catches LDP and CDP swapped,
+/// the trainer's scales ignored in favour of the defaults, rotation and translation outputs
+/// swapped).
+#[test]
+fn the_runtime_correction_is_the_trainers_output_on_the_rendered_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let net = net();
+    let path = dir.path().join("sb.onnx");
+    dstcalib_trainer::export::export(&net, &common::state(), &path).unwrap();
+    let (f, q, at) = frame_and_camera_cloud();
     let mut module = EvalModule::load(&path).unwrap();
     let got = module.correction(&f.points, &q, &at).unwrap();
     let vc = PinholeCamera::virtual_camera();
@@ -177,4 +183,63 @@ fn the_multi_rig_module_loads_and_answers() {
     let before = at.compose(&reference.inverse()).angle_deg();
     let after = r.estimate.compose(&reference.inverse()).angle_deg();
     assert!(after < 0.7 * before, "{before:.3}° -> {after:.3}°");
+}
+
+/// With a refiner (`--sb-refiner`, a cascade) SB's first round is the first module's and every
+/// later round, and SB*'s self-consistency score, the refiner's; moving the virtual camera moves
+/// both (bugs caught: the refiner never called, called for the first round too, or left at the
+/// identity virtual camera while the first module moves). A refiner that reads another camera
+/// depth cloud is refused.
+#[test]
+fn a_refiner_runs_the_rounds_after_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let (coarse_path, fine_path) = (dir.path().join("coarse.onnx"), dir.path().join("fine.onnx"));
+    dstcalib_trainer::export::export(&net(), &common::state(), &coarse_path).unwrap();
+    dstcalib_trainer::export::export(&common::random_net(8, 5.0, 0.05), &common::state(), &fine_path).unwrap();
+    let (f, q, at) = frame_and_camera_cloud();
+    let (mut coarse, mut fine) = (EvalModule::load(&coarse_path).unwrap(), EvalModule::load(&fine_path).unwrap());
+    let mut cascade =
+        EvalModule::load(&coarse_path).unwrap().with_refiner(EvalModule::load(&fine_path).unwrap()).unwrap();
+    assert_eq!(cascade.refiner_path(), Some(fine_path.as_path()));
+    let near = |a: &Se3, b: &Se3| {
+        a.compose(&b.inverse()).angle_deg() < 1e-6 && (a.translation() - b.translation()).norm() < 1e-6
+    };
+    let t1 = coarse.correction(&f.points, &q, &at).unwrap() * at;
+    assert!(!near(&(fine.correction(&f.points, &q, &at).unwrap() * at), &t1), "the two nets answer alike");
+    assert!(near(&cascade.estimate(&f.points, &q, &at, 1, SbTranslation::Every).unwrap(), &t1));
+    let t2 = fine.correction(&f.points, &q, &t1).unwrap() * t1;
+    let t3 = fine.correction(&f.points, &q, &t2).unwrap() * t2;
+    assert!(near(&cascade.estimate(&f.points, &q, &at, 3, SbTranslation::Every).unwrap(), &t3));
+    let score = cascade.self_consistency(&f.points, &q, &t2).unwrap();
+    assert!((score - fine.self_consistency(&f.points, &q, &t2).unwrap()).abs() < 1e-9);
+    // The virtual camera moved: both modules render from it.
+    let v = Se3::from_rotation_vector(nalgebra::Vector3::new(0.0, 0.03, 0.0), nalgebra::Vector3::new(0.2, 0.0, 0.0));
+    cascade.set_virtual_from_camera(v);
+    coarse.set_virtual_from_camera(v);
+    fine.set_virtual_from_camera(v);
+    let t1 = coarse.correction(&f.points, &q, &at).unwrap() * at;
+    let t2 = fine.correction(&f.points, &q, &t1).unwrap() * t1;
+    assert!(near(&cascade.estimate(&f.points, &q, &at, 2, SbTranslation::Every).unwrap(), &t2));
+    // Another camera depth cloud: refused, naming the file.
+    let mut state = common::state();
+    state.datasets.push(dstcalib_trainer::train::DatasetRef {
+        dir: "kd0".into(),
+        source: "synth:kitti-left".into(),
+        mode: "DoubleSided".into(),
+        records: 1,
+        hash: "0".into(),
+        q_stride: 3,
+    });
+    let odd = dir.path().join("stride3.onnx");
+    dstcalib_trainer::export::export(&common::random_net(8, 5.0, 0.05), &state, &odd).unwrap();
+    let stride1 = EvalModule::load(&coarse_path).unwrap();
+    assert_ne!(stride1.camera_cloud.q_stride, 3, "the default state's stride must differ from the odd one");
+    match stride1.with_refiner(EvalModule::load(&odd).unwrap()) {
+        Err(SbError::Metadata { path, why }) => {
+            assert_eq!(path, odd);
+            assert!(why.contains("camera depth cloud"), "{why}");
+        }
+        Ok(_) => panic!("a refiner with another camera depth cloud was accepted"),
+        Err(e) => panic!("expected a metadata refusal, got {e}"),
+    }
 }
