@@ -146,5 +146,11 @@ mod tests {
         let r = Tensor::from_vec(inv[..3].to_vec(), (1, 3), &Device::Cpu).unwrap();
         let t = Tensor::from_vec(inv[3..].to_vec(), (1, 3), &Device::Cpu).unwrap();
         assert!(loss(&r, &t, &y, 1.0).unwrap().total.to_scalar::<f32>().unwrap() > 0.1);
+        // --translation-weight scales L_t alone (bug caught: the weight applied to the total,
+        // or to L_cloud, which moves with the translation too).
+        let (one, three) = (loss(&r, &t, &y, 1.0).unwrap(), loss(&r, &t, &y, 3.0).unwrap());
+        let (a, b) = (one.total.to_scalar::<f32>().unwrap(), three.total.to_scalar::<f32>().unwrap());
+        assert!(one.translation > 0.01 && (one.translation - three.translation).abs() < 1e-6);
+        assert!((b - a - 2.0 * one.translation).abs() < 1e-4, "{a} {b} {}", one.translation);
     }
 }

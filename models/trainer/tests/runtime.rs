@@ -243,3 +243,35 @@ fn a_refiner_runs_the_rounds_after_the_first() {
         Err(e) => panic!("expected a metadata refusal, got {e}"),
     }
 }
+
+/// The committed refiner (`models/sb_fine_double.onnx`, `--sb-refiner`) pairs with the
+/// multi-rig module (same camera depth cloud) and, as SB's later rounds, brings a translation
+/// error down that the multi-rig module alone leaves (bugs caught: a committed refiner the
+/// runtime refuses beside the module it was fine-tuned from, or one that does not help).
+#[test]
+fn the_committed_cascade_loads_and_corrects_translation() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let load = |name: &str| EvalModule::load(&dir.join(name)).unwrap();
+    let mut cascade = load("sb_multi_double.onnx").with_refiner(load("sb_fine_double.onnx")).unwrap();
+    let mut alone = load("sb_multi_double.onnx");
+    let source = open_source("synth:kitti-left,seed=7,frames=6", None).unwrap();
+    let reference = SensorFrame::load(source.as_ref(), 0).unwrap().reference.unwrap();
+    let at =
+        Se3::from_rotation_vector(nalgebra::Vector3::new(0.01, -0.015, 0.005), nalgebra::Vector3::new(0.3, -0.1, 0.1))
+            * reference;
+    let sb = dstcalib::sb::SbOptions::default();
+    let mut run = |m: &mut EvalModule| {
+        let mut depth = dstcalib::depth::DepthSource::simulated("simulated:good", 0).unwrap();
+        let r = dstcalib::sb::calibrate_sb(source.as_ref(), &[0, 1, 2, 3, 4, 5], &at, &mut depth, m, &sb).unwrap();
+        dstcalib::metrics::extrinsic_error(&r.estimate, &reference)
+    };
+    let (c, a) = (run(&mut cascade), run(&mut alone));
+    let start = dstcalib::metrics::extrinsic_error(&at, &reference);
+    assert!(c.e_t_m < 0.8 * start.e_t_m, "cascade {:.3} m from {:.3} m", c.e_t_m, start.e_t_m);
+    assert!(c.e_r_deg < start.e_r_deg, "cascade {:.3}° from {:.3}°", c.e_r_deg, start.e_r_deg);
+    assert!(c.e_t_m < a.e_t_m, "cascade {:.3} m, the multi-rig module alone {:.3} m", c.e_t_m, a.e_t_m);
+    eprintln!(
+        "start {:.3}° / {:.3} m; multi-rig alone {:.3}° / {:.3} m; cascade {:.3}° / {:.3} m",
+        start.e_r_deg, start.e_t_m, a.e_r_deg, a.e_t_m, c.e_r_deg, c.e_t_m
+    );
+}
