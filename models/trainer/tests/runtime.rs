@@ -260,7 +260,7 @@ fn the_committed_cascade_loads_and_corrects_translation() {
         Se3::from_rotation_vector(nalgebra::Vector3::new(0.01, -0.015, 0.005), nalgebra::Vector3::new(0.3, -0.1, 0.1))
             * reference;
     let sb = dstcalib::sb::SbOptions::default();
-    let mut run = |m: &mut EvalModule| {
+    let run = |m: &mut EvalModule| {
         let mut depth = dstcalib::depth::DepthSource::simulated("simulated:good", 0).unwrap();
         let r = dstcalib::sb::calibrate_sb(source.as_ref(), &[0, 1, 2, 3, 4, 5], &at, &mut depth, m, &sb).unwrap();
         dstcalib::metrics::extrinsic_error(&r.estimate, &reference)
