@@ -138,7 +138,7 @@ impl EvalModule {
     /// This module for SB's first round and `fine` for the rounds after it (and for SB*'s
     /// self-consistency score, which asks the last round's module). Both must read the same
     /// camera depth cloud, which the front stages build once per frame.
-    pub fn with_refiner(mut self, fine: EvalModule) -> Result<Self, SbError> {
+    pub fn with_refiner(mut self, mut fine: EvalModule) -> Result<Self, SbError> {
         if fine.camera_cloud != self.camera_cloud {
             return Err(SbError::Metadata {
                 path: fine.path.clone(),
@@ -150,7 +150,6 @@ impl EvalModule {
                 ),
             });
         }
-        let mut fine = fine;
         fine.virtual_from_camera = self.virtual_from_camera;
         self.refiner = Some(Box::new(fine));
         Ok(self)

@@ -16,6 +16,21 @@ fn net() -> SbNet {
     common::random_net(7, 5.0, 0.05)
 }
 
+/// A checkpoint state whose one training dataset was rendered with camera depth cloud stride
+/// `q_stride` (what the export writes into `dstcalib.sb.camera_cloud`).
+fn state_with_q_stride(q_stride: usize) -> dstcalib_trainer::train::CheckpointState {
+    let mut state = common::state();
+    state.datasets.push(dstcalib_trainer::train::DatasetRef {
+        dir: "kd0".into(),
+        source: "synth:kitti-left".into(),
+        mode: "DoubleSided".into(),
+        records: 1,
+        hash: "0".into(),
+        q_stride,
+    });
+    state
+}
+
 /// A synthetic frame, a camera depth cloud Q (the scan itself in the camera frame at the
 /// reference, every other point) and a start off the reference by (1.7°, 0.23 m).
 fn frame_and_camera_cloud() -> (SensorFrame, Vec<dstcalib::PointXYZI>, Se3) {
@@ -116,19 +131,9 @@ fn files_that_are_not_evaluation_modules_are_refused() {
 fn the_camera_cloud_stride_travels_with_the_model() {
     let dir = tempfile::tempdir().unwrap();
     let net = net();
-    let mut state = common::state();
-    state.datasets.push(dstcalib_trainer::train::DatasetRef {
-        dir: "kd0".into(),
-        source: "synth:kitti-left".into(),
-        mode: "DoubleSided".into(),
-        records: 1,
-        hash: "0".into(),
-        q_stride: 1,
-    });
     for stride in [1, 3] {
-        state.datasets[0].q_stride = stride;
         let path = dir.path().join(format!("sb{stride}.onnx"));
-        dstcalib_trainer::export::export(&net, &state, &path).unwrap();
+        dstcalib_trainer::export::export(&net, &state_with_q_stride(stride), &path).unwrap();
         assert_eq!(EvalModule::load(&path).unwrap().camera_cloud.q_stride, stride);
     }
     let mut g = OnnxBuilder::new(1);
@@ -221,17 +226,8 @@ fn a_refiner_runs_the_rounds_after_the_first() {
     let t2 = fine.correction(&f.points, &q, &t1).unwrap() * t1;
     assert!(near(&cascade.estimate(&f.points, &q, &at, 2, SbTranslation::Every).unwrap(), &t2));
     // Another camera depth cloud: refused, naming the file.
-    let mut state = common::state();
-    state.datasets.push(dstcalib_trainer::train::DatasetRef {
-        dir: "kd0".into(),
-        source: "synth:kitti-left".into(),
-        mode: "DoubleSided".into(),
-        records: 1,
-        hash: "0".into(),
-        q_stride: 3,
-    });
     let odd = dir.path().join("stride3.onnx");
-    dstcalib_trainer::export::export(&common::random_net(8, 5.0, 0.05), &state, &odd).unwrap();
+    dstcalib_trainer::export::export(&common::random_net(8, 5.0, 0.05), &state_with_q_stride(3), &odd).unwrap();
     let stride1 = EvalModule::load(&coarse_path).unwrap();
     assert_ne!(stride1.camera_cloud.q_stride, 3, "the default state's stride must differ from the odd one");
     match stride1.with_refiner(EvalModule::load(&odd).unwrap()) {
