@@ -72,6 +72,11 @@ fn calibrate_runs_the_learned_pathways() {
         assert!(o.status.code() == Some(0) || o.status.code() == Some(3), "{}", String::from_utf8_lossy(&o.stderr));
         let r = report(&out);
         assert_eq!(r["pathway"], pathway);
+        // The result names what produced it (bug caught: a result.json that did not say which
+        // evaluation module or how many rounds, so two results could not be told apart).
+        assert_eq!(r["sb_model"], "shipped:sb_kitti_double.onnx", "{pathway}");
+        assert_eq!((r["sb_iterations"].as_u64(), r["sb_refiner"].is_null()), (Some(3), true), "{pathway}");
+        assert_eq!(r["sb_prior"].as_f64(), Some(1.0), "{pathway}");
         assert_eq!(r["sb_star"]["per_frame"].as_array().unwrap().len(), 4, "{pathway}");
         assert!(r["sb_star"]["error_vs_reference"]["e_r_deg"].as_f64().unwrap().is_finite());
         assert!(!r["verdict"].is_null() && r["reason"].as_str().is_some_and(|s| !s.is_empty()));
@@ -209,7 +214,7 @@ fn eval_writes_the_documented_json() {
     let sb_json = tmp.path().join("sb.json");
     let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
         .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
-        .args(["--trials", "2", "--window", "2", "--json"])
+        .args(["--trials", "2", "--window", "2", "--frame-stride", "4", "--json"])
         .arg(&sb_json)
         .output()
         .unwrap();
@@ -218,6 +223,11 @@ fn eval_writes_the_documented_json() {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sb_json).unwrap()).unwrap();
     assert!(v["e_r_deg"]["mean"].as_f64().unwrap().is_finite());
     assert!(v["sb_refiner"].is_null());
+    // --frame-stride spreads the window over the recording (bug caught: a stride parsed and
+    // ignored, so every window was the first frames): SB's trial k runs frame k of the window.
+    assert_eq!((v["window"].as_u64(), v["frame_stride"].as_u64()), (Some(2), Some(4)));
+    let trial_frames: Vec<_> = v["per_trial"].as_array().unwrap().iter().map(|t| t["frames"].clone()).collect();
+    assert_eq!(trial_frames, [serde_json::json!([0]), serde_json::json!([4])]);
     // --sb-refiner adds a second module for the later rounds, named in the report; with one
     // round it has nothing to run, and one that reads another camera depth cloud than the
     // first module (the shipped one's is stride 2, the multi-rig one's stride 1): refused,

@@ -264,6 +264,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     bar.finish_and_clear();
     let mut json = serde_json::to_value(&report)?;
     json["pathway"] = serde_json::json!(args.pathway);
+    super::merge_fields(&mut json, super::SbArgs::report_fields(module.as_ref(), &sb_opts));
     if let Some(sb) = &sb_star {
         json["sb_star"] = sb_star_json(sb, first.reference.as_ref().map(|r| &r.camera_from_lidar));
     }

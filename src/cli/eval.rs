@@ -46,6 +46,10 @@ pub struct EvalArgs {
     /// Frames per calibration window.
     #[arg(long, default_value_t = 30)]
     pub window: usize,
+    /// Every K-th frame of the recording goes into the window (frames 0, K, 2K, ...): one
+    /// window then spans K times the drive, more scenes for SB*'s average and the estimator.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub frame_stride: u64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
@@ -158,7 +162,18 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         }
     }
     let mut depth = args.depth.open(args.seed, &args.source)?;
-    let frames: Vec<usize> = (0..source.len().min(args.window)).collect();
+    let frames: Vec<usize> = (0..source.len()).step_by(args.frame_stride as usize).take(args.window).collect();
+    if frames.len() < args.window {
+        tracing::warn!(
+            "{} has {} frames: the window holds {} of the {} asked (--window {}, --frame-stride {})",
+            args.source,
+            source.len(),
+            frames.len(),
+            args.window,
+            args.window,
+            args.frame_stride
+        );
+    }
     let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
     opts.pe.translation_prior = args.translation_prior;
     opts.pe.threads = args.pe_threads.max(1);
@@ -270,14 +285,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         .zip(&verdicts)
         .filter(|((f, i), v)| **v == Verdict::Converged && (f.e_r_deg > i.e_r_deg || f.e_t_m > i.e_t_m))
         .count();
-    let report = json!({
+    let mut report = json!({
         "trials": args.trials,
         "pathway": args.pathway,
-        "sb_model": module.as_ref().map(|m| m.path.display().to_string()),
-        "sb_refiner": module.as_ref().and_then(|m| m.refiner_path()).map(|p| p.display().to_string()),
-        "sb_iterations": module.as_ref().map(|_| sb_opts.iterations),
-        "sb_translation": module.as_ref().map(|_| sb_opts.translation),
-        "sb_keep": module.as_ref().map(|_| sb_opts.keep_fraction),
         "source": source.describe(),
         "init_range": format!(
             "{}[±{}°, ±{} m]{}",
@@ -287,6 +297,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             if virtual_draw { " (second draw on the virtual camera)" } else { "" }
         ),
         "second_draw": args.double.then_some(args.second_draw.as_str()),
+        "window": frames.len(),
+        "frame_stride": args.frame_stride,
         "e_r_deg": stats(&col(|e| e.e_r_deg)),
         "e_t_m": stats(&col(|e| e.e_t_m)),
         "per_axis": {
@@ -303,6 +315,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "seconds_per_frame": seconds / (n * frames.len().max(1) as f64),
         "verdicts": verdicts,
     });
+    super::merge_fields(&mut report, super::SbArgs::report_fields(module.as_ref(), &sb_opts));
     let g = |k: &str, s: &str| report[k][s].as_f64().unwrap_or(f64::NAN);
     let a = |k: &str, s: &str| report["per_axis"][k][s].as_f64().unwrap_or(f64::NAN);
     println!(

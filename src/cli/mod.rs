@@ -196,6 +196,20 @@ impl SbArgs {
         }))
     }
 
+    /// What ran the learned pathway, for a report: the module's and the refiner's files, the
+    /// rounds, which rounds moved the translation, SB*'s kept fraction, PE+SB*'s prior weight.
+    /// All null for the pose estimator alone (`module` None).
+    pub fn report_fields(module: Option<&dstcalib::sb::EvalModule>, o: &dstcalib::sb::SbOptions) -> serde_json::Value {
+        serde_json::json!({
+            "sb_model": module.map(|m| m.path.display().to_string()),
+            "sb_refiner": module.and_then(|m| m.refiner_path()).map(|p| p.display().to_string()),
+            "sb_iterations": module.map(|_| o.iterations),
+            "sb_translation": module.map(|_| o.translation),
+            "sb_keep": module.map(|_| o.keep_fraction),
+            "sb_prior": module.map(|_| o.prior_weight),
+        })
+    }
+
     pub fn options(&self) -> dstcalib::sb::SbOptions {
         dstcalib::sb::SbOptions {
             iterations: self.sb_iterations.max(1),
@@ -245,6 +259,14 @@ fn shipped_depth() -> anyhow::Result<dstcalib::depth::DepthSource> {
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct Refused(pub String);
+
+/// Copies the keys of the object `fields` into the object `report` (the same keys in every
+/// command's report).
+pub fn merge_fields(report: &mut serde_json::Value, fields: serde_json::Value) {
+    if let (Some(r), serde_json::Value::Object(f)) = (report.as_object_mut(), fields) {
+        r.extend(f);
+    }
+}
 
 /// Writes bytes atomically ([`dstcalib::checkpoint::write_atomic`]: temp file beside it, fsync,
 /// rename, fsync of the folder), creating the folder first.
