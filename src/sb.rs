@@ -294,19 +294,40 @@ pub struct SbOptions {
     pub keep_fraction: f64,
     /// PE+SB*: the weight of L_eva' (squared; 1° counts as 0.1 m).
     pub prior_weight: f64,
+    /// Passes over the window: each after the first runs the front stages again (DAR anchors
+    /// the camera depth at the previous pass's result) and SB from that result.
+    pub passes: usize,
 }
 
 impl Default for SbOptions {
     fn default() -> Self {
-        Self { iterations: 3, translation: SbTranslation::Every, keep_fraction: 0.3, prior_weight: 1.0 }
+        Self { iterations: 3, translation: SbTranslation::Every, keep_fraction: 0.3, prior_weight: 1.0, passes: 1 }
     }
 }
 
 /// SB over `frames` of `source` from `init`: each frame's camera depth refined at `init` (the
 /// front stages, as in the pipeline), then the module per frame with `sb.iterations` rounds.
 /// With one frame the result is that frame's (SB); with more, the top `sb.keep_fraction` by
-/// self-consistency averaged (SB*).
+/// self-consistency averaged (SB*). With `sb.passes` > 1 the window is run again from each
+/// pass's result (the report is the last pass's, its time all of them).
 pub fn calibrate_sb(
+    source: &dyn crate::sources::Source,
+    frames: &[usize],
+    init: &Se3,
+    depth: &mut crate::depth::DepthSource,
+    module: &mut EvalModule,
+    sb: &SbOptions,
+) -> anyhow::Result<SbReport> {
+    let mut report = sb_pass(source, frames, init, depth, module, sb)?;
+    for _ in 1..sb.passes {
+        let next = sb_pass(source, frames, &report.estimate, depth, module, sb)?;
+        report = SbReport { seconds: report.seconds + next.seconds, ..next };
+    }
+    Ok(report)
+}
+
+/// One pass of [`calibrate_sb`] from `init`.
+fn sb_pass(
     source: &dyn crate::sources::Source,
     frames: &[usize],
     init: &Se3,

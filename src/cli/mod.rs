@@ -162,6 +162,10 @@ pub struct SbArgs {
     /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
     #[arg(long, default_value_t = 1.0)]
     pub sb_prior: f64,
+    /// Passes of SB over the window: each after the first refines the camera depth (DAR) at the
+    /// previous pass's result and runs SB from there.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    pub sb_passes: u64,
 }
 
 impl SbArgs {
@@ -207,6 +211,7 @@ impl SbArgs {
             "sb_translation": module.map(|_| o.translation),
             "sb_keep": module.map(|_| o.keep_fraction),
             "sb_prior": module.map(|_| o.prior_weight),
+            "sb_passes": module.map(|_| o.passes),
         })
     }
 
@@ -216,6 +221,7 @@ impl SbArgs {
             translation: self.sb_translation,
             keep_fraction: self.sb_keep,
             prior_weight: self.sb_prior,
+            passes: self.sb_passes as usize,
         }
     }
 }

@@ -271,3 +271,31 @@ fn the_committed_cascade_loads_and_corrects_translation() {
         start.e_r_deg, start.e_t_m, a.e_r_deg, a.e_t_m, c.e_r_deg, c.e_t_m
     );
 }
+
+/// `passes: 2` is SB* run again from the first pass's result, the camera depth refined there
+/// anew: the same as two calls chained by hand (bugs caught: a second pass that restarts from
+/// the user's start, or that keeps the first pass's camera depth clouds).
+#[test]
+fn a_second_pass_starts_from_the_first_passs_result() {
+    let mut m = EvalModule::shipped().unwrap();
+    let source = open_source("synth:kitti-left,seed=7,frames=3", None).unwrap();
+    let reference = SensorFrame::load(source.as_ref(), 0).unwrap().reference.unwrap();
+    let at =
+        Se3::from_rotation_vector(nalgebra::Vector3::new(0.02, -0.01, 0.01), nalgebra::Vector3::new(0.1, -0.05, 0.1))
+            * reference;
+    let frames = [0, 1, 2];
+    let depth = || dstcalib::depth::DepthSource::simulated("simulated:good", 0).unwrap();
+    let one = dstcalib::sb::SbOptions::default();
+    let mut d = depth();
+    let first = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &at, &mut d, &mut m, &one).unwrap();
+    let chained = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &first.estimate, &mut d, &mut m, &one).unwrap();
+    let two = dstcalib::sb::SbOptions { passes: 2, ..one };
+    let r = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &at, &mut depth(), &mut m, &two).unwrap();
+    let gap = (r.estimate.to_matrix4() - chained.estimate.to_matrix4()).abs().max();
+    assert!(gap < 1e-9, "two passes differ from two chained calls by {gap}");
+    assert!(
+        (r.estimate.to_matrix4() - first.estimate.to_matrix4()).abs().max() > 1e-6,
+        "the second pass moved nothing"
+    );
+    assert_eq!(r.per_frame.len(), frames.len());
+}
