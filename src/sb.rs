@@ -223,10 +223,25 @@ impl EvalModule {
         iterations: usize,
         translation: SbTranslation,
     ) -> Result<Se3, SbError> {
+        self.estimate_in_pass(points, q, init, iterations, translation, 0)
+    }
+
+    /// [`Self::estimate`] as pass `pass` (0-based) of [`calibrate_sb`]: its rounds count after
+    /// the earlier passes' for the choice of module (a refiner runs every round but the very
+    /// first).
+    pub fn estimate_in_pass(
+        &mut self,
+        points: &[PointXYZI],
+        q: &[PointXYZI],
+        init: &Se3,
+        iterations: usize,
+        translation: SbTranslation,
+        pass: usize,
+    ) -> Result<Se3, SbError> {
         let mut t = *init;
         let n = iterations.max(1);
         for round in 0..n {
-            let full = self.for_round(round).correction(points, q, &t)? * t;
+            let full = self.for_round(pass * n + round).correction(points, q, &t)? * t;
             t = if translation.moves_in(round, n) { full } else { Se3::from_parts(full.rotation(), t.translation()) };
         }
         Ok(t)
@@ -318,15 +333,15 @@ pub fn calibrate_sb(
     module: &mut EvalModule,
     sb: &SbOptions,
 ) -> anyhow::Result<SbReport> {
-    let mut report = sb_pass(source, frames, init, depth, module, sb)?;
-    for _ in 1..sb.passes {
-        let next = sb_pass(source, frames, &report.estimate, depth, module, sb)?;
+    let mut report = sb_pass(source, frames, init, depth, module, sb, 0)?;
+    for pass in 1..sb.passes {
+        let next = sb_pass(source, frames, &report.estimate, depth, module, sb, pass)?;
         report = SbReport { seconds: report.seconds + next.seconds, ..next };
     }
     Ok(report)
 }
 
-/// One pass of [`calibrate_sb`] from `init`.
+/// Pass `pass` (0-based) of [`calibrate_sb`], from `init`.
 fn sb_pass(
     source: &dyn crate::sources::Source,
     frames: &[usize],
@@ -334,6 +349,7 @@ fn sb_pass(
     depth: &mut crate::depth::DepthSource,
     module: &mut EvalModule,
     sb: &SbOptions,
+    pass: usize,
 ) -> anyhow::Result<SbReport> {
     use crate::calibrate::{check_frame_indices, front_stages, SensorFrame};
     use crate::stages::{DepthStage, InferStage, RefineStage};
@@ -369,7 +385,7 @@ fn sb_pass(
                 continue;
             }
         };
-        let t = module.estimate(&f.points, &q, init, iterations, sb.translation)?;
+        let t = module.estimate_in_pass(&f.points, &q, init, iterations, sb.translation, pass)?;
         let score = if frames.len() > 1 { module.self_consistency(&f.points, &q, &t)? } else { 1.0 };
         per_frame.push(FrameEstimate { camera_from_lidar: t, score });
     }

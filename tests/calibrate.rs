@@ -243,7 +243,7 @@ fn eval_writes_the_documented_json() {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sb_json).unwrap()).unwrap();
     assert_eq!(v["sb_refiner"], multi);
     for (extra, why) in [
-        (&["--sb-iterations", "1", "--sb-model", multi][..], "--sb-iterations 2 or more"),
+        (&["--sb-iterations", "1", "--sb-model", multi][..], "give --sb-iterations or --sb-passes 2 or more"),
         (&[][..], "export both from datasets built the same way"),
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))

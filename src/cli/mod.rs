@@ -146,7 +146,7 @@ pub struct SbArgs {
     pub sb_model: Option<std::path::PathBuf>,
     /// A second module (same kind of file) for SB's rounds after the first and for SB*'s
     /// self-consistency score: a cascade, the refiner trained at a smaller rotation range.
-    /// Needs --sb-iterations 2 or more.
+    /// Needs more than one round in all (--sb-iterations or --sb-passes 2 or more).
     #[arg(long)]
     pub sb_refiner: Option<std::path::PathBuf>,
     /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
@@ -183,10 +183,11 @@ impl SbArgs {
             return Ok(None);
         }
         let name = self.sb_model.as_deref().map_or(dstcalib::shipped::SB_NAME.into(), |p| p.display().to_string());
-        if self.sb_refiner.is_some() && self.sb_iterations < 2 {
+        if self.sb_refiner.is_some() && self.sb_iterations < 2 && self.sb_passes < 2 {
             anyhow::bail!(
-                "--sb-refiner runs SB's rounds after the first, and --sb-iterations {} has none: give --sb-iterations 2 or more",
-                self.sb_iterations
+                "--sb-refiner runs SB's rounds after the first, and --sb-iterations {} with --sb-passes {} has none: give --sb-iterations or --sb-passes 2 or more",
+                self.sb_iterations,
+                self.sb_passes
             );
         }
         eprintln!("loading and optimising {name} ...");

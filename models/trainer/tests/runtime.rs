@@ -215,6 +215,10 @@ fn a_refiner_runs_the_rounds_after_the_first() {
     let t2 = fine.correction(&f.points, &q, &t1).unwrap() * t1;
     let t3 = fine.correction(&f.points, &q, &t2).unwrap() * t2;
     assert!(near(&cascade.estimate(&f.points, &q, &at, 3, SbTranslation::Every).unwrap(), &t3));
+    // A later pass of one round is the refiner's too (bug caught: `--sb-passes 3
+    // --sb-iterations 1` never running the refiner).
+    let pass1 = cascade.estimate_in_pass(&f.points, &q, &t1, 1, SbTranslation::Every, 1).unwrap();
+    assert!(near(&pass1, &t2));
     let score = cascade.self_consistency(&f.points, &q, &t2).unwrap();
     assert!((score - fine.self_consistency(&f.points, &q, &t2).unwrap()).abs() < 1e-9);
     // The virtual camera moved: both modules render from it.
