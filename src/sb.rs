@@ -310,13 +310,14 @@ pub struct SbOptions {
     /// PE+SB*: the weight of L_eva' (squared; 1° counts as 0.1 m).
     pub prior_weight: f64,
     /// Passes over the window: each after the first runs the front stages again (DAR anchors
-    /// the camera depth at the previous pass's result) and SB from that result.
+    /// the camera depth at the previous pass's result) and SB from that result. The default,
+    /// 6 passes of 1 round, was measured against 1 pass of 3 rounds (models/README, session 19).
     pub passes: usize,
 }
 
 impl Default for SbOptions {
     fn default() -> Self {
-        Self { iterations: 3, translation: SbTranslation::Every, keep_fraction: 0.3, prior_weight: 1.0, passes: 1 }
+        Self { iterations: 1, translation: SbTranslation::Every, keep_fraction: 0.3, prior_weight: 1.0, passes: 6 }
     }
 }
 

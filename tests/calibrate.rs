@@ -75,7 +75,8 @@ fn calibrate_runs_the_learned_pathways() {
         // The result names what produced it (bug caught: a result.json that did not say which
         // evaluation module or how many rounds, so two results could not be told apart).
         assert_eq!(r["sb_model"], "shipped:sb_kitti_double.onnx", "{pathway}");
-        assert_eq!((r["sb_iterations"].as_u64(), r["sb_refiner"].is_null()), (Some(3), true), "{pathway}");
+        assert_eq!((r["sb_iterations"].as_u64(), r["sb_passes"].as_u64()), (Some(1), Some(6)), "{pathway}");
+        assert!(r["sb_refiner"].is_null(), "{pathway}");
         assert_eq!(r["sb_prior"].as_f64(), Some(1.0), "{pathway}");
         assert_eq!(r["sb_star"]["per_frame"].as_array().unwrap().len(), 4, "{pathway}");
         assert!(r["sb_star"]["error_vs_reference"]["e_r_deg"].as_f64().unwrap().is_finite());
@@ -243,7 +244,10 @@ fn eval_writes_the_documented_json() {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&sb_json).unwrap()).unwrap();
     assert_eq!(v["sb_refiner"], multi);
     for (extra, why) in [
-        (&["--sb-iterations", "1", "--sb-model", multi][..], "give --sb-iterations or --sb-passes 2 or more"),
+        (
+            &["--sb-iterations", "1", "--sb-passes", "1", "--sb-model", multi][..],
+            "give --sb-iterations or --sb-passes 2 or more",
+        ),
         (&[][..], "export both from datasets built the same way"),
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
@@ -296,7 +300,7 @@ fn eval_moves_the_virtual_camera_by_the_second_draw() {
         let json = tmp.path().join(name);
         let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
             .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
-            .args(["--sb-iterations", "1", "--trials", "12", "--window", "12", "--json"])
+            .args(["--sb-iterations", "1", "--sb-passes", "1", "--trials", "12", "--window", "12", "--json"])
             .arg(&json)
             .args(extra)
             .output()

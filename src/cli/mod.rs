@@ -163,8 +163,10 @@ pub struct SbArgs {
     #[arg(long, default_value_t = 1.0)]
     pub sb_prior: f64,
     /// Passes of SB over the window: each after the first refines the camera depth (DAR) at the
-    /// previous pass's result and runs SB from there.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    /// previous pass's result and runs SB from there (SB*: from the previous average). Default
+    /// 6 passes of one round (models/README, session 19: SB* on kitti-right 0.730° -> 0.471°
+    /// against 1 pass of 3 rounds).
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().passes as u64, value_parser = clap::value_parser!(u64).range(1..))]
     pub sb_passes: u64,
 }
 

@@ -289,7 +289,7 @@ fn a_second_pass_starts_from_the_first_passs_result() {
             * reference;
     let frames = [0, 1, 2];
     let depth = || dstcalib::depth::DepthSource::simulated("simulated:good", 0).unwrap();
-    let one = dstcalib::sb::SbOptions::default();
+    let one = dstcalib::sb::SbOptions { passes: 1, ..Default::default() };
     let mut d = depth();
     let first = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &at, &mut d, &mut m, &one).unwrap();
     let chained = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &first.estimate, &mut d, &mut m, &one).unwrap();
