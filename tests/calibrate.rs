@@ -227,6 +227,8 @@ fn eval_writes_the_documented_json() {
     // --frame-stride spreads the window over the recording (bug caught: a stride parsed and
     // ignored, so every window was the first frames): SB's trial k runs frame k of the window.
     assert_eq!((v["window"].as_u64(), v["frame_stride"].as_u64()), (Some(2), Some(4)));
+    // One frame gains nothing from passes: SB's default is one (SB*'s six).
+    assert_eq!((v["sb_passes"].as_u64(), v["sb_iterations"].as_u64()), (Some(1), Some(1)));
     let trial_frames: Vec<_> = v["per_trial"].as_array().unwrap().iter().map(|t| t["frames"].clone()).collect();
     assert_eq!(trial_frames, [serde_json::json!([0]), serde_json::json!([4])]);
     // --sb-refiner adds a second module for the later rounds, named in the report; with one
@@ -236,7 +238,19 @@ fn eval_writes_the_documented_json() {
     let multi = concat!(env!("CARGO_MANIFEST_DIR"), "/models/sb_multi_double.onnx");
     let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
         .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])
-        .args(["--trials", "2", "--window", "2", "--sb-model", multi, "--sb-refiner", multi, "--json"])
+        .args([
+            "--trials",
+            "2",
+            "--window",
+            "2",
+            "--sb-passes",
+            "2",
+            "--sb-model",
+            multi,
+            "--sb-refiner",
+            multi,
+            "--json",
+        ])
         .arg(&sb_json)
         .output()
         .unwrap();
@@ -248,7 +262,7 @@ fn eval_writes_the_documented_json() {
             &["--sb-iterations", "1", "--sb-passes", "1", "--sb-model", multi][..],
             "give --sb-iterations or --sb-passes 2 or more",
         ),
-        (&[][..], "export both from datasets built the same way"),
+        (&["--sb-passes", "2"][..], "export both from datasets built the same way"),
     ] {
         let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
             .args(["eval", "--source", "synth:kitti-left", "--depth", "simulated", "--pathway", "sb"])

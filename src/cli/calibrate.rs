@@ -224,7 +224,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     let first = source.frame(args.start)?;
     let init = parse_init(&args.init, first.reference.as_ref().map(|r| r.camera_from_lidar), args.seed)?;
     let mut module = args.sb.module_for(&args.pathway, &["pe", "sb-star", "pe-sb-star"])?;
-    let sb_opts = args.sb.options();
+    let sb_opts = args.sb.options(&args.pathway);
     let mut depth = args.depth.open(args.seed, &args.source)?;
     let frames: Vec<usize> = (args.start..source.len().min(args.start + args.frames)).collect();
     let bar = ProgressBar::new(frames.len() as u64);

@@ -128,7 +128,7 @@ fn stats(v: &[f64]) -> serde_json::Value {
 
 pub fn run(args: &EvalArgs) -> Result<()> {
     let mut module = args.sb.module_for(&args.pathway, &["pe", "sb", "sb-star", "pe-sb-star"])?;
-    let sb_opts = args.sb.options();
+    let sb_opts = args.sb.options(&args.pathway);
     let virtual_draw = args.second_draw == "virtual-camera";
     if virtual_draw && !args.double {
         bail!("--second-draw virtual-camera places the second of two draws: add --double");

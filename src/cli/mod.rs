@@ -164,10 +164,11 @@ pub struct SbArgs {
     pub sb_prior: f64,
     /// Passes of SB over the window: each after the first refines the camera depth (DAR) at the
     /// previous pass's result and runs SB from there (SB*: from the previous average). Default
-    /// 6 passes of one round (models/README, session 19: SB* on kitti-right 0.730° -> 0.471°
-    /// against 1 pass of 3 rounds).
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().passes as u64, value_parser = clap::value_parser!(u64).range(1..))]
-    pub sb_passes: u64,
+    /// 6 passes of one round for SB* and PE+SB* (models/README, session 19: SB* on kitti-right
+    /// 0.730° -> 0.471° against 1 pass of 3 rounds), 1 for `eval --pathway sb` (one frame
+    /// gains nothing from passes: 0.840° with 1, 0.895° with 4).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub sb_passes: Option<u64>,
 }
 
 impl SbArgs {
@@ -185,11 +186,11 @@ impl SbArgs {
             return Ok(None);
         }
         let name = self.sb_model.as_deref().map_or(dstcalib::shipped::SB_NAME.into(), |p| p.display().to_string());
-        if self.sb_refiner.is_some() && self.sb_iterations < 2 && self.sb_passes < 2 {
+        if self.sb_refiner.is_some() && self.sb_iterations < 2 && self.options(pathway).passes < 2 {
             anyhow::bail!(
                 "--sb-refiner runs SB's rounds after the first, and --sb-iterations {} with --sb-passes {} has none: give --sb-iterations or --sb-passes 2 or more",
                 self.sb_iterations,
-                self.sb_passes
+                self.options(pathway).passes
             );
         }
         eprintln!("loading and optimising {name} ...");
@@ -218,13 +219,17 @@ impl SbArgs {
         })
     }
 
-    pub fn options(&self) -> dstcalib::sb::SbOptions {
+    /// How `pathway` runs the module (`--sb-passes` defaults by pathway: one frame, one pass).
+    pub fn options(&self, pathway: &str) -> dstcalib::sb::SbOptions {
+        let passes = self
+            .sb_passes
+            .map_or(if pathway == "sb" { 1 } else { dstcalib::sb::SbOptions::default().passes }, |p| p as usize);
         dstcalib::sb::SbOptions {
             iterations: self.sb_iterations.max(1),
             translation: self.sb_translation,
             keep_fraction: self.sb_keep,
             prior_weight: self.sb_prior,
-            passes: self.sb_passes as usize,
+            passes,
         }
     }
 }
