@@ -75,7 +75,10 @@ fn calibrate_runs_the_learned_pathways() {
         // The result names what produced it (bug caught: a result.json that did not say which
         // evaluation module or how many rounds, so two results could not be told apart).
         assert_eq!(r["sb_model"], "shipped:sb_kitti_double.onnx", "{pathway}");
-        assert_eq!((r["sb_iterations"].as_u64(), r["sb_passes"].as_u64()), (Some(1), Some(6)), "{pathway}");
+        // Defaults by pathway: SB* 6 passes of 1 round, PE+SB* 1 pass of 3 (bug caught: PE+SB*
+        // pulled to a 6-pass SB* on real KITTI, 0.890° -> 1.650°).
+        let passes_rounds = if pathway == "sb-star" { (Some(6), Some(1)) } else { (Some(1), Some(3)) };
+        assert_eq!((r["sb_passes"].as_u64(), r["sb_iterations"].as_u64()), passes_rounds, "{pathway}");
         assert!(r["sb_refiner"].is_null(), "{pathway}");
         assert_eq!(r["sb_prior"].as_f64(), Some(1.0), "{pathway}");
         assert_eq!(r["sb_star"]["per_frame"].as_array().unwrap().len(), 4, "{pathway}");

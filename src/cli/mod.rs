@@ -149,9 +149,10 @@ pub struct SbArgs {
     /// Needs more than one round in all (--sb-iterations or --sb-passes 2 or more).
     #[arg(long)]
     pub sb_refiner: Option<std::path::PathBuf>,
-    /// Rounds of SB per frame (render again at the corrected extrinsic, correct again).
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().iterations)]
-    pub sb_iterations: usize,
+    /// Rounds of SB per frame and pass (render again at the corrected extrinsic, correct
+    /// again). Default 1, and 3 for PE+SB* (see --sb-passes).
+    #[arg(long)]
+    pub sb_iterations: Option<usize>,
     /// Which of those rounds move the translation (the others correct the rotation only):
     /// every, first or last.
     #[arg(long, value_enum, default_value_t = dstcalib::sb::SbOptions::default().translation)]
@@ -166,7 +167,8 @@ pub struct SbArgs {
     /// previous pass's result and runs SB from there (SB*: from the previous average). Default
     /// 6 passes of one round for SB* and PE+SB* (models/README, session 19: SB* on kitti-right
     /// 0.730° -> 0.471° against 1 pass of 3 rounds), 1 for `eval --pathway sb` (one frame
-    /// gains nothing from passes: 0.840° with 1, 0.895° with 4).
+    /// gains nothing from passes: 0.840° with 1, 0.895° with 4) and 1 pass of 3 rounds for
+    /// PE+SB* (on the real KITTI frames 6 x 1 pulled the estimator to 1.650° against 0.890°).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub sb_passes: Option<u64>,
 }
@@ -186,11 +188,11 @@ impl SbArgs {
             return Ok(None);
         }
         let name = self.sb_model.as_deref().map_or(dstcalib::shipped::SB_NAME.into(), |p| p.display().to_string());
-        if self.sb_refiner.is_some() && self.sb_iterations < 2 && self.options(pathway).passes < 2 {
+        let o = self.options(pathway);
+        if self.sb_refiner.is_some() && o.iterations < 2 && o.passes < 2 {
             anyhow::bail!(
                 "--sb-refiner runs SB's rounds after the first, and --sb-iterations {} with --sb-passes {} has none: give --sb-iterations or --sb-passes 2 or more",
-                self.sb_iterations,
-                self.options(pathway).passes
+                o.iterations, o.passes
             );
         }
         eprintln!("loading and optimising {name} ...");
@@ -219,13 +221,18 @@ impl SbArgs {
         })
     }
 
-    /// How `pathway` runs the module (`--sb-passes` defaults by pathway: one frame, one pass).
+    /// How `pathway` runs the module: `--sb-passes` x `--sb-iterations` default to 6 x 1 for
+    /// SB* ([`dstcalib::sb::SbOptions::default`]), 1 x 1 for SB on one frame, 1 x 3 for PE+SB*.
     pub fn options(&self, pathway: &str) -> dstcalib::sb::SbOptions {
-        let passes = self
-            .sb_passes
-            .map_or(if pathway == "sb" { 1 } else { dstcalib::sb::SbOptions::default().passes }, |p| p as usize);
+        let d = dstcalib::sb::SbOptions::default();
+        let (passes, iterations) = match pathway {
+            "sb" => (1, 1),
+            "pe-sb-star" => (1, 3),
+            _ => (d.passes, d.iterations),
+        };
+        let passes = self.sb_passes.map_or(passes, |p| p as usize);
         dstcalib::sb::SbOptions {
-            iterations: self.sb_iterations.max(1),
+            iterations: self.sb_iterations.unwrap_or(iterations).max(1),
             translation: self.sb_translation,
             keep_fraction: self.sb_keep,
             prior_weight: self.sb_prior,
