@@ -165,10 +165,10 @@ pub struct SbArgs {
     pub sb_prior: f64,
     /// Passes of SB over the window: each after the first refines the camera depth (DAR) at the
     /// previous pass's result and runs SB from there (SB*: from the previous average). Default
-    /// 6 passes of one round for SB* and PE+SB* (models/README, session 19: SB* on kitti-right
-    /// 0.730° -> 0.471° against 1 pass of 3 rounds), 1 for `eval --pathway sb` (one frame
-    /// gains nothing from passes: 0.840° with 1, 0.895° with 4) and 1 pass of 3 rounds for
-    /// PE+SB* (on the real KITTI frames 6 x 1 pulled the estimator to 1.650° against 0.890°).
+    /// 6 passes of one round for SB* (models/README, session 19: SB* on kitti-right 0.730° ->
+    /// 0.471° against 1 pass of 3 rounds); 1 pass for `eval --pathway sb` (one frame gains
+    /// nothing from passes: 0.840° with 1, 0.895° with 4) and for PE+SB*, with 3 rounds (on
+    /// the real KITTI frames 6 x 1 pulled the estimator to 1.650° against 0.890°).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub sb_passes: Option<u64>,
 }
