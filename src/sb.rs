@@ -212,24 +212,11 @@ impl EvalModule {
         Ok(virt.inverse() * in_virtual * virt)
     }
 
-    /// SB on one frame: `iterations` >= 1 rounds of T <- ΔT * T from `init` (rounds after the
-    /// first by the refiner, when there is one); the rounds that `translation` leaves out
-    /// correct the rotation only (T's translation is kept).
+    /// SB on one frame: `iterations` >= 1 rounds of T <- ΔT * T from `init`, as pass `pass`
+    /// (0-based) of [`calibrate_sb`]. Rounds count across passes for the choice of module: a
+    /// refiner, when there is one, runs every round but the very first. The rounds that
+    /// `translation` leaves out correct the rotation only (T's translation is kept).
     pub fn estimate(
-        &mut self,
-        points: &[PointXYZI],
-        q: &[PointXYZI],
-        init: &Se3,
-        iterations: usize,
-        translation: SbTranslation,
-    ) -> Result<Se3, SbError> {
-        self.estimate_in_pass(points, q, init, iterations, translation, 0)
-    }
-
-    /// [`Self::estimate`] as pass `pass` (0-based) of [`calibrate_sb`]: its rounds count after
-    /// the earlier passes' for the choice of module (a refiner runs every round but the very
-    /// first).
-    pub fn estimate_in_pass(
         &mut self,
         points: &[PointXYZI],
         q: &[PointXYZI],
@@ -386,7 +373,7 @@ fn sb_pass(
                 continue;
             }
         };
-        let t = module.estimate_in_pass(&f.points, &q, init, iterations, sb.translation, pass)?;
+        let t = module.estimate(&f.points, &q, init, iterations, sb.translation, pass)?;
         let score = if frames.len() > 1 { module.self_consistency(&f.points, &q, &t)? } else { 1.0 };
         per_frame.push(FrameEstimate { camera_from_lidar: t, score });
     }

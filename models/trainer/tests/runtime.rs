@@ -85,15 +85,15 @@ fn the_runtime_correction_is_the_trainers_output_on_the_rendered_frame() {
     // Two iterations compose two corrections: T2 = ΔT(T1) ΔT(T0) T0.
     let t1 = got * at;
     let d1 = module.correction(&f.points, &q, &t1).unwrap();
-    let t2 = module.estimate(&f.points, &q, &at, 2, SbTranslation::Every).unwrap();
+    let t2 = module.estimate(&f.points, &q, &at, 2, SbTranslation::Every, 0).unwrap();
     assert!((d1 * t1).compose(&t2.inverse()).angle_deg() < 1e-6);
     // Translation in the first round only: the second round's rotation at T1's translation.
-    let first = module.estimate(&f.points, &q, &at, 2, SbTranslation::First).unwrap();
+    let first = module.estimate(&f.points, &q, &at, 2, SbTranslation::First, 0).unwrap();
     assert!((first.translation() - t1.translation()).norm() < 1e-9, "{first:?} vs {t1:?}");
     assert!(first.rotation().angle_to(&t2.rotation()) < 1e-9, "{first:?} vs {t2:?}");
     // In the last round only: the first round's rotation at the initial translation, then all.
     let r1 = Se3::from_parts(t1.rotation(), at.translation());
-    let last = module.estimate(&f.points, &q, &at, 2, SbTranslation::Last).unwrap();
+    let last = module.estimate(&f.points, &q, &at, 2, SbTranslation::Last, 0).unwrap();
     let want_last = module.correction(&f.points, &q, &r1).unwrap() * r1;
     assert!(want_last.compose(&last.inverse()).angle_deg() < 1e-6);
     assert!((want_last.translation() - last.translation()).norm() < 1e-9);
@@ -211,13 +211,13 @@ fn a_refiner_runs_the_rounds_after_the_first() {
     };
     let t1 = coarse.correction(&f.points, &q, &at).unwrap() * at;
     assert!(!near(&(fine.correction(&f.points, &q, &at).unwrap() * at), &t1), "the two nets answer alike");
-    assert!(near(&cascade.estimate(&f.points, &q, &at, 1, SbTranslation::Every).unwrap(), &t1));
+    assert!(near(&cascade.estimate(&f.points, &q, &at, 1, SbTranslation::Every, 0).unwrap(), &t1));
     let t2 = fine.correction(&f.points, &q, &t1).unwrap() * t1;
     let t3 = fine.correction(&f.points, &q, &t2).unwrap() * t2;
-    assert!(near(&cascade.estimate(&f.points, &q, &at, 3, SbTranslation::Every).unwrap(), &t3));
+    assert!(near(&cascade.estimate(&f.points, &q, &at, 3, SbTranslation::Every, 0).unwrap(), &t3));
     // A later pass of one round is the refiner's too (bug caught: `--sb-passes 3
     // --sb-iterations 1` never running the refiner).
-    let pass1 = cascade.estimate_in_pass(&f.points, &q, &t1, 1, SbTranslation::Every, 1).unwrap();
+    let pass1 = cascade.estimate(&f.points, &q, &t1, 1, SbTranslation::Every, 1).unwrap();
     assert!(near(&pass1, &t2));
     let score = cascade.self_consistency(&f.points, &q, &t2).unwrap();
     assert!((score - fine.self_consistency(&f.points, &q, &t2).unwrap()).abs() < 1e-9);
@@ -228,7 +228,7 @@ fn a_refiner_runs_the_rounds_after_the_first() {
     fine.set_virtual_from_camera(v);
     let t1 = coarse.correction(&f.points, &q, &at).unwrap() * at;
     let t2 = fine.correction(&f.points, &q, &t1).unwrap() * t1;
-    assert!(near(&cascade.estimate(&f.points, &q, &at, 2, SbTranslation::Every).unwrap(), &t2));
+    assert!(near(&cascade.estimate(&f.points, &q, &at, 2, SbTranslation::Every, 0).unwrap(), &t2));
     // Another camera depth cloud: refused, naming the file.
     let odd = dir.path().join("stride3.onnx");
     dstcalib_trainer::export::export(&common::random_net(8, 5.0, 0.05), &state_with_q_stride(3), &odd).unwrap();
