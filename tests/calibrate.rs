@@ -207,6 +207,19 @@ fn eval_writes_the_documented_json() {
     }
     for k in ["yaw_deg", "pitch_deg", "roll_deg", "x_m", "y_m", "z_m"] {
         assert!(v["per_axis"][k]["mean"].is_number(), "{k}");
+        // The bias is the mean of the trials' signed residuals (bug caught: a bias taken over
+        // the absolute errors, which reads as a bias when there is only noise).
+        let signed: Vec<f64> =
+            v["per_trial"].as_array().unwrap().iter().map(|t| t["residual"][k].as_f64().unwrap()).collect();
+        let bias = v["bias"][k].as_f64().unwrap();
+        assert!((bias - signed.iter().sum::<f64>() / signed.len() as f64).abs() < 1e-12, "{k}");
+        let abs_mean = signed.iter().map(|x| x.abs()).sum::<f64>() / signed.len() as f64;
+        assert!((abs_mean - v["per_axis"][k]["mean"].as_f64().unwrap()).abs() < 1e-12, "{k}");
+        // `kept` regresses the final error on the initial one, not the other way round.
+        let init: Vec<f64> =
+            v["per_trial"].as_array().unwrap().iter().map(|t| t["init_residual"][k].as_f64().unwrap()).collect();
+        let slope = signed.iter().zip(&init).map(|(f, i)| f * i).sum::<f64>() / init.iter().map(|i| i * i).sum::<f64>();
+        assert!((slope - v["kept"][k].as_f64().unwrap()).abs() < 1e-9, "{k}");
     }
     for k in ["improved_fraction", "refused_fraction", "worse_but_converged", "seconds_per_frame"] {
         assert!(v[k].is_number(), "{k}");

@@ -118,6 +118,41 @@ fn read_csv(path: &std::path::Path) -> Result<Vec<Perturbation>> {
     Ok(out)
 }
 
+/// One signed axis of an [`ExtrinsicError`].
+type Axis = fn(&ExtrinsicError) -> f64;
+
+/// The six axes of an [`ExtrinsicError`], signed (estimate - reference), by their JSON names.
+const AXES: [(&str, Axis); 6] = [
+    ("yaw_deg", |e| e.yaw_deg),
+    ("pitch_deg", |e| e.pitch_deg),
+    ("roll_deg", |e| e.roll_deg),
+    ("x_m", |e| e.x_m),
+    ("y_m", |e| e.y_m),
+    ("z_m", |e| e.z_m),
+];
+
+/// The signed per-axis error of one trial.
+fn signed_axes(e: &ExtrinsicError) -> serde_json::Value {
+    AXES.iter().map(|(k, f)| (k.to_string(), json!(f(e)))).collect::<serde_json::Map<_, _>>().into()
+}
+
+/// Per axis, over the trials: the mean signed final error (`bias`: far from zero beside a small
+/// spread, a bias of the method or the model that more frames cannot average away) and the
+/// least-squares slope of the final error on the initial one (`kept`: 0 when the start's error
+/// is corrected whatever it was, 1 when it passes through untouched).
+fn bias_and_kept(finals: &[ExtrinsicError], inits: &[ExtrinsicError]) -> serde_json::Value {
+    let n = finals.len().max(1) as f64;
+    let mut bias = serde_json::Map::new();
+    let mut kept = serde_json::Map::new();
+    for (k, f) in AXES {
+        bias.insert(k.into(), json!(finals.iter().map(f).sum::<f64>() / n));
+        let (fi, ii) =
+            finals.iter().zip(inits).fold((0.0, 0.0), |(fi, ii), (e, s)| (fi + f(e) * f(s), ii + f(s) * f(s)));
+        kept.insert(k.into(), json!(if ii > 0.0 { fi / ii } else { f64::NAN }));
+    }
+    json!({"bias": bias, "kept": kept})
+}
+
 fn stats(v: &[f64]) -> serde_json::Value {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
@@ -232,6 +267,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             per_trial.push(serde_json::json!({
                 "init_e_r_deg": inits[k].e_r_deg, "init_e_t_m": inits[k].e_t_m,
                 "sb_star_e_r_deg": sb_error.e_r_deg, "sb_star_e_t_m": sb_error.e_t_m,
+                "sb_star_residual": signed_axes(&sb_error),
                 "e_r_deg": finals[k].e_r_deg, "e_t_m": finals[k].e_t_m,
                 "verdict": r.verdict, "reason": r.reason, "translation_updated": r.translation_updated,
             }));
@@ -275,6 +311,12 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
+    // Signed residuals (estimate - reference, per axis): a mean far from zero beside a small
+    // spread is a bias of the method or the model, which more frames cannot average away.
+    for ((t, e), s) in per_trial.iter_mut().zip(&finals).zip(&inits) {
+        t["residual"] = signed_axes(e);
+        t["init_residual"] = signed_axes(s);
+    }
     let n = args.trials.max(1) as f64;
     let col = |f: fn(&ExtrinsicError) -> f64| finals.iter().map(f).collect::<Vec<f64>>();
     let improved = finals.iter().zip(&inits).filter(|(f, i)| f.e_r_deg < i.e_r_deg).count();
@@ -315,6 +357,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "seconds_per_frame": seconds / (n * frames.len().max(1) as f64),
         "verdicts": verdicts,
     });
+    super::merge_fields(&mut report, bias_and_kept(&finals, &inits));
     super::merge_fields(&mut report, super::SbArgs::report_fields(module.as_ref(), &sb_opts));
     let g = |k: &str, s: &str| report[k][s].as_f64().unwrap_or(f64::NAN);
     let a = |k: &str, s: &str| report["per_axis"][k][s].as_f64().unwrap_or(f64::NAN);
@@ -342,6 +385,11 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             a("y_m", s),
             a("z_m", s)
         );
+    }
+    for row in ["bias", "kept"] {
+        let v: Vec<String> =
+            AXES.iter().map(|(k, _)| format!("{:>+7.3}", report[row][k].as_f64().unwrap_or(f64::NAN))).collect();
+        println!("{row:<7} {:>7} {:>7} {}", "", "", v.join(" "));
     }
     println!(
         "initial e_r {:.3}° / e_t {:.3} m (mean); improved {}/{}, refused {}/{}, worse but converged {}; {:.2} s per frame",
