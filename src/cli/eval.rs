@@ -343,10 +343,10 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "frame_stride": args.frame_stride,
         "e_r_deg": stats(&col(|e| e.e_r_deg)),
         "e_t_m": stats(&col(|e| e.e_t_m)),
-        "per_axis": {
-            "yaw_deg": stats(&col(|e| e.yaw_deg.abs())), "pitch_deg": stats(&col(|e| e.pitch_deg.abs())), "roll_deg": stats(&col(|e| e.roll_deg.abs())),
-            "x_m": stats(&col(|e| e.x_m.abs())), "y_m": stats(&col(|e| e.y_m.abs())), "z_m": stats(&col(|e| e.z_m.abs())),
-        },
+        "per_axis": AXES
+            .iter()
+            .map(|(k, f)| (k.to_string(), stats(&finals.iter().map(|e| f(e).abs()).collect::<Vec<_>>())))
+            .collect::<serde_json::Map<_, _>>(),
         "geodesic_deg": stats(&col(|e| e.geodesic_deg)),
         "init_e_r_deg": stats(&inits.iter().map(|e| e.e_r_deg).collect::<Vec<_>>()),
         "init_e_t_m": stats(&inits.iter().map(|e| e.e_t_m).collect::<Vec<_>>()),
@@ -373,18 +373,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "", "e_r(°)", "e_t(m)", "yaw", "pitch", "roll", "x", "y", "z"
     );
     for s in ["mean", "median"] {
-        println!(
-            "{:<7} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3} {:>7.3}",
-            s,
-            g("e_r_deg", s),
-            g("e_t_m", s),
-            a("yaw_deg", s),
-            a("pitch_deg", s),
-            a("roll_deg", s),
-            a("x_m", s),
-            a("y_m", s),
-            a("z_m", s)
-        );
+        let v: Vec<String> = AXES.iter().map(|(k, _)| format!("{:>7.3}", a(k, s))).collect();
+        println!("{s:<7} {:>7.3} {:>7.3} {}", g("e_r_deg", s), g("e_t_m", s), v.join(" "));
     }
     for row in ["bias", "kept"] {
         let v: Vec<String> =
