@@ -296,6 +296,13 @@ pub struct SbOptions {
     pub keep_fraction: f64,
     /// PE+SB*: the weight of L_eva' (squared; 1° counts as 0.1 m).
     pub prior_weight: f64,
+    /// PE+SB*: the share of that weight on SB*'s translation (1: METHOD §7's L_eva'; 0: a pull
+    /// on the rotation only).
+    pub prior_translation: f64,
+    /// PE+SB*: polish the estimator's rotation by MI and the edge score after it (off: the
+    /// polish sees neither L_CD nor L_eva' and, on synthetic kitti-right, pulled PE+SB* from
+    /// 0.571° to 0.922°; models/README "Session 22").
+    pub polish_estimate: bool,
     /// Passes over the window: each after the first runs the front stages again (DAR anchors
     /// the camera depth at the previous pass's result) and SB from that result. The default,
     /// 6 passes of 1 round, was measured against 1 pass of 3 rounds (models/README, session 19).
@@ -304,7 +311,15 @@ pub struct SbOptions {
 
 impl Default for SbOptions {
     fn default() -> Self {
-        Self { iterations: 1, translation: SbTranslation::Every, keep_fraction: 0.3, prior_weight: 1.0, passes: 6 }
+        Self {
+            iterations: 1,
+            translation: SbTranslation::Every,
+            keep_fraction: 0.3,
+            prior_weight: 1.0,
+            prior_translation: 1.0,
+            polish_estimate: false,
+            passes: 6,
+        }
     }
 }
 
@@ -410,8 +425,16 @@ pub fn calibrate_pe_sb_star(
     let start = if opts.coarse_search { crate::calibrate::coarse_rotation(source, frames, init)? } else { None };
     let sb_star = calibrate_sb(source, frames, start.as_ref().unwrap_or(init), depth, module, sb)?;
     let mut o = *opts;
+    // SB* replaced the coarse rotation search; its 6-DoF MI translation search stays (SB*'s
+    // translation is the start's, models/README "Session 22").
+    o.mi_translation = opts.coarse_search || opts.mi_translation;
     o.coarse_search = false;
-    o.pe.eva_prior = Some(crate::pose::EvaPrior { target: sb_star.estimate, weight: sb.prior_weight });
+    o.polish_estimate = sb.polish_estimate;
+    o.pe.eva_prior = Some(crate::pose::EvaPrior {
+        target: sb_star.estimate,
+        weight: sb.prior_weight,
+        translation_weight: sb.prior_weight * sb.prior_translation,
+    });
     let mut calibration = crate::calibrate::calibrate(source, frames, &sb_star.estimate, depth, &o, progress)?;
     // The report's start is the user's, not SB*'s (SB* is reported beside it).
     calibration.initial_camera_from_lidar = init.into();

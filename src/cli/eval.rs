@@ -7,7 +7,7 @@ use dstcalib::calibrate::{calibrate, CalibrateOptions};
 use dstcalib::geometry::{sample_perturbation, PerturbRange, Perturbation, Se3};
 use dstcalib::metrics::ExtrinsicError;
 use dstcalib::pose::Verdict;
-use dstcalib::sources::open_source;
+use dstcalib::sources::{open_source, Frame, Source, SourceError};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use serde_json::json;
@@ -94,6 +94,25 @@ pub struct EvalArgs {
     /// Damped retries of a rejected step in each frame's own refinement.
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().frame_attempts)]
     pub pe_frame_attempts: usize,
+    /// Weight of the pose estimator's forward Chamfer term (LiDAR points to their nearest
+    /// camera-cloud point; METHOD §7's α)
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().alpha)]
+    pub pe_alpha: f64,
+    /// Weight of its backward term (camera-cloud points to their nearest LiDAR point; β). The
+    /// camera sees surfaces the LiDAR does not (its shadows behind objects, above its top beam).
+    #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().beta)]
+    pub pe_beta: f64,
+    /// `--pathway pe`: the rotation polish after the estimator (MI, then the edge score, within
+    /// trust regions), with usable depth (with depth too poor for the estimator the polish is
+    /// the rotation and always runs). PE+SB* has its own, --sb-polish
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "BOOL")]
+    pub polish: bool,
+    /// Diagnostic, synthetic recordings only: drop the LiDAR points the camera cannot see (behind
+    /// the surface its exact depth shows at the reference; the LiDAR sits elsewhere and sees
+    /// past occlusion edges). Measures the see-through points' share of an error; no real
+    /// recording can do this.
+    #[arg(long)]
+    pub oracle_visible: bool,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -161,6 +180,25 @@ fn stats(v: &[f64]) -> serde_json::Value {
     json!({"mean": mean, "median": median})
 }
 
+/// A synthetic recording whose LiDAR points hidden from the camera are dropped (`--oracle-visible`).
+struct VisibleOnly(Box<dyn Source>);
+
+impl Source for VisibleOnly {
+    fn describe(&self) -> String {
+        format!("{} (LiDAR points hidden from the camera dropped)", self.0.describe())
+    }
+    fn len(&self) -> usize {
+        self.0.len()
+    }
+    fn frame(&self, index: usize) -> Result<Frame, SourceError> {
+        let mut f = self.0.frame(index)?;
+        if let (Some(truth), Some(r)) = (&f.synthetic, &f.reference) {
+            truth.drop_hidden_from_camera(&mut f.points, &f.camera, &r.camera_from_lidar);
+        }
+        Ok(f)
+    }
+}
+
 pub fn run(args: &EvalArgs) -> Result<()> {
     let mut module = args.sb.module_for(&args.pathway, &["pe", "sb", "sb-star", "pe-sb-star"])?;
     let sb_opts = args.sb.options(&args.pathway);
@@ -180,6 +218,16 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let range = PerturbRange::parse(&args.init_range).map_err(anyhow::Error::msg).context("--init-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
+    let source: Box<dyn Source> = if args.oracle_visible {
+        if source.frame(0)?.synthetic.is_none() {
+            bail!(
+                "--oracle-visible needs the synthetic truth (a synth: source or a folder written by `dstcalib synth`)"
+            );
+        }
+        Box::new(VisibleOnly(source))
+    } else {
+        source
+    };
     let reference = source
         .frame(0)?
         .reference
@@ -218,6 +266,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     opts.pe.loss_tolerance = args.pe_loss_tolerance;
     opts.pe.frame_iterations = args.pe_frame_iterations;
     opts.pe.frame_attempts = args.pe_frame_attempts;
+    opts.pe.alpha = args.pe_alpha;
+    opts.pe.beta = args.pe_beta;
+    opts.polish_estimate = args.polish;
     opts.pe.step_tolerance = args.pe_tolerance;
     let bar = ProgressBar::new(args.trials as u64);
     bar.set_style(
@@ -341,6 +392,10 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "second_draw": args.double.then_some(args.second_draw.as_str()),
         "window": frames.len(),
         "frame_stride": args.frame_stride,
+        "polish": args.polish,
+        "pe_alpha": args.pe_alpha,
+        "pe_beta": args.pe_beta,
+        "oracle_visible": args.oracle_visible,
         "e_r_deg": stats(&col(|e| e.e_r_deg)),
         "e_t_m": stats(&col(|e| e.e_t_m)),
         "per_axis": AXES

@@ -163,6 +163,14 @@ pub struct SbArgs {
     /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
     #[arg(long, default_value_t = 1.0)]
     pub sb_prior: f64,
+    /// PE+SB*: the share of that weight on SB*'s translation (1: METHOD §7's L_eva'; 0: the
+    /// prior pulls on the rotation only and the estimator's translation is its own)
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
+    pub sb_prior_translation: f64,
+    /// PE+SB*: polish the estimator's rotation by MI then the edge score (off by default: the
+    /// polish sees neither L_CD nor L_eva'; models/README, session 22)
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().polish_estimate, action = clap::ArgAction::Set, value_name = "BOOL")]
+    pub sb_polish: bool,
     /// Passes of SB over the window: each after the first refines the camera depth (DAR) at the
     /// previous pass's result and runs SB from there (SB*: from the previous average). Default
     /// 6 passes of one round for SB* (models/README, session 19: SB* on kitti-right 0.730° ->
@@ -217,6 +225,8 @@ impl SbArgs {
             "sb_translation": module.map(|_| o.translation),
             "sb_keep": module.map(|_| o.keep_fraction),
             "sb_prior": module.map(|_| o.prior_weight),
+            "sb_prior_translation": module.map(|_| o.prior_translation),
+            "sb_polish": module.map(|_| o.polish_estimate),
             "sb_passes": module.map(|_| o.passes),
         })
     }
@@ -236,6 +246,8 @@ impl SbArgs {
             translation: self.sb_translation,
             keep_fraction: self.sb_keep,
             prior_weight: self.sb_prior,
+            prior_translation: self.sb_prior_translation,
+            polish_estimate: self.sb_polish,
             passes,
         }
     }

@@ -30,6 +30,39 @@ impl SyntheticTruth {
         map.remap_nearest(&self.object_id, SKY_ID, &mut object_id);
         SyntheticTruth { width: self.width, height: self.height, depth_m, object_id }
     }
+
+    /// Drops the LiDAR points the camera cannot see: those that land in the image at
+    /// `camera_from_lidar` (the reference) behind the surface the camera sees there, by more
+    /// than 0.3 m or 3 % of their depth. The LiDAR sits elsewhere than the camera, so near an
+    /// occlusion edge it returns points the camera sees through (a parallax that has a side:
+    /// the side of the mount's offset). `camera` is the grid of `self` (the frame's own
+    /// camera, with its distortion). Points off the image or on sky are kept. An oracle for
+    /// diagnostics (`eval --oracle-visible`): real recordings have no truth to ask. Returns how
+    /// many points were dropped.
+    pub fn drop_hidden_from_camera(
+        &self,
+        points: &mut Vec<ipc_schemas::PointXYZI>,
+        camera: &PinholeCamera,
+        camera_from_lidar: &Se3,
+    ) -> usize {
+        let before = points.len();
+        let (w, h) = (self.width as f64, self.height as f64);
+        points.retain(|p| {
+            let c = camera_from_lidar.transform_point(&nalgebra::Vector3::new(
+                f64::from(p.x),
+                f64::from(p.y),
+                f64::from(p.z),
+            ));
+            // Pixel centres at integer coordinates: the nearest pixel is floor(u + 0.5).
+            let Some((u, v)) = camera.project([c.x, c.y, c.z]).map(|(u, v)| (u + 0.5, v + 0.5)) else { return true };
+            if !(u >= 0.0 && v >= 0.0 && u < w && v < h) {
+                return true;
+            }
+            let seen = f64::from(self.depth_m[v as usize * self.width as usize + u as usize]);
+            seen <= 0.0 || c.z <= seen + (0.03 * c.z).max(0.3)
+        });
+        before - points.len()
+    }
 }
 
 fn hash3(x: i32, y: i32, z: i32) -> f32 {
@@ -214,5 +247,38 @@ pub fn render(
                 buf[i * 3 + k] = gamma[(rgb[k].clamp(0.0, 1.0) * 1024.0) as usize];
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_schemas::PointXYZI;
+
+    /// A wall the camera sees at 10 m: a LiDAR point on it and one in front of it stay, one 2 m
+    /// behind it (seen past an edge by a LiDAR elsewhere) goes, and points off the image, on
+    /// sky or behind the camera stay (bugs caught: the test the wrong way round, a tolerance
+    /// so wide nothing goes, rows and columns swapped in the lookup).
+    #[test]
+    fn points_behind_the_seen_surface_are_dropped() {
+        let camera = PinholeCamera::new(4, 2, 2.0, 2.0, 1.5, 0.5);
+        // Column 3 of the top row is sky; the rest a wall at 10 m.
+        let mut depth_m = vec![10.0f32; 8];
+        depth_m[3] = 0.0;
+        let truth = SyntheticTruth { width: 4, height: 2, depth_m, object_id: vec![1; 8] };
+        // LiDAR frame = camera frame here; pixel (u, v) at depth z is ((u - 1.5) z / 2, (v - 0.5) z / 2, z).
+        let at = |u: f32, v: f32, z: f32| PointXYZI::new((u - 1.5) * z / 2.0, (v - 0.5) * z / 2.0, z, 0.5);
+        let mut points = vec![
+            at(0.0, 0.0, 10.1), // on the wall (within 0.3 m)
+            at(1.0, 1.0, 6.0),  // in front of it
+            at(2.0, 1.0, 12.0), // behind it: hidden
+            at(3.0, 0.0, 30.0), // on sky: kept
+            at(9.0, 0.0, 12.0), // off the image: kept
+            PointXYZI::new(0.0, 0.0, -5.0, 0.5),
+        ];
+        let dropped = truth.drop_hidden_from_camera(&mut points, &camera, &Se3::identity());
+        assert_eq!(dropped, 1);
+        assert_eq!(points.len(), 5);
+        assert!(points.iter().all(|p| p.z != 12.0 || p.x > 5.0), "the hidden point went, the off-image one stayed");
     }
 }

@@ -87,13 +87,15 @@ pub struct PeConfig {
     pub eva_prior: Option<EvaPrior>,
 }
 
-/// The evaluation module's estimate as a prior of the pose estimator: weight * ((a |ω|)² +
-/// |t - t_eva|²) with ω = log(R R_evaᵀ) in degrees and a = 0.1 (1° ~ 0.1 m), METHOD §7's L_eva'
-/// squared so Gauss-Newton sees it (the paper's is the plain norms).
+/// The evaluation module's estimate as a prior of the pose estimator: weight (a |ω|)² +
+/// translation_weight |t - t_eva|² with ω = log(R R_evaᵀ) in degrees and a = 0.1 (1° ~ 0.1 m),
+/// METHOD §7's L_eva' squared so Gauss-Newton sees it (the paper's is the plain norms, one
+/// weight for both: translation_weight = weight).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EvaPrior {
     pub target: Se3,
     pub weight: f64,
+    pub translation_weight: f64,
 }
 
 /// Metres per radian of the L_eva' prior: a = 0.1 per degree.
@@ -103,14 +105,14 @@ impl EvaPrior {
     /// The prior's loss at `t`.
     pub fn loss(&self, t: &Se3) -> f64 {
         let w = (t.rotation() * self.target.rotation().inverse()).scaled_axis();
-        self.weight
-            * ((EVA_M_PER_RAD * w.norm()).powi(2) + (t.translation() - self.target.translation()).norm_squared())
+        self.weight * (EVA_M_PER_RAD * w.norm()).powi(2)
+            + self.translation_weight * (t.translation() - self.target.translation()).norm_squared()
     }
 
     /// Its Gauss-Newton terms at `t` under a left update (v, ω): the translation part as
     /// [`translation_prior_terms`], the rotation residual log(exp(ω) R R_evaᵀ) ≈ r0 + ω.
     fn terms(&self, t: &Se3) -> (Matrix6<f64>, Vector6<f64>) {
-        let (mut h, mut g) = translation_prior_terms(t, &self.target.translation(), self.weight);
+        let (mut h, mut g) = translation_prior_terms(t, &self.target.translation(), self.translation_weight);
         let r0 = (t.rotation() * self.target.rotation().inverse()).scaled_axis();
         let k = self.weight * EVA_M_PER_RAD * EVA_M_PER_RAD;
         for i in 0..3 {

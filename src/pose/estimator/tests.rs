@@ -190,16 +190,28 @@ fn eva_prior_terms_match_the_numeric_gradient() {
         Perturbation { yaw_deg: 1.0, pitch_deg: -2.0, roll_deg: 0.5, translation_m: [0.1, -0.2, 0.3] }.to_se3();
     let t = Perturbation { yaw_deg: -1.5, pitch_deg: 0.7, roll_deg: 2.0, translation_m: [-0.3, 0.1, 0.2] }.to_se3()
         * target;
-    let p = EvaPrior { target, weight: 0.7 };
-    let (h, g) = p.terms(&t);
-    let eps = 1e-6;
-    for k in 0..6 {
-        let mut xi = Vector6::zeros();
-        xi[k] = eps;
-        let numeric = (p.loss(&apply_left(&xi, &t)) - p.loss(&apply_left(&(-xi), &t))) / (2.0 * eps);
-        // The loss is weight * |r|² and g = weight * Jᵀ r: the gradient is 2g.
-        assert!((numeric - 2.0 * g[k]).abs() < 1e-3 * numeric.abs().max(1e-3), "axis {k}: {numeric} vs {}", 2.0 * g[k]);
+    for p in [
+        EvaPrior { target, weight: 0.7, translation_weight: 0.7 },
+        EvaPrior { target, weight: 0.7, translation_weight: 0.2 },
+    ] {
+        let (h, g) = p.terms(&t);
+        let eps = 1e-6;
+        for k in 0..6 {
+            let mut xi = Vector6::zeros();
+            xi[k] = eps;
+            let numeric = (p.loss(&apply_left(&xi, &t)) - p.loss(&apply_left(&(-xi), &t))) / (2.0 * eps);
+            // The loss is weight * |r|² and g = weight * Jᵀ r: the gradient is 2g.
+            assert!(
+                (numeric - 2.0 * g[k]).abs() < 1e-3 * numeric.abs().max(1e-3),
+                "axis {k}: {numeric} vs {}",
+                2.0 * g[k]
+            );
+        }
+        assert!(h.symmetric_eigenvalues().min() > 0.0);
+        assert!(p.loss(&target) < 1e-20);
     }
-    assert!(h.symmetric_eigenvalues().min() > 0.0);
-    assert!(p.loss(&target) < 1e-20);
+    // A prior on the rotation only: moving the translation alone costs nothing.
+    let rot_only = EvaPrior { target, weight: 0.7, translation_weight: 0.0 };
+    let moved = Se3::from_parts(target.rotation(), target.translation() + Vector3::new(0.3, -0.2, 0.1));
+    assert!(rot_only.loss(&moved) < 1e-20 && rot_only.terms(&moved).1.norm() < 1e-12);
 }

@@ -51,6 +51,9 @@ pub struct WindowConfig {
     pub translation_check_margin: f64,
     /// Polish the rotation by MI then the edge score after the estimator (see `solve`).
     pub polish: bool,
+    /// With usable depth, the polish after the Chamfer estimate too (`polish` on). Off for
+    /// PE+SB*, whose estimate balances L_CD against L_eva' (the polish sees neither).
+    pub polish_estimate: bool,
     /// Large-error runs (`--coarse`): a 6-DoF MI search from the estimate proposes a second
     /// translation next to the Chamfer estimator's; the edge vote decides between them. With
     /// the translation 0.3-0.6 m off and kept, the rotation that fits best is off by ~1° with
@@ -451,7 +454,7 @@ impl AverageStage {
                 false
             };
             let estimated_final = if translation_updated { estimated } else { rotation_only };
-            final_se3 = if opts.polish && averaged.is_some() {
+            final_se3 = if opts.polish && opts.polish_estimate && averaged.is_some() {
                 let polished = polish(even, &estimated_final);
                 if translation_updated {
                     polished
