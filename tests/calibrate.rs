@@ -81,6 +81,14 @@ fn calibrate_runs_the_learned_pathways() {
         assert_eq!((r["sb_passes"].as_u64(), r["sb_iterations"].as_u64()), passes_rounds, "{pathway}");
         assert!(r["sb_refiner"].is_null(), "{pathway}");
         assert_eq!(r["sb_prior"].as_f64(), Some(1.0), "{pathway}");
+        // PE+SB* publishes the estimator's balance of L_CD and L_eva' unpolished, L_eva' on
+        // rotation and translation (bug caught: the polish after it, which pulled PE+SB* on
+        // synthetic kitti-right from 0.527° to 0.922°, back on by default).
+        assert_eq!(
+            (r["sb_polish"].as_bool(), r["sb_prior_translation"].as_f64()),
+            (Some(false), Some(1.0)),
+            "{pathway}"
+        );
         assert_eq!(r["sb_star"]["per_frame"].as_array().unwrap().len(), 4, "{pathway}");
         assert!(r["sb_star"]["error_vs_reference"]["e_r_deg"].as_f64().unwrap().is_finite());
         assert!(!r["verdict"].is_null() && r["reason"].as_str().is_some_and(|s| !s.is_empty()));
