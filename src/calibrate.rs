@@ -33,12 +33,10 @@ pub struct CalibrateOptions {
     pub limits: VerdictLimits,
     /// The edge score must rise by more than this for a moved camera centre to be published.
     pub translation_check_margin: f64,
-    /// Polish the rotation by MI then the edge score after the pose estimator; with depth too
-    /// poor for the estimator the polish is the whole rotation (see `AverageStage::solve`).
+    /// Polish the pose estimator's rotation by MI then the edge score (`WindowConfig::polish`;
+    /// PE+SB* turns it off). With depth too poor for the estimator the polish is the whole
+    /// rotation and runs either way.
     pub polish: bool,
-    /// The polish after a Chamfer estimate (with usable depth). PE+SB* turns it off: the polish
-    /// does not see L_eva' and pulls the result off the balance of the two pathways.
-    pub polish_estimate: bool,
     /// A 6-DoF MI search proposes a translation next to the estimator's (on with
     /// `coarse_search`; PE+SB* keeps it when its SB* replaces the coarse rotation search).
     pub mi_translation: bool,
@@ -55,7 +53,6 @@ impl Default for CalibrateOptions {
             limits: VerdictLimits::default(),
             translation_check_margin: 0.0005,
             polish: true,
-            polish_estimate: true,
             mi_translation: false,
         }
     }
@@ -137,7 +134,6 @@ impl CalibrateOptions {
             limits: self.limits,
             translation_check_margin: self.translation_check_margin,
             polish: self.polish,
-            polish_estimate: self.polish_estimate,
             mi_translation: self.coarse_search || self.mi_translation,
             confirm_translation: false,
         }

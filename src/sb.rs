@@ -260,7 +260,7 @@ pub struct SbReport {
 }
 
 /// Which of SB's rounds per frame may move the translation; the others correct the rotation
-/// only. Each round adds the translation head's bias once (models/README, session 16: ~0.02 m
+/// only. Each round adds the translation head's bias once (models/EXPERIMENTS.md, session 16: ~0.02 m
 /// of y per round on kitti-right), so fewer translating rounds can be more accurate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -301,11 +301,11 @@ pub struct SbOptions {
     pub prior_translation: f64,
     /// PE+SB*: polish the estimator's rotation by MI and the edge score after it (off: the
     /// polish sees neither L_CD nor L_eva' and, on synthetic kitti-right, pulled PE+SB* from
-    /// 0.571° to 0.922°; models/README "Session 22").
-    pub polish_estimate: bool,
+    /// 0.571° to 0.922°; models/EXPERIMENTS.md "Session 22").
+    pub polish: bool,
     /// Passes over the window: each after the first runs the front stages again (DAR anchors
     /// the camera depth at the previous pass's result) and SB from that result. The default,
-    /// 6 passes of 1 round, was measured against 1 pass of 3 rounds (models/README, session 19).
+    /// 6 passes of 1 round, was measured against 1 pass of 3 rounds (models/EXPERIMENTS.md, session 19).
     pub passes: usize,
 }
 
@@ -317,7 +317,7 @@ impl Default for SbOptions {
             keep_fraction: 0.3,
             prior_weight: 1.0,
             prior_translation: 1.0,
-            polish_estimate: false,
+            polish: false,
             passes: 6,
         }
     }
@@ -426,10 +426,10 @@ pub fn calibrate_pe_sb_star(
     let sb_star = calibrate_sb(source, frames, start.as_ref().unwrap_or(init), depth, module, sb)?;
     let mut o = *opts;
     // SB* replaced the coarse rotation search; its 6-DoF MI translation search stays (SB*'s
-    // translation is the start's, models/README "Session 22").
+    // translation is the start's, models/EXPERIMENTS.md "Session 22").
     o.mi_translation = opts.coarse_search || opts.mi_translation;
     o.coarse_search = false;
-    o.polish_estimate = sb.polish_estimate;
+    o.polish = sb.polish;
     o.pe.eva_prior = Some(crate::pose::EvaPrior {
         target: sb_star.estimate,
         weight: sb.prior_weight,

@@ -218,21 +218,15 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let range = PerturbRange::parse(&args.init_range).map_err(anyhow::Error::msg).context("--init-range")?;
     let source =
         open_source(&args.source, args.camera.as_deref()).with_context(|| format!("opening {}", args.source))?;
-    let source: Box<dyn Source> = if args.oracle_visible {
-        if source.frame(0)?.synthetic.is_none() {
-            bail!(
-                "--oracle-visible needs the synthetic truth (a synth: source or a folder written by `dstcalib synth`)"
-            );
-        }
-        Box::new(VisibleOnly(source))
-    } else {
-        source
-    };
-    let reference = source
-        .frame(0)?
-        .reference
-        .map(|r| r.camera_from_lidar)
-        .context("eval needs a recording with a reference extrinsic")?;
+    // Frame 0 once (a synthetic one is rendered on load): its reference, and its truth for
+    // --oracle-visible (dropping points leaves the reference as it is).
+    let first = source.frame(0)?;
+    if args.oracle_visible && first.synthetic.is_none() {
+        bail!("--oracle-visible needs the synthetic truth (a synth: source or a folder written by `dstcalib synth`)");
+    }
+    let source: Box<dyn Source> = if args.oracle_visible { Box::new(VisibleOnly(source)) } else { source };
+    let reference =
+        first.reference.map(|r| r.camera_from_lidar).context("eval needs a recording with a reference extrinsic")?;
     let csv = args.perturbations.as_deref().map(read_csv).transpose()?;
     if let Some(rows) = &csv {
         if rows.len() < args.trials {
@@ -268,7 +262,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     opts.pe.frame_attempts = args.pe_frame_attempts;
     opts.pe.alpha = args.pe_alpha;
     opts.pe.beta = args.pe_beta;
-    opts.polish_estimate = args.polish;
+    opts.polish = args.polish;
     opts.pe.step_tolerance = args.pe_tolerance;
     let bar = ProgressBar::new(args.trials as u64);
     bar.set_style(

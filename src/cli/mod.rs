@@ -168,12 +168,12 @@ pub struct SbArgs {
     #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
     pub sb_prior_translation: f64,
     /// PE+SB*: polish the estimator's rotation by MI then the edge score (off by default: the
-    /// polish sees neither L_CD nor L_eva'; models/README, session 22)
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().polish_estimate, action = clap::ArgAction::Set, value_name = "BOOL")]
+    /// polish sees neither L_CD nor L_eva'; models/EXPERIMENTS.md, session 22)
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().polish, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub sb_polish: bool,
     /// Passes of SB over the window: each after the first refines the camera depth (DAR) at the
     /// previous pass's result and runs SB from there (SB*: from the previous average). Default
-    /// 6 passes of one round for SB* (models/README, session 19: SB* on kitti-right 0.730° ->
+    /// 6 passes of one round for SB* (models/EXPERIMENTS.md, session 19: SB* on kitti-right 0.730° ->
     /// 0.471° against 1 pass of 3 rounds); 1 pass for `eval --pathway sb` (one frame gains
     /// nothing from passes: 0.840° with 1, 0.895° with 4) and for PE+SB*, with 3 rounds (on
     /// the real KITTI frames 6 x 1 pulled the estimator to 1.650° against 0.890°).
@@ -226,7 +226,7 @@ impl SbArgs {
             "sb_keep": module.map(|_| o.keep_fraction),
             "sb_prior": module.map(|_| o.prior_weight),
             "sb_prior_translation": module.map(|_| o.prior_translation),
-            "sb_polish": module.map(|_| o.polish_estimate),
+            "sb_polish": module.map(|_| o.polish),
             "sb_passes": module.map(|_| o.passes),
         })
     }
@@ -247,7 +247,7 @@ impl SbArgs {
             keep_fraction: self.sb_keep,
             prior_weight: self.sb_prior,
             prior_translation: self.sb_prior_translation,
-            polish_estimate: self.sb_polish,
+            polish: self.sb_polish,
             passes,
         }
     }

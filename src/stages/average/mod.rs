@@ -49,11 +49,10 @@ pub struct WindowConfig {
     pub limits: VerdictLimits,
     /// The edge score must rise by more than this for a moved camera centre to be published.
     pub translation_check_margin: f64,
-    /// Polish the rotation by MI then the edge score after the estimator (see `solve`).
+    /// Polish the Chamfer estimate's rotation by MI then the edge score (see `solve`). Off for
+    /// PE+SB*, whose estimate balances L_CD against L_eva' (the polish sees neither). With depth
+    /// too poor for the estimator the polish is the whole rotation and runs either way.
     pub polish: bool,
-    /// With usable depth, the polish after the Chamfer estimate too (`polish` on). Off for
-    /// PE+SB*, whose estimate balances L_CD against L_eva' (the polish sees neither).
-    pub polish_estimate: bool,
     /// Large-error runs (`--coarse`): a 6-DoF MI search from the estimate proposes a second
     /// translation next to the Chamfer estimator's; the edge vote decides between them. With
     /// the translation 0.3-0.6 m off and kept, the rotation that fits best is off by ~1° with
@@ -243,7 +242,7 @@ impl AverageStage {
         let (pe_frames, checks): (Vec<PeFrame>, Vec<CheckFrame>) = frames.into_iter().unzip();
         let depth_abs_rel = median(std::mem::take(&mut collected.qualities));
         let depth_poor = depth_abs_rel.is_nan() || depth_abs_rel > opts.limits.max_depth_abs_rel;
-        let checks_only = opts.polish && depth_poor && checks.len() >= 4;
+        let checks_only = depth_poor && checks.len() >= 4;
         let polish = |frames: &[CheckFrame], from: &Se3| {
             let mi = refine_rotation_bounded(frames, from, mutual_information, 0.5, 0.05, POLISH_MI_DEG);
             refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, POLISH_EDGE_DEG)
@@ -454,7 +453,7 @@ impl AverageStage {
                 false
             };
             let estimated_final = if translation_updated { estimated } else { rotation_only };
-            final_se3 = if opts.polish && opts.polish_estimate && averaged.is_some() {
+            final_se3 = if opts.polish && averaged.is_some() {
                 let polished = polish(even, &estimated_final);
                 if translation_updated {
                     polished
