@@ -266,26 +266,44 @@ pub fn calibrate(
     }
     let mut report = avg.solve();
     if let Some(mut c) = coarse {
-        // The report speaks of the user's initial guess; the window's checks compared the
-        // result with the search's. The result must also beat the user's guess on the
-        // search's frames, or it is not published.
-        c.edge_score_final = edge_score(&c.frames, &report.final_se3).unwrap_or(f64::NAN);
-        report.initial_camera_from_lidar = init.into();
-        report.initial_error_vs_reference = avg.reference.map(|r| crate::metrics::extrinsic_error(init, &r));
-        // An initial guess the score cannot see (no edge point in view) is beaten by any
-        // result it can.
-        let lowered = !c.edge_score_final.is_finite()
-            || (c.edge_score_initial.is_finite() && c.edge_score_final <= c.edge_score_initial);
-        if report.verdict == Verdict::Converged && lowered {
-            report.verdict = Verdict::FailedIndependentCheck;
-            report.reason = format!(
-                "the result lowers the edge-alignment score against the initial guess ({:.4} -> {:.4}) on the coarse search's frames",
-                c.edge_score_initial, c.edge_score_final
-            );
-        }
+        // The window's checks compared the result with the search's rotation.
+        c.edge_score_final = hold_to_initial_guess(&mut report, &c.frames, init, c.edge_score_initial, avg.reference);
         report.coarse_search = Some(c.summary());
     }
     Ok(report)
+}
+
+/// For a window that started somewhere other than the user's initial guess `init` (the coarse
+/// search's rotation, SB*'s estimate): the report speaks of `init`, and a converged result
+/// must also beat `init` on the edge score over `checks` (`init_score` there), or it is not
+/// published. The window's own checks only compared the result with where it started, which
+/// may itself be far off. Returns the result's edge score on `checks`.
+pub fn hold_to_initial_guess(
+    report: &mut CalibrationReport,
+    checks: &[CheckFrame],
+    init: &Se3,
+    init_score: f64,
+    reference: Option<Se3>,
+) -> f64 {
+    let final_score = edge_score(checks, &report.final_se3).unwrap_or(f64::NAN);
+    report.initial_camera_from_lidar = init.into();
+    report.initial_error_vs_reference = reference.map(|r| crate::metrics::extrinsic_error(init, &r));
+    if report.verdict == Verdict::Converged && !beats_initial(init_score, final_score) {
+        report.verdict = Verdict::FailedIndependentCheck;
+        report.reason = format!(
+            "the result lowers the edge-alignment score against the initial guess ({init_score:.4} -> {final_score:.4}) \
+             on {} frames spread over the window: not published",
+            checks.len()
+        );
+    }
+    final_score
+}
+
+/// Whether a result scoring `final_score` on the edge score beats an initial guess scoring
+/// `init_score`. A result the score cannot see (NaN: no edge point in view) beats nothing; an
+/// initial guess it cannot see is beaten by any result it can.
+fn beats_initial(init_score: f64, final_score: f64) -> bool {
+    final_score.is_finite() && !(init_score.is_finite() && final_score <= init_score)
 }
 
 /// The coarse rotation search alone (what `--coarse` runs before the depth stages): the
@@ -396,4 +414,22 @@ fn coarse_search(
         search,
         seconds: t.elapsed().as_secs_f64(),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::beats_initial;
+
+    /// Catches a result published against an initial guess it does not beat (PE+SB* once
+    /// published a 26° result whose window had only been compared with SB*'s estimate), and a
+    /// result the edge score cannot see being taken as better.
+    #[test]
+    fn a_result_must_score_above_the_initial_guess() {
+        assert!(beats_initial(0.049, 0.050));
+        assert!(!beats_initial(0.049, 0.046), "lower than the initial guess");
+        assert!(!beats_initial(0.049, 0.049), "no better than the initial guess");
+        assert!(!beats_initial(0.049, f64::NAN), "the result cannot be scored");
+        assert!(beats_initial(f64::NAN, 0.01), "the initial guess cannot be scored");
+        assert!(!beats_initial(f64::NAN, f64::NAN));
+    }
 }

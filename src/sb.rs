@@ -307,6 +307,10 @@ pub struct SbOptions {
     /// the camera depth at the previous pass's result) and SB from that result. The default,
     /// 6 passes of 1 round, was measured against 1 pass of 3 rounds (models/EXPERIMENTS.md, session 19).
     pub passes: usize,
+    /// PE+SB*: SB* starts at the pose estimator's result from the user's guess (with the coarse
+    /// search when asked) instead of at the coarse search's rotation or the guess itself: the
+    /// estimator corrects the translation SB* does not learn (models/EXPERIMENTS.md, session 23).
+    pub pe_first: bool,
 }
 
 impl Default for SbOptions {
@@ -319,6 +323,7 @@ impl Default for SbOptions {
             prior_translation: 1.0,
             polish: false,
             passes: 6,
+            pe_first: false,
         }
     }
 }
@@ -422,7 +427,15 @@ pub fn calibrate_pe_sb_star(
 ) -> anyhow::Result<PeSbStarReport> {
     // Large initial errors: SB is trained within [±5°, ±0.5 m] of the truth, so the coarse
     // rotation search runs first and SB* starts from its result.
-    let start = if opts.coarse_search { crate::calibrate::coarse_rotation(source, frames, init)? } else { None };
+    let start = if sb.pe_first {
+        // The estimator's result whatever its verdict: only a start for SB*, whose result the
+        // verdict below holds to the user's guess.
+        Some(crate::calibrate::calibrate(source, frames, init, depth, opts, |_| {})?.final_se3)
+    } else if opts.coarse_search {
+        crate::calibrate::coarse_rotation(source, frames, init)?
+    } else {
+        None
+    };
     let sb_star = calibrate_sb(source, frames, start.as_ref().unwrap_or(init), depth, module, sb)?;
     let mut o = *opts;
     // SB* replaced the coarse rotation search; its 6-DoF MI translation search stays (SB*'s
@@ -436,8 +449,9 @@ pub fn calibrate_pe_sb_star(
         translation_weight: sb.prior_weight * sb.prior_translation,
     });
     let mut calibration = crate::calibrate::calibrate(source, frames, &sb_star.estimate, depth, &o, progress)?;
-    // The report's start is the user's, not SB*'s (SB* is reported beside it).
-    calibration.initial_camera_from_lidar = init.into();
-    calibration.initial_error_vs_reference = sb_star.reference.map(|r| crate::metrics::extrinsic_error(init, &r));
+    // The window started at SB*'s estimate, which the coarse search or SB* may have sent the
+    // wrong way: the result must beat the user's guess (SB* is reported beside it).
+    let init_score = crate::pose::edge_score(&sb_star.checks, init).unwrap_or(f64::NAN);
+    crate::calibrate::hold_to_initial_guess(&mut calibration, &sb_star.checks, init, init_score, sb_star.reference);
     Ok(PeSbStarReport { sb_star, calibration })
 }

@@ -179,6 +179,10 @@ pub struct SbArgs {
     /// the real KITTI frames 6 x 1 pulled the estimator to 1.650° against 0.890°).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub sb_passes: Option<u64>,
+    /// PE+SB*: start SB* at the pose estimator's result (run first from the initial guess, with
+    /// `--coarse` when given) instead of at the coarse search's rotation.
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().pe_first, action = clap::ArgAction::Set, value_name = "BOOL")]
+    pub sb_pe_first: bool,
 }
 
 impl SbArgs {
@@ -228,6 +232,7 @@ impl SbArgs {
             "sb_prior_translation": module.map(|_| o.prior_translation),
             "sb_polish": module.map(|_| o.polish),
             "sb_passes": module.map(|_| o.passes),
+            "sb_pe_first": module.map(|_| o.pe_first),
         })
     }
 
@@ -249,6 +254,7 @@ impl SbArgs {
             prior_translation: self.sb_prior_translation,
             polish: self.sb_polish,
             passes,
+            pe_first: self.sb_pe_first,
         }
     }
 }
