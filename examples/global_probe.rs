@@ -85,6 +85,17 @@ fn main() {
             near.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
             grid(&found)
         );
+        let in_view = |t: &Se3| -> usize {
+            let mut out = Vec::new();
+            frames
+                .iter()
+                .map(|f| {
+                    dstcalib::pose::points_in_view(&f.points, t, &f.camera, f32::INFINITY, &mut out);
+                    out.len()
+                })
+                .sum()
+        };
+        println!("   points in view: reference rotation {}, found {}", in_view(&at_ref_rot), in_view(&found));
         println!("   start off by yaw {:+.1}° pitch {:+.1}° roll {:+.1}°", e0.yaw_deg, e0.pitch_deg, e0.roll_deg);
         println!("   found off by yaw {:+.1}° pitch {:+.1}° roll {:+.1}°", e.yaw_deg, e.pitch_deg, e.roll_deg);
         errs.push(e.e_r_deg);

@@ -40,6 +40,9 @@ pub struct CalibrateOptions {
     /// A 6-DoF MI search proposes a translation next to the estimator's (on with
     /// `coarse_search`; PE+SB* keeps it when its SB* replaces the coarse rotation search).
     pub mi_translation: bool,
+    /// What the independent check holds the result against (`WindowConfig::check_against`;
+    /// None: the window's start).
+    pub check_against: Option<Se3>,
 }
 
 impl Default for CalibrateOptions {
@@ -54,6 +57,7 @@ impl Default for CalibrateOptions {
             translation_check_margin: 0.0005,
             polish: true,
             mi_translation: false,
+            check_against: None,
         }
     }
 }
@@ -136,6 +140,7 @@ impl CalibrateOptions {
             polish: self.polish,
             mi_translation: self.coarse_search || self.mi_translation,
             confirm_translation: false,
+            check_against: self.check_against,
         }
     }
 }
@@ -357,6 +362,8 @@ pub struct CoarseSearchReport {
     pub edge_score_found: f64,
     pub edge_score_final: f64,
     pub seconds: f64,
+    #[serde(skip)]
+    pub found_se3: Se3,
 }
 
 impl CoarseRun {
@@ -373,6 +380,7 @@ impl CoarseRun {
             edge_score_found: self.edge_score_found,
             edge_score_final: self.edge_score_final,
             seconds: self.seconds,
+            found_se3: self.found,
         }
     }
 }

@@ -309,7 +309,9 @@ pub struct SbOptions {
     pub passes: usize,
     /// PE+SB*: SB* starts at the pose estimator's result from the user's guess (with the coarse
     /// search when asked) instead of at the coarse search's rotation or the guess itself: the
-    /// estimator corrects the translation SB* does not learn (models/EXPERIMENTS.md, session 23).
+    /// estimator corrects the translation SB* does not learn to. The default since session 23
+    /// (models/EXPERIMENTS.md: from 2*[±30°, ±0.5 m], kitti-right 0.527° / 0.227 m -> 0.281° /
+    /// 0.139 m, nuScenes-front 0.683° / 0.253 m -> 0.269° / 0.109 m).
     pub pe_first: bool,
 }
 
@@ -323,7 +325,7 @@ impl Default for SbOptions {
             prior_translation: 1.0,
             polish: false,
             passes: 6,
-            pe_first: false,
+            pe_first: true,
         }
     }
 }
@@ -425,33 +427,46 @@ pub fn calibrate_pe_sb_star(
     opts: &crate::calibrate::CalibrateOptions,
     progress: impl FnMut(usize),
 ) -> anyhow::Result<PeSbStarReport> {
-    // Large initial errors: SB is trained within [±5°, ±0.5 m] of the truth, so the coarse
-    // rotation search runs first and SB* starts from its result.
-    let start = if sb.pe_first {
-        // The estimator's result whatever its verdict: only a start for SB*, whose result the
-        // verdict below holds to the user's guess.
-        Some(crate::calibrate::calibrate(source, frames, init, depth, opts, |_| {})?.final_se3)
-    } else if opts.coarse_search {
-        crate::calibrate::coarse_rotation(source, frames, init)?
-    } else {
-        None
+    // SB is trained within [±5°, ±0.5 m] of the truth. With `pe_first` the pose estimator runs
+    // first (after the coarse search, when asked) and SB* starts at its result; otherwise, for
+    // large errors, SB* starts at the coarse search's rotation.
+    let first =
+        if sb.pe_first { Some(crate::calibrate::calibrate(source, frames, init, depth, opts, |_| {})?) } else { None };
+    let start = match &first {
+        Some(pe) => Some(pe.final_se3),
+        None if opts.coarse_search => crate::calibrate::coarse_rotation(source, frames, init)?,
+        None => None,
     };
     let sb_star = calibrate_sb(source, frames, start.as_ref().unwrap_or(init), depth, module, sb)?;
+    // The second estimator window starts at SB*'s estimate, and L_eva' pulls towards it. With
+    // `pe_first`, SB*'s translation beat the first window's (synthetic kitti-right: 0.139 m
+    // against 0.161 m with the first window's translation kept; models/EXPERIMENTS.md,
+    // session 23).
+    let anchor = sb_star.estimate;
     let mut o = *opts;
     // SB* replaced the coarse rotation search; its 6-DoF MI translation search stays (SB*'s
     // translation is the start's, models/EXPERIMENTS.md "Session 22").
     o.mi_translation = opts.coarse_search || opts.mi_translation;
     o.coarse_search = false;
     o.polish = sb.polish;
+    // With `pe_first` the window's check holds the result to where the first window started
+    // (the coarse search's rotation, or the user's guess), not to the anchor: that sits near
+    // the first window's polished result, an optimum of the edge score itself, which a better
+    // result cannot beat (`WindowConfig::check_against`).
+    o.check_against = first.as_ref().map(|pe| pe.coarse_search.as_ref().map_or(*init, |c| c.found_se3));
     o.pe.eva_prior = Some(crate::pose::EvaPrior {
-        target: sb_star.estimate,
+        target: anchor,
         weight: sb.prior_weight,
         translation_weight: sb.prior_weight * sb.prior_translation,
     });
-    let mut calibration = crate::calibrate::calibrate(source, frames, &sb_star.estimate, depth, &o, progress)?;
-    // The window started at SB*'s estimate, which the coarse search or SB* may have sent the
+    let mut calibration = crate::calibrate::calibrate(source, frames, &anchor, depth, &o, progress)?;
+    // The window started at the anchor, which the coarse search or SB* may have sent the
     // wrong way: the result must beat the user's guess (SB* is reported beside it).
     let init_score = crate::pose::edge_score(&sb_star.checks, init).unwrap_or(f64::NAN);
     crate::calibrate::hold_to_initial_guess(&mut calibration, &sb_star.checks, init, init_score, sb_star.reference);
+    if !calibration.translation_updated {
+        // "Given" is the window's start, not the user's guess.
+        calibration.reason.push_str("; PE+SB*: the translation is SB*'s estimate");
+    }
     Ok(PeSbStarReport { sb_star, calibration })
 }

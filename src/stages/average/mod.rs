@@ -62,6 +62,12 @@ pub struct WindowConfig {
     /// next window's estimate, from the same starting point, also passes the vote and lands
     /// within [`TRANSLATION_CONFIRM_M`] of it. Off for a single window (`calibrate`).
     pub confirm_translation: bool,
+    /// The pose the independent check holds the result against (its edge score must rise
+    /// from there); None: the window's start. PE+SB* starts the window at SB*'s estimate, and
+    /// holds the result to where SB* started instead: the edge score's own optimum sits
+    /// ~0.3° off on synthetic rigs (the polish's bias), so a start already near it cannot be
+    /// beaten by a better result.
+    pub check_against: Option<Se3>,
 }
 
 impl WindowConfig {
@@ -248,6 +254,14 @@ impl AverageStage {
             refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, POLISH_EDGE_DEG)
         };
         let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
+        let against = opts.check_against.unwrap_or(init);
+        // The rotation the check compares with, turned about `t`'s camera centre: a check of
+        // the rotation alone, when the translation was decided elsewhere (the MI consensus, or
+        // the earlier window behind `check_against`, whose translation its own vote supported).
+        let against_about = |t: &Se3| {
+            let centre = -(t.rotation().inverse() * t.translation());
+            Se3::from_parts(against.rotation(), -(against.rotation() * centre))
+        };
         let split = checks.len() >= 4;
         // The window's even frames, then its odd ones: each half is a slice of the one window
         // (the polish fits one half, the verdict checks the other), and the whole is both.
@@ -273,7 +287,8 @@ impl AverageStage {
             let b = keep_t(&polish(odd, &init));
             let mut d = Spread::between(&a, &b);
             // Each half's result checked on the other half: the worse gain counts.
-            let gain = |fr: &[CheckFrame], t: &Se3| match (edge_score(fr, t), edge_score(fr, &init)) {
+            let base = |t: &Se3| if opts.check_against.is_some() { against_about(t) } else { against };
+            let gain = |fr: &[CheckFrame], t: &Se3| match (edge_score(fr, t), edge_score(fr, &base(t))) {
                 (Some(f), Some(i)) => f - i,
                 _ => f64::NEG_INFINITY,
             };
@@ -298,9 +313,9 @@ impl AverageStage {
             spread = d;
             translation_updated = false;
             frames_used = all.len();
-            edge_i = edge_score(all, &init).unwrap_or(f64::NAN);
+            edge_i = edge_score(all, &against).unwrap_or(f64::NAN);
             edge_f = edge_score(all, &final_se3).unwrap_or(f64::NAN);
-            mi_i = mutual_information(all, &init).unwrap_or(f64::NAN);
+            mi_i = mutual_information(all, &against).unwrap_or(f64::NAN);
             mi_f = mutual_information(all, &final_se3).unwrap_or(f64::NAN);
         } else {
             let start_pose = if opts.chamfer_grid && !pe_frames.is_empty() {
@@ -464,20 +479,21 @@ impl AverageStage {
                 estimated_final
             };
             spread = mi_spread.unwrap_or_else(|| averaged.as_ref().map(|a| a.spread).unwrap_or_default());
-            edge_i = edge_score(held_out, &init).unwrap_or(f64::NAN);
+            edge_i = edge_score(held_out, &against).unwrap_or(f64::NAN);
             edge_f = edge_score(held_out, &final_se3).unwrap_or(f64::NAN);
             // A translation from the MI consensus has passed MI on the held-out frames; the edge
             // score, too weakly sensitive to translation to vote on it (it preferred 0.2-0.4 m
-            // Chamfer translations to 2-cm MI ones), checks the rotation: the initial rotation about the new camera centre against the
-            // result.
-            let baseline = if consensus && translation_updated {
-                let centre = -(final_se3.rotation().inverse() * final_se3.translation());
-                edge_score(held_out, &Se3::from_parts(init.rotation(), -(init.rotation() * centre))).unwrap_or(f64::NAN)
+            // Chamfer translations to 2-cm MI ones), checks the rotation: the initial rotation
+            // about the new camera centre against the result. So with `check_against`, whose
+            // translation differs from the result's (PE+SB*: nuScenes-front results 0.07° off
+            // were refused against the coarse rotation at the user's translation).
+            let baseline = if (consensus && translation_updated) || opts.check_against.is_some() {
+                edge_score(held_out, &against_about(&final_se3)).unwrap_or(f64::NAN)
             } else {
                 edge_i
             };
             check_gain = if baseline.is_finite() && edge_f.is_finite() { edge_f - baseline } else { f64::NEG_INFINITY };
-            mi_i = mutual_information(held_out, &init).unwrap_or(f64::NAN);
+            mi_i = mutual_information(held_out, &against).unwrap_or(f64::NAN);
             mi_f = mutual_information(held_out, &final_se3).unwrap_or(f64::NAN);
             if averaged.is_none() {
                 frames_used = 0;
