@@ -311,7 +311,7 @@ pub struct SbOptions {
     /// search when asked) instead of at the coarse search's rotation or the guess itself: the
     /// estimator corrects the translation SB* does not learn to. The default since session 23
     /// (models/EXPERIMENTS.md: from 2*[±30°, ±0.5 m], kitti-right 0.527° / 0.227 m -> 0.281° /
-    /// 0.139 m, nuScenes-front 0.683° / 0.253 m -> 0.269° / 0.109 m).
+    /// 0.178 m).
     pub pe_first: bool,
 }
 
@@ -438,10 +438,9 @@ pub fn calibrate_pe_sb_star(
         None => None,
     };
     let sb_star = calibrate_sb(source, frames, start.as_ref().unwrap_or(init), depth, module, sb)?;
-    // The second estimator window starts at SB*'s estimate, and L_eva' pulls towards it. With
-    // `pe_first`, SB*'s translation beat the first window's (synthetic kitti-right: 0.139 m
-    // against 0.161 m with the first window's translation kept; models/EXPERIMENTS.md,
-    // session 23).
+    // The second estimator window starts at SB*'s estimate, and L_eva' pulls towards it (from
+    // the first window's translation instead, kitti-right came out 0.344° / 0.161 m against
+    // 0.281° / 0.139 m; models/EXPERIMENTS.md, session 23).
     let anchor = sb_star.estimate;
     let mut o = *opts;
     // SB* replaced the coarse rotation search; its 6-DoF MI translation search stays (SB*'s
@@ -460,13 +459,26 @@ pub fn calibrate_pe_sb_star(
         translation_weight: sb.prior_weight * sb.prior_translation,
     });
     let mut calibration = crate::calibrate::calibrate(source, frames, &anchor, depth, &o, progress)?;
+    if let (Some(pe), false) = (&first, calibration.translation_updated) {
+        // The second window kept its start's translation, SB*'s, which no check has seen (on
+        // real KITTI two results 0.6-5.7 cm worse than the user's were published so): the
+        // first window's goes out instead, the user's or one its edge vote supported.
+        let r = calibration.final_se3.rotation();
+        calibration.final_se3 = Se3::from_parts(r, pe.final_se3.translation());
+        calibration.camera_from_lidar = (&calibration.final_se3).into();
+        calibration.lidar_from_camera = (&calibration.final_se3.inverse()).into();
+        calibration.error_vs_reference =
+            sb_star.reference.map(|t| crate::metrics::extrinsic_error(&calibration.final_se3, &t));
+        if pe.translation_updated {
+            calibration.translation_updated = true;
+            calibration
+                .reason
+                .push_str("; the translation is the first pose-estimator window's, which its edge vote supported");
+        }
+    }
     // The window started at the anchor, which the coarse search or SB* may have sent the
     // wrong way: the result must beat the user's guess (SB* is reported beside it).
     let init_score = crate::pose::edge_score(&sb_star.checks, init).unwrap_or(f64::NAN);
     crate::calibrate::hold_to_initial_guess(&mut calibration, &sb_star.checks, init, init_score, sb_star.reference);
-    if !calibration.translation_updated {
-        // "Given" is the window's start, not the user's guess.
-        calibration.reason.push_str("; PE+SB*: the translation is SB*'s estimate");
-    }
     Ok(PeSbStarReport { sb_star, calibration })
 }

@@ -91,7 +91,7 @@ fn calibrate_runs_the_learned_pathways() {
         );
         // PE+SB* starts SB* at the pose estimator's result (bug caught: SB* started at the
         // coarse search's rotation with the user's translation, which it does not learn to
-        // correct: kitti-right 0.527° / 0.227 m against 0.281° / 0.139 m).
+        // correct: kitti-right 0.527° / 0.227 m against 0.281° / 0.178 m).
         assert_eq!(r["sb_pe_first"].as_bool(), Some(true), "{pathway}");
         assert_eq!(r["sb_star"]["per_frame"].as_array().unwrap().len(), 4, "{pathway}");
         assert!(r["sb_star"]["error_vs_reference"]["e_r_deg"].as_f64().unwrap().is_finite());
