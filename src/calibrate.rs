@@ -43,6 +43,9 @@ pub struct CalibrateOptions {
     /// What the independent check holds the result against (`WindowConfig::check_against`;
     /// None: the window's start).
     pub check_against: Option<Se3>,
+    /// The translation published when the window does not move it
+    /// (`WindowConfig::given_translation`; None: the window start's).
+    pub given_translation: Option<nalgebra::Vector3<f64>>,
 }
 
 impl Default for CalibrateOptions {
@@ -58,6 +61,7 @@ impl Default for CalibrateOptions {
             polish: true,
             mi_translation: false,
             check_against: None,
+            given_translation: None,
         }
     }
 }
@@ -141,6 +145,7 @@ impl CalibrateOptions {
             mi_translation: self.coarse_search || self.mi_translation,
             confirm_translation: false,
             check_against: self.check_against,
+            given_translation: self.given_translation,
         }
     }
 }

@@ -453,28 +453,22 @@ pub fn calibrate_pe_sb_star(
     // the first window's polished result, an optimum of the edge score itself, which a better
     // result cannot beat (`WindowConfig::check_against`).
     o.check_against = first.as_ref().map(|pe| pe.coarse_search.as_ref().map_or(*init, |c| c.found_se3));
+    // A translation the second window does not move is the first window's, not SB*'s, which
+    // no check has seen (on real KITTI two results 0.6-5.7 cm worse than the user's were
+    // published with SB*'s).
+    o.given_translation = first.as_ref().map(|pe| pe.final_se3.translation());
     o.pe.eva_prior = Some(crate::pose::EvaPrior {
         target: anchor,
         weight: sb.prior_weight,
         translation_weight: sb.prior_weight * sb.prior_translation,
     });
     let mut calibration = crate::calibrate::calibrate(source, frames, &anchor, depth, &o, progress)?;
-    if let (Some(pe), false) = (&first, calibration.translation_updated) {
-        // The second window kept its start's translation, SB*'s, which no check has seen (on
-        // real KITTI two results 0.6-5.7 cm worse than the user's were published so): the
-        // first window's goes out instead, the user's or one its edge vote supported.
-        let r = calibration.final_se3.rotation();
-        calibration.final_se3 = Se3::from_parts(r, pe.final_se3.translation());
-        calibration.camera_from_lidar = (&calibration.final_se3).into();
-        calibration.lidar_from_camera = (&calibration.final_se3.inverse()).into();
-        calibration.error_vs_reference =
-            sb_star.reference.map(|t| crate::metrics::extrinsic_error(&calibration.final_se3, &t));
-        if pe.translation_updated {
-            calibration.translation_updated = true;
-            calibration
-                .reason
-                .push_str("; the translation is the first pose-estimator window's, which its edge vote supported");
-        }
+    if first.as_ref().is_some_and(|pe| pe.translation_updated) && !calibration.translation_updated {
+        // The camera centre did move from the user's: in the first window.
+        calibration.translation_updated = true;
+        calibration
+            .reason
+            .push_str("; the translation is the first pose-estimator window's, which its edge vote supported");
     }
     // The window started at the anchor, which the coarse search or SB* may have sent the
     // wrong way: the result must beat the user's guess (SB* is reported beside it).

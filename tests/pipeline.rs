@@ -200,6 +200,31 @@ fn poor_depth_falls_back_to_the_depth_free_checks_and_improves_rotation() {
     }
 }
 
+/// Bug caught: a window told which translation to publish when it does not move it (PE+SB*'s
+/// second window, which starts at SB*'s unchecked translation) publishing its start's instead,
+/// or letting the given translation change the rotation it found.
+#[test]
+fn a_rotation_only_result_publishes_the_given_translation() {
+    let source = open_source("synth:kitti-left,seed=5", None).unwrap();
+    let (_, init) = perturbed_reference(source.as_ref());
+    let frames: Vec<usize> = (0..8).collect();
+    let run = |given: Option<nalgebra::Vector3<f64>>| {
+        let mut depth = DepthSource::simulated("simulated:weak", 3).unwrap();
+        let opts = CalibrateOptions { given_translation: given, ..CalibrateOptions::default() };
+        calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {}).unwrap()
+    };
+    let plain = run(None);
+    assert!(!plain.translation_updated, "the weak preset takes the rotation-only checks: {}", plain.reason);
+    let given = init.translation() + nalgebra::Vector3::new(0.03, -0.02, 0.05);
+    let r = run(Some(given));
+    assert!(!r.translation_updated);
+    let t = r.final_se3.translation();
+    assert!((t - given).norm() < 1e-12, "published {t:?}, given {given:?}");
+    assert_eq!(r.camera_from_lidar.translation_m, [given.x, given.y, given.z]);
+    let turned = r.final_se3.rotation().angle_to(&plain.final_se3.rotation()).to_degrees();
+    assert!(turned < 1e-9, "the given translation turned the rotation by {turned}°");
+}
+
 /// A camera facing a blank wall: LiDAR points on one plane, a textureless image, exact depth
 /// (so the simulated depth is perfect). Nothing constrains rotation about the wall's normal or
 /// translation along it, and the image has no edges. Bug caught: a confident answer where the

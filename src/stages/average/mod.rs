@@ -68,6 +68,11 @@ pub struct WindowConfig {
     /// ~0.3° off on synthetic rigs (the polish's bias), so a start already near it cannot be
     /// beaten by a better result.
     pub check_against: Option<Se3>,
+    /// The translation published when the window does not move it (None: the window start's).
+    /// PE+SB* starts its second window at SB*'s estimate, whose translation no check has seen,
+    /// and publishes the first window's instead (the user's, or one its edge vote supported).
+    /// The vote itself still compares with the start's translation.
+    pub given_translation: Option<nalgebra::Vector3<f64>>,
 }
 
 impl WindowConfig {
@@ -254,6 +259,8 @@ impl AverageStage {
             refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, POLISH_EDGE_DEG)
         };
         let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
+        // A rotation-only result as published.
+        let given = |t: &Se3| Se3::from_parts(t.rotation(), opts.given_translation.unwrap_or(init.translation()));
         let against = opts.check_against.unwrap_or(init);
         // The rotation the check compares with, turned about `t`'s camera centre: a check of
         // the rotation alone, when the translation was decided elsewhere (the MI consensus, or
@@ -294,7 +301,7 @@ impl AverageStage {
             };
             check_gain = gain(odd, &a).min(gain(even, &b));
             let all = &checks[..];
-            final_se3 = keep_t(&polish(all, &init));
+            let polished = keep_t(&polish(all, &init));
             // Start-point sensitivity: the polish from the initial guess turned 0.75° about two
             // axes either way must land where the unturned one does. A real optimum in reach
             // attracts every start; a search stopped at its trust-region edge does not (at ±30°
@@ -307,8 +314,9 @@ impl AverageStage {
                     translation_m: [0.0; 3],
                 };
                 let start = Se3::from_parts(p.to_se3().rotation() * init.rotation(), init.translation());
-                d = d.max(Spread::between(&final_se3, &keep_t(&polish(all, &start))));
+                d = d.max(Spread::between(&polished, &keep_t(&polish(all, &start))));
             }
+            final_se3 = given(&polished);
             // Every result here keeps the initial translation: the translation spread is 0.
             spread = d;
             translation_updated = false;
@@ -467,13 +475,13 @@ impl AverageStage {
                 ));
                 false
             };
-            let estimated_final = if translation_updated { estimated } else { rotation_only };
+            let estimated_final = if translation_updated { estimated } else { given(&rotation_only) };
             final_se3 = if opts.polish && averaged.is_some() {
                 let polished = polish(even, &estimated_final);
                 if translation_updated {
                     polished
                 } else {
-                    keep_t(&polished)
+                    given(&polished)
                 }
             } else {
                 estimated_final
