@@ -453,9 +453,9 @@ pub fn calibrate_pe_sb_star(
     // the first window's polished result, an optimum of the edge score itself, which a better
     // result cannot beat (`WindowConfig::check_against`).
     o.check_against = first.as_ref().map(|pe| pe.coarse_search.as_ref().map_or(*init, |c| c.found_se3));
-    // A translation the second window does not move is the first window's, not SB*'s, which
-    // no check has seen (on real KITTI two results 0.6-5.7 cm worse than the user's were
-    // published with SB*'s).
+    // The second window's vote holds its translations, SB*'s among them, to the first
+    // window's, which goes out when none wins: published unchecked, SB*'s made two real-KITTI
+    // results 0.6-5.7 cm worse than the user's.
     o.given_translation = first.as_ref().map(|pe| pe.final_se3.translation());
     o.pe.eva_prior = Some(crate::pose::EvaPrior {
         target: anchor,

@@ -225,6 +225,30 @@ fn a_rotation_only_result_publishes_the_given_translation() {
     assert!(turned < 1e-9, "the given translation turned the rotation by {turned}°");
 }
 
+/// Bug caught: a window given a translation (PE+SB*'s second window: the first window's) that
+/// publishes its start's, 0.3 m off (SB*'s, which no check has seen). The edge vote is a weak
+/// judge of translation (here an MI candidate 6.6 cm off beat the exact one at the
+/// estimator's rotation, and the spread refused it), so the bound is loose.
+#[test]
+fn the_vote_holds_translations_to_the_given_one() {
+    let source = open_source("synth:kitti-left,seed=5", None).unwrap();
+    let reference = source.frame(0).unwrap().reference.unwrap().camera_from_lidar;
+    let turned = Se3::from_euler_zyx_deg([0.5, -0.3, 0.2], nalgebra::Vector3::new(0.2, -0.1, 0.2));
+    let init = turned * reference;
+    let frames: Vec<usize> = (0..8).collect();
+    let mut depth = DepthSource::simulated("simulated:good", 3).unwrap();
+    let opts = CalibrateOptions {
+        mi_translation: true,
+        given_translation: Some(reference.translation()),
+        ..CalibrateOptions::default()
+    };
+    let r = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {}).unwrap();
+    let e = r.error_vs_reference.unwrap();
+    assert!(e.e_t_m < 0.1, "published a translation {:.3} m off ({:?}: {})", e.e_t_m, r.verdict, r.reason);
+    let from_start = (r.final_se3.translation() - init.translation()).norm();
+    assert!(from_start > 0.2, "the start's translation went out ({from_start:.3} m from it)");
+}
+
 /// A camera facing a blank wall: LiDAR points on one plane, a textureless image, exact depth
 /// (so the simulated depth is perfect). Nothing constrains rotation about the wall's normal or
 /// translation along it, and the image has no edges. Bug caught: a confident answer where the

@@ -68,10 +68,9 @@ pub struct WindowConfig {
     /// ~0.3° off on synthetic rigs (the polish's bias), so a start already near it cannot be
     /// beaten by a better result.
     pub check_against: Option<Se3>,
-    /// The translation published when the window does not move it (None: the window start's).
-    /// PE+SB* starts its second window at SB*'s estimate, whose translation no check has seen,
-    /// and publishes the first window's instead (the user's, or one its edge vote supported).
-    /// The vote itself still compares with the start's translation.
+    /// The translation the vote holds candidates to, published when none wins it (None: the
+    /// window start's). PE+SB* starts its second window at SB*'s estimate, whose translation
+    /// no check has seen, and gives the first window's; SB*'s is then one more candidate.
     pub given_translation: Option<nalgebra::Vector3<f64>>,
 }
 
@@ -356,7 +355,7 @@ impl AverageStage {
                     .iter()
                     .filter_map(|c| {
                         let one = std::slice::from_ref(c);
-                        Some(edge_score(one, t)? > edge_score(one, &keep_t(t))? + opts.translation_check_margin)
+                        Some(edge_score(one, t)? > edge_score(one, &given(t))? + opts.translation_check_margin)
                     })
                     .collect()
             };
@@ -385,9 +384,19 @@ impl AverageStage {
                     let points = if consensus { MI_SEARCH_POINTS } else { usize::MAX };
                     let mi_search = |fr: &[CheckFrame], t: &Se3| mutual_information_sampled(fr, t, points);
                     for from in [chamfer, second] {
-                        let mi = refine_pose(&checks, &from, mi_search, 0.8, 0.2, 0.05);
+                        let mut mi = refine_pose(&checks, &from, mi_search, 0.8, 0.2, 0.05);
+                        if opts.given_translation.is_some() {
+                            // PE+SB*: the estimator's rotation, balanced against L_eva', with
+                            // MI's translation (MI's own rotation was 0.3-0.4° worse).
+                            mi = Se3::from_parts(chamfer.rotation(), mi.translation());
+                        }
                         let v = votes_for(&mi);
                         candidates.push((mi, v, Some(from)));
+                    }
+                    if opts.given_translation.is_some() {
+                        // The start's translation (PE+SB*: SB*'s) is a candidate like the
+                        // others: it goes out only if it wins the vote against the given one.
+                        candidates.push((keep_t(&chamfer), votes_for(&keep_t(&chamfer)), None));
                     }
                     for (k, (t, v, _)) in candidates.iter().enumerate() {
                         tracing::debug!(
@@ -396,7 +405,7 @@ impl AverageStage {
                             of = v.len(),
                             t = ?t.translation().as_slice(),
                             e_t = self.reference.map(|r| crate::metrics::extrinsic_error(t, &r).e_t_m),
-                            "translation candidates (0: Chamfer, 1-2: MI)"
+                            "translation candidates (0: Chamfer, 1-2: MI, 3: the start's when another is given)"
                         );
                     }
                     // Each candidate's MI over the window, once (both choices below rank by it).
@@ -434,7 +443,7 @@ impl AverageStage {
                 false => (chamfer, votes_for(&chamfer)),
             };
             let mut estimated = estimated;
-            let rotation_only = keep_t(&estimated);
+            let rotation_only = given(&estimated);
             // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
             // the even frames; the verdict's check (and the consensus's MI check) the odd ones
             // (all when fewer than 4).
@@ -475,7 +484,7 @@ impl AverageStage {
                 ));
                 false
             };
-            let estimated_final = if translation_updated { estimated } else { given(&rotation_only) };
+            let estimated_final = if translation_updated { estimated } else { rotation_only };
             final_se3 = if opts.polish && averaged.is_some() {
                 let polished = polish(even, &estimated_final);
                 if translation_updated {
