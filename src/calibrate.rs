@@ -43,7 +43,7 @@ pub struct CalibrateOptions {
     /// What the independent check holds the result against (`WindowConfig::check_against`;
     /// None: the window's start).
     pub check_against: Option<Se3>,
-    /// The translation published when the window does not move it
+    /// The translation the window's vote holds candidates to, published when none wins it
     /// (`WindowConfig::given_translation`; None: the window start's).
     pub given_translation: Option<nalgebra::Vector3<f64>>,
 }

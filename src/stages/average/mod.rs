@@ -316,7 +316,7 @@ impl AverageStage {
                 d = d.max(Spread::between(&polished, &keep_t(&polish(all, &start))));
             }
             final_se3 = given(&polished);
-            // Every result here keeps the initial translation: the translation spread is 0.
+            // Every result here keeps the given translation: the translation spread is 0.
             spread = d;
             translation_updated = false;
             frames_used = all.len();
