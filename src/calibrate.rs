@@ -46,6 +46,8 @@ pub struct CalibrateOptions {
     /// The translation the window's vote holds candidates to, published when none wins it
     /// (`WindowConfig::given_translation`; None: the window start's).
     pub given_translation: Option<nalgebra::Vector3<f64>>,
+    /// What competes in the window's translation vote (`WindowConfig::candidates`).
+    pub candidates: crate::stages::TranslationCandidates,
 }
 
 impl Default for CalibrateOptions {
@@ -62,6 +64,7 @@ impl Default for CalibrateOptions {
             mi_translation: false,
             check_against: None,
             given_translation: None,
+            candidates: Default::default(),
         }
     }
 }
@@ -146,6 +149,7 @@ impl CalibrateOptions {
             confirm_translation: false,
             check_against: self.check_against,
             given_translation: self.given_translation,
+            candidates: self.candidates,
         }
     }
 }

@@ -457,6 +457,9 @@ pub fn calibrate_pe_sb_star(
     // window's, which goes out when none wins: published unchecked, SB*'s made two real-KITTI
     // results 0.6-5.7 cm worse than the user's.
     o.given_translation = first.as_ref().map(|pe| pe.final_se3.translation());
+    if o.given_translation.is_some() {
+        o.candidates = crate::stages::TranslationCandidates::held_to_given();
+    }
     o.pe.eva_prior = Some(crate::pose::EvaPrior {
         target: anchor,
         weight: sb.prior_weight,

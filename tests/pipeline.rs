@@ -240,6 +240,7 @@ fn the_vote_holds_translations_to_the_given_one() {
     let opts = CalibrateOptions {
         mi_translation: true,
         given_translation: Some(reference.translation()),
+        candidates: dstcalib::stages::TranslationCandidates::held_to_given(),
         ..CalibrateOptions::default()
     };
     let r = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {}).unwrap();

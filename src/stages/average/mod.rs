@@ -9,18 +9,20 @@ use crate::geometry::PinholeCamera;
 use crate::geometry::Se3;
 use crate::pose::Spread;
 use crate::pose::{
-    average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information,
-    mutual_information_sampled, refine_pose, refine_rotation_bounded, CheckFrame, PeConfig, PeFrame, Verdict,
-    VerdictInputs, VerdictLimits, Weighting,
+    average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information, refine_rotation_bounded,
+    CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
 };
 use ipc_schemas::PointXYZI;
 
 mod consensus;
 mod converged;
+mod translation;
 
 use consensus::consensus_step;
 pub use consensus::{translation_consensus, Consensus, MiHistory, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M};
 pub use converged::{window_state, ConvergedWindows, WindowState, CHECK_NOISE};
+pub use translation::TranslationCandidates;
+use translation::{MiSearch, Vote};
 
 /// One frame for the window: its camera depth cloud (from infer), the scan and the image.
 pub struct AverageInput<'a> {
@@ -72,6 +74,8 @@ pub struct WindowConfig {
     /// window start's). PE+SB* starts its second window at SB*'s estimate, whose translation
     /// no check has seen, and gives the first window's; SB*'s is then one more candidate.
     pub given_translation: Option<nalgebra::Vector3<f64>>,
+    /// What competes in the vote besides the Chamfer estimate and the MI searches' results.
+    pub candidates: TranslationCandidates,
 }
 
 impl WindowConfig {
@@ -259,7 +263,8 @@ impl AverageStage {
         };
         let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
         // A rotation-only result as published.
-        let given = |t: &Se3| Se3::from_parts(t.rotation(), opts.given_translation.unwrap_or(init.translation()));
+        let given_t = opts.given_translation.unwrap_or(init.translation());
+        let given = |t: &Se3| Se3::from_parts(t.rotation(), given_t);
         let against = opts.check_against.unwrap_or(init);
         // The rotation the check compares with, turned about `t`'s camera centre: a check of
         // the rotation alone, when the translation was decided elsewhere (the MI consensus, or
@@ -346,31 +351,15 @@ impl AverageStage {
             let chamfer = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);
             // Translation is what the Chamfer estimator gets wrong (issue 4 note): publish a
             // new translation only if the depth-free edge check prefers it to the same rotation
-            // with the initial translation, frame by frame; otherwise the user's translation is returned
-            // unchanged (so an uncalibrated translation is never made worse).
-            // A frame-by-frame vote: at least 80 % of the frames (and 4) must prefer the new
-            // translation. A window-mean comparison let a translation 2 cm worse through.
-            let votes_for = |t: &Se3| -> Vec<bool> {
-                checks
-                    .iter()
-                    .filter_map(|c| {
-                        let one = std::slice::from_ref(c);
-                        Some(edge_score(one, t)? > edge_score(one, &given(t))? + opts.translation_check_margin)
-                    })
-                    .collect()
-            };
-            let count = |v: &[bool]| v.iter().filter(|&&b| b).count();
-            let passes = |v: &[bool]| v.len() >= 4 && count(v) * 5 >= v.len() * 4;
-            // Large initial errors: MI over six degrees of freedom proposes two more poses (from
-            // the estimator's result and from its rotation with the initial translation: the
-            // Chamfer translation can sit in MI's wrong basin). Of the candidates that pass the
-            // vote below, the one with the highest MI goes on: the vote only says a translation
-            // beats the initial one, and it passed Chamfer translations 0.26-0.33 m off on
-            // synthetic kitti-left whose MI candidates were 3-5 cm off (issue 4 note).
+            // with the given translation, frame by frame (`translation::Vote`); otherwise the
+            // user's translation is returned unchanged (so an uncalibrated translation is never
+            // made worse). Large initial errors: MI over six degrees of freedom proposes two more
+            // poses, from the estimator's result and from its rotation with the initial
+            // translation (the Chamfer translation can sit in MI's wrong basin).
+            let vote = Vote { checks: &checks, given: given_t, margin: opts.translation_check_margin };
             let mut mi_spread = None;
             let (estimated, votes) = match opts.mi_translation && averaged.is_some() {
                 true => {
-                    let mut candidates = vec![(chamfer, votes_for(&chamfer), None)];
                     // Streaming, the second search starts from the recent windows' median
                     // translation rather than the current one: each window's search then
                     // starts closer, and the searches gather (from 0.51 m off, those from the
@@ -379,68 +368,25 @@ impl AverageStage {
                         (true, Some(c)) if c.total >= 2 => Se3::from_parts(chamfer.rotation(), c.median),
                         _ => keep_t(&chamfer),
                     };
-                    // Streaming, the searches sample the points (a window is solved every few
-                    // seconds; calibrate's single window keeps them all).
-                    let points = if consensus { MI_SEARCH_POINTS } else { usize::MAX };
-                    let mi_search = |fr: &[CheckFrame], t: &Se3| mutual_information_sampled(fr, t, points);
-                    for from in [chamfer, second] {
-                        let mut mi = refine_pose(&checks, &from, mi_search, 0.8, 0.2, 0.05);
-                        if opts.given_translation.is_some() {
-                            // PE+SB*: the estimator's rotation, balanced against L_eva', with
-                            // MI's translation (MI's own rotation was 0.3-0.4° worse).
-                            mi = Se3::from_parts(chamfer.rotation(), mi.translation());
-                        }
-                        let v = votes_for(&mi);
-                        candidates.push((mi, v, Some(from)));
-                    }
-                    if opts.given_translation.is_some() {
-                        // The start's translation (PE+SB*: SB*'s) is a candidate like the
-                        // others: it goes out only if it wins the vote against the given one.
-                        candidates.push((keep_t(&chamfer), votes_for(&keep_t(&chamfer)), None));
-                    }
-                    for (k, (t, v, _)) in candidates.iter().enumerate() {
-                        tracing::debug!(
-                            candidate = k,
-                            votes = count(v),
-                            of = v.len(),
-                            t = ?t.translation().as_slice(),
-                            e_t = self.reference.map(|r| crate::metrics::extrinsic_error(t, &r).e_t_m),
-                            "translation candidates (0: Chamfer, 1-2: MI, 3: the start's when another is given)"
-                        );
-                    }
-                    // Each candidate's MI over the window, once (both choices below rank by it).
-                    let mi: Vec<f64> = candidates
-                        .iter()
-                        .map(|(t, _, _)| mutual_information(&checks, t).unwrap_or(f64::NEG_INFINITY))
-                        .collect();
-                    let highest_mi = |a: &(usize, _), b: &(usize, _)| mi[a.0].total_cmp(&mi[b.0]);
+                    let search = MiSearch {
+                        second,
+                        // Streaming, the searches sample the points (a window is solved every
+                        // few seconds; calibrate's single window keeps them all).
+                        points: if consensus { MI_SEARCH_POINTS } else { usize::MAX },
+                        halves: (split && !consensus).then_some((even, odd)),
+                        reference: self.reference,
+                    };
+                    let chosen = translation::choose(&vote, chamfer, init.translation(), opts.candidates, &search);
                     if consensus {
-                        // The window's better MI search (the greedy search stops in local
-                        // optima: from the recent median it stayed 3-5 cm off while the other
-                        // landed within 1 cm, with the higher MI).
-                        let best = candidates.iter().enumerate().skip(1).max_by(highest_mi).map(|(_, c)| c);
                         // Kept unless the window had nothing to measure (below).
-                        if let Some((t, _, _)) = best {
-                            history.push(t.translation());
+                        if let Some(t) = chosen.best_mi_translation {
+                            history.push(t);
                         }
                     }
-                    let (t, v, from) = candidates
-                        .iter()
-                        .enumerate()
-                        .filter(|(_, (_, v, _))| passes(v))
-                        .max_by(highest_mi)
-                        .map(|(_, c)| c.clone())
-                        .unwrap_or_else(|| candidates.swap_remove(0));
-                    // An MI pose's confidence: how far the same search from the same start lands
-                    // on the window's even and odd frames (the Chamfer per-frame spread says
-                    // nothing of it).
-                    if let (Some(from), true, false) = (from, split, consensus) {
-                        let on = |half: &[CheckFrame]| refine_pose(half, &from, mutual_information, 0.8, 0.2, 0.05);
-                        mi_spread = Some(Spread::between(&on(even), &on(odd)));
-                    }
-                    (t, v)
+                    mi_spread = chosen.mi_spread;
+                    (chosen.pose, chosen.votes)
                 }
-                false => (chamfer, votes_for(&chamfer)),
+                false => (chamfer, vote.votes_for(&chamfer)),
             };
             let mut estimated = estimated;
             let rotation_only = given(&estimated);
@@ -448,7 +394,7 @@ impl AverageStage {
             // the even frames; the verdict's check (and the consensus's MI check) the odd ones
             // (all when fewer than 4).
             let held_out = if split { odd } else { even };
-            let voted = passes(&votes);
+            let voted = translation::passes(&votes);
             // In a stream, one window's vote is not enough: a biased Chamfer translation
             // passed it once in ten minutes and each later window started from it
             // (BENCHMARKS.md, "10 minutes"); the next window must agree.
