@@ -250,6 +250,43 @@ fn the_vote_holds_translations_to_the_given_one() {
     assert!(from_start > 0.2, "the start's translation went out ({from_start:.3} m from it)");
 }
 
+/// Bug caught: a window whose given translation is 0.35 m off along the optical axis, where the
+/// edge score hardly sees a shift, publishing it although its two MI searches agree on a
+/// translation near the truth (kitti-right PE+SB*: 0.356 m out where MI had 2.6 cm; here the
+/// edge vote refuses candidates 3-4 cm off, 1/20 frames, and the searches land 3.3 cm apart). Without
+/// `mi_pair` the same window must publish the given translation: the rule, not the vote, moves it.
+#[test]
+fn agreeing_mi_searches_move_a_translation_the_edge_vote_cannot_judge() {
+    // RUST_LOG=dstcalib=debug shows the candidates, their votes and MI.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_test_writer()
+        .try_init();
+    let source = open_source("synth:kitti-right,seed=9", None).unwrap();
+    let reference = source.frame(0).unwrap().reference.unwrap().camera_from_lidar;
+    let turned = Se3::from_euler_zyx_deg([0.3, -0.2, 0.1], nalgebra::Vector3::new(0.02, -0.02, 0.35));
+    let init = turned * reference;
+    let frames: Vec<usize> = (0..20).collect();
+    let run = |candidates: dstcalib::stages::TranslationCandidates| {
+        let mut depth = DepthSource::simulated("simulated:good", 3).unwrap();
+        let opts = CalibrateOptions {
+            mi_translation: true,
+            given_translation: Some(init.translation()),
+            candidates,
+            ..CalibrateOptions::default()
+        };
+        calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {}).unwrap()
+    };
+    let pair = dstcalib::stages::TranslationCandidates::held_to_given();
+    let without = run(dstcalib::stages::TranslationCandidates { mi_pair: false, ..pair });
+    let e = without.error_vs_reference.unwrap().e_t_m;
+    assert!(e > 0.3, "the edge vote alone moved the translation ({e:.3} m off: {})", without.reason);
+    let with = run(pair);
+    let e = with.error_vs_reference.unwrap().e_t_m;
+    assert!(e < 0.08, "published a translation {e:.3} m off ({:?}: {})", with.verdict, with.reason);
+    assert!(with.reason.contains("MI searches agree"), "{}", with.reason);
+}
+
 /// A camera facing a blank wall: LiDAR points on one plane, a textureless image, exact depth
 /// (so the simulated depth is perfect). Nothing constrains rotation about the wall's normal or
 /// translation along it, and the image has no edges. Bug caught: a confident answer where the

@@ -358,7 +358,8 @@ impl AverageStage {
             // translation (the Chamfer translation can sit in MI's wrong basin).
             let vote = Vote { checks: &checks, given: given_t, margin: opts.translation_check_margin };
             let mut mi_spread = None;
-            let (estimated, votes) = match opts.mi_translation && averaged.is_some() {
+            let mut pair_note = None;
+            let (estimated, voted) = match opts.mi_translation && averaged.is_some() {
                 true => {
                     // Streaming, the second search starts from the recent windows' median
                     // translation rather than the current one: each window's search then
@@ -384,9 +385,10 @@ impl AverageStage {
                         }
                     }
                     mi_spread = chosen.mi_spread;
-                    (chosen.pose, chosen.votes)
+                    pair_note = chosen.note;
+                    (chosen.pose, chosen.passed)
                 }
-                false => (chamfer, vote.votes_for(&chamfer)),
+                false => (chamfer, translation::passes(&vote.votes_for(&chamfer))),
             };
             let mut estimated = estimated;
             let rotation_only = given(&estimated);
@@ -394,7 +396,6 @@ impl AverageStage {
             // the even frames; the verdict's check (and the consensus's MI check) the odd ones
             // (all when fewer than 4).
             let held_out = if split { odd } else { even };
-            let voted = translation::passes(&votes);
             // In a stream, one window's vote is not enough: a biased Chamfer translation
             // passed it once in ten minutes and each later window started from it
             // (BENCHMARKS.md, "10 minutes"); the next window must agree.
@@ -417,6 +418,7 @@ impl AverageStage {
                 translation_note = Some("the edge check did not support the estimated one".into());
                 false
             } else if !opts.confirm_translation {
+                translation_note = pair_note;
                 true
             } else if self.translation_candidate.is_some_and(|c| (c - t_new).norm() <= TRANSLATION_CONFIRM_M) {
                 self.translation_candidate = None;

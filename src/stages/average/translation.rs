@@ -21,13 +21,24 @@ pub struct TranslationCandidates {
     /// it goes out only if it wins the vote like the others. Meaningful when the vote holds
     /// candidates to a translation other than the start's (`WindowConfig::given_translation`).
     pub start_translation: bool,
+    /// When the two MI searches, from different starts, land within [`MI_PAIR_AGREE_M`] of
+    /// each other, the one with the higher window MI passes without the edge vote, provided
+    /// its MI beats the given translation's. The edge score is nearly blind to a forward
+    /// shift: on kitti-right it preferred a given translation 0.36 m off in z (30/30 frames)
+    /// to two MI translations 2.6 and 4.1 cm off that agreed within 2.5 cm.
+    pub mi_pair: bool,
 }
+
+/// Two MI searches agree when their translations are this close, metres: the verdict's
+/// default translation spread limit (`VerdictLimits`), which the chosen search's even/odd
+/// spread must then also meet.
+pub const MI_PAIR_AGREE_M: f64 = 0.05;
 
 impl TranslationCandidates {
     /// PE+SB*'s second window: it starts at SB*'s estimate, whose translation no check has
     /// seen, and its vote holds every candidate, SB*'s among them, to the first window's.
     pub fn held_to_given() -> Self {
-        Self { mi_with_estimator_rotation: true, start_translation: true }
+        Self { mi_with_estimator_rotation: true, start_translation: true, mi_pair: true }
     }
 }
 
@@ -83,15 +94,18 @@ pub(super) struct MiSearch<'a> {
 /// The vote's outcome.
 pub(super) struct Chosen {
     pub pose: Se3,
-    pub votes: Vec<bool>,
+    /// Whether it beat the given translation (the edge vote, or the MI pair's agreement).
+    pub passed: bool,
+    /// Why, when the MI pair's agreement and not the edge vote passed it.
+    pub note: Option<String>,
     /// The chosen MI candidate's even/odd spread, when one was chosen and halves were given.
     pub mi_spread: Option<Spread>,
     /// The MI search result with the higher window MI, voted or not (the stream's history).
     pub best_mi_translation: Option<Vector3<f64>>,
 }
 
-/// The candidates (Chamfer first), their votes, and the choice: of those that pass, the one
-/// with the highest MI over the window; none passing, the Chamfer estimate with its votes
+/// The candidates (Chamfer first), their votes, and the choice: of those that pass (the vote,
+/// or [`TranslationCandidates::mi_pair`]), the one with the highest MI over the window; none passing, the Chamfer estimate with its votes
 /// (the caller then publishes its rotation at the given translation). The vote only says a
 /// translation beats the given one: it passed Chamfer translations 0.26-0.33 m off on
 /// synthetic kitti-left whose MI candidates were 3-5 cm off (issue 4 note).
@@ -117,31 +131,46 @@ pub(super) fn choose(
         let at_start = Se3::from_parts(chamfer.rotation(), start);
         candidates.push((at_start, vote.votes_for(&at_start), None));
     }
+    // Each candidate's MI over the window, once (both choices below rank by it).
+    let mi: Vec<f64> =
+        candidates.iter().map(|(t, _, _)| mutual_information(checks, t).unwrap_or(f64::NEG_INFINITY)).collect();
+    let mi_given = mutual_information(checks, &vote.given(&chamfer)).unwrap_or(f64::INFINITY);
     for (k, (t, v, _)) in candidates.iter().enumerate() {
         tracing::debug!(
             candidate = k,
             votes = count(v),
             of = v.len(),
+            mi = mi[k],
+            mi_given,
             t = ?t.translation().as_slice(),
             e_t = s.reference.map(|r| crate::metrics::extrinsic_error(t, &r).e_t_m),
             "translation candidates (0: Chamfer, 1-2: MI, 3: the start's when asked for)"
         );
     }
-    // Each candidate's MI over the window, once (both choices below rank by it).
-    let mi: Vec<f64> =
-        candidates.iter().map(|(t, _, _)| mutual_information(checks, t).unwrap_or(f64::NEG_INFINITY)).collect();
     let highest_mi = |a: &(usize, _), b: &(usize, _)| mi[a.0].total_cmp(&mi[b.0]);
     // The better MI search (the greedy search stops in local optima: streaming from the
     // recent median it stayed 3-5 cm off while the other landed within 1 cm, with the higher MI).
-    let best_mi_translation =
-        candidates.iter().enumerate().skip(1).take(2).max_by(highest_mi).map(|(_, c)| c.0.translation());
-    let (pose, votes, from) = candidates
+    let best_mi = candidates.iter().enumerate().skip(1).take(2).max_by(highest_mi).map(|(k, _)| k);
+    let best_mi_translation = best_mi.map(|k| candidates[k].0.translation());
+    let apart = (candidates[1].0.translation() - candidates[2].0.translation()).norm();
+    let pair = best_mi.filter(|&k| set.mi_pair && apart <= MI_PAIR_AGREE_M && mi[k] > mi_given);
+    let chosen = candidates
         .iter()
         .enumerate()
-        .filter(|(_, (_, v, _))| passes(v))
+        .filter(|(k, (_, v, _))| passes(v) || Some(*k) == pair)
         .max_by(highest_mi)
-        .map(|(_, c)| c.clone())
-        .unwrap_or_else(|| candidates.swap_remove(0));
+        .map(|(k, _)| k);
+    let note = match (chosen, pair) {
+        (Some(k), Some(p)) if k == p && !passes(&candidates[k].1) => Some(format!(
+            "two MI searches agree within {:.1} cm (edge vote {}/{})",
+            apart * 100.0,
+            count(&candidates[k].1),
+            candidates[k].1.len()
+        )),
+        _ => None,
+    };
+    let passed = chosen.is_some();
+    let (pose, _, from) = candidates.swap_remove(chosen.unwrap_or(0));
     // An MI pose's confidence: how far the same search from the same start lands on the
     // window's even and odd frames (the Chamfer per-frame spread says nothing of it).
     let mi_spread = match (from, s.halves) {
@@ -151,5 +180,5 @@ pub(super) fn choose(
         }
         _ => None,
     };
-    Chosen { pose, votes, mi_spread, best_mi_translation }
+    Chosen { pose, passed, note, mi_spread, best_mi_translation }
 }
