@@ -430,8 +430,15 @@ pub fn calibrate_pe_sb_star(
     // SB is trained within [±5°, ±0.5 m] of the truth. With `pe_first` the pose estimator runs
     // first (after the coarse search, when asked) and SB* starts at its result; otherwise, for
     // large errors, SB* starts at the coarse search's rotation.
-    let first =
-        if sb.pe_first { Some(crate::calibrate::calibrate(source, frames, init, depth, opts, |_| {})?) } else { None };
+    let first_opts = crate::calibrate::CalibrateOptions {
+        candidates: crate::stages::TranslationCandidates { mi_rank: true, ..opts.candidates },
+        ..*opts
+    };
+    let first = if sb.pe_first {
+        Some(crate::calibrate::calibrate(source, frames, init, depth, &first_opts, |_| {})?)
+    } else {
+        None
+    };
     let start = match &first {
         Some(pe) => Some(pe.final_se3),
         None if opts.coarse_search => crate::calibrate::coarse_rotation(source, frames, init)?,

@@ -255,6 +255,7 @@ fn the_vote_holds_translations_to_the_given_one() {
 /// translation near the truth (kitti-right PE+SB*: 0.356 m out where MI had 2.6 cm; here the
 /// edge vote refuses candidates 3-4 cm off, 1/20 frames, and the searches land 3.3 cm apart). Without
 /// `mi_pair` the same window must publish the given translation: the rule, not the vote, moves it.
+/// `mi_rank` (PE+SB*'s first window) must move it too.
 #[test]
 fn agreeing_mi_searches_move_a_translation_the_edge_vote_cannot_judge() {
     // RUST_LOG=dstcalib=debug shows the candidates, their votes and MI.
@@ -285,6 +286,11 @@ fn agreeing_mi_searches_move_a_translation_the_edge_vote_cannot_judge() {
     let e = with.error_vs_reference.unwrap().e_t_m;
     assert!(e < 0.08, "published a translation {e:.3} m off ({:?}: {})", with.verdict, with.reason);
     assert!(with.reason.contains("MI searches agree"), "{}", with.reason);
+    // PE+SB*'s first window: MI ranks every candidate, the edge vote is not consulted.
+    let ranked = run(dstcalib::stages::TranslationCandidates { mi_rank: true, ..Default::default() });
+    let e = ranked.error_vs_reference.unwrap().e_t_m;
+    assert!(e < 0.08, "MI's ranking published a translation {e:.3} m off ({:?}: {})", ranked.verdict, ranked.reason);
+    assert!(ranked.reason.contains("highest window MI"), "{}", ranked.reason);
 }
 
 /// A camera facing a blank wall: LiDAR points on one plane, a textureless image, exact depth

@@ -27,6 +27,9 @@ pub struct TranslationCandidates {
     /// shift: on kitti-right it preferred a given translation 0.36 m off in z (30/30 frames)
     /// to two MI translations 2.6 and 4.1 cm off that agreed within 2.5 cm.
     pub mi_pair: bool,
+    /// Every candidate whose window MI beats the given translation's passes, whatever the
+    /// edge vote says: MI, not the vote, ranks them (PE+SB*'s first window).
+    pub mi_rank: bool,
 }
 
 /// Two MI searches agree when their translations are this close, metres: the verdict's
@@ -38,7 +41,7 @@ impl TranslationCandidates {
     /// PE+SB*'s second window: it starts at SB*'s estimate, whose translation no check has
     /// seen, and its vote holds every candidate, SB*'s among them, to the first window's.
     pub fn held_to_given() -> Self {
-        Self { mi_with_estimator_rotation: true, start_translation: true, mi_pair: true }
+        Self { mi_with_estimator_rotation: true, start_translation: true, mi_pair: true, mi_rank: false }
     }
 }
 
@@ -157,13 +160,19 @@ pub(super) fn choose(
     let chosen = candidates
         .iter()
         .enumerate()
-        .filter(|(k, (_, v, _))| passes(v) || Some(*k) == pair)
+        .filter(|(k, (_, v, _))| passes(v) || Some(*k) == pair || (set.mi_rank && mi[*k] > mi_given))
         .max_by(highest_mi)
         .map(|(k, _)| k);
     let note = match (chosen, pair) {
         (Some(k), Some(p)) if k == p && !passes(&candidates[k].1) => Some(format!(
             "two MI searches agree within {:.1} cm (edge vote {}/{})",
             apart * 100.0,
+            count(&candidates[k].1),
+            candidates[k].1.len()
+        )),
+        (Some(k), _) if !passes(&candidates[k].1) => Some(format!(
+            "the highest window MI of {} candidates (edge vote {}/{})",
+            candidates.len(),
             count(&candidates[k].1),
             candidates[k].1.len()
         )),
