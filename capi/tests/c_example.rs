@@ -160,7 +160,10 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
         .arg("c-front")
         .arg(&frames)
         .arg(n.to_string())
-        .arg("3")
+        // 1 Hz: the depth stage keeps the latest image only, and in debug builds beside another
+        // busy test it took ~0.9 s a frame; at 3 Hz it kept 9 of 20 and the 10-frame window
+        // never filled (the C side then timed out). At 1 Hz a window fills up to ~2 s a frame.
+        .arg("1")
         .args([cam.fx, cam.fy, cam.cx, cam.cy].map(|v| v.to_string()))
         .arg("400")
         .output()

@@ -1,8 +1,9 @@
 //! A window's translation candidates and the edge vote between them: the Chamfer estimate,
 //! the 6-DoF MI searches (`WindowConfig::mi_translation`) and, when the caller asks
 //! ([`TranslationCandidates`]), the window start's translation. Each candidate is voted on
-//! frame by frame against the same rotation at the given translation; of those that pass, the
-//! one with the highest MI over the window goes on.
+//! frame by frame against the same rotation at the given translation; of those that pass (the
+//! vote, or the MI rules of [`TranslationCandidates`]), the one with the highest MI over the
+//! window goes on.
 
 use crate::geometry::Se3;
 use crate::pose::{mutual_information, mutual_information_sampled, refine_pose, CheckFrame, Spread};
@@ -24,8 +25,8 @@ pub struct TranslationCandidates {
     /// When the two MI searches, from different starts, land within [`MI_PAIR_AGREE_M`] of
     /// each other, the one with the higher window MI passes without the edge vote, provided
     /// its MI beats the given translation's. The edge score is nearly blind to a forward
-    /// shift: on kitti-right it preferred a given translation 0.36 m off in z (30/30 frames)
-    /// to two MI translations 2.6 and 4.1 cm off that agreed within 2.5 cm.
+    /// shift: on kitti-right it preferred a given translation 0.36 m off in z, on 29-30 of 30
+    /// frames, to two MI translations 2.6 and 4.1 cm off that agreed within 2.6 cm.
     pub mi_pair: bool,
     /// Every candidate whose window MI beats the given translation's passes, whatever the
     /// edge vote says: MI, not the vote, ranks them (PE+SB*'s first window).
