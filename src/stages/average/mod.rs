@@ -263,8 +263,6 @@ impl AverageStage {
         };
         let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
         // A rotation-only result as published.
-        let given_t = opts.given_translation.unwrap_or(init.translation());
-        let given = |t: &Se3| Se3::from_parts(t.rotation(), given_t);
         let against = opts.check_against.unwrap_or(init);
         // The rotation the check compares with, turned about `t`'s camera centre: a check of
         // the rotation alone, when the translation was decided elsewhere (the MI consensus, or
@@ -280,6 +278,13 @@ impl AverageStage {
             let mut v: Vec<(usize, CheckFrame)> = checks.into_iter().enumerate().collect();
             v.sort_by_key(|(k, _)| (k % 2, *k));
             v.into_iter().map(|(_, c)| c).collect()
+        };
+        // The edge vote, and `vote.given(t)`: t's rotation at the given translation, a
+        // rotation-only result as published.
+        let vote = Vote {
+            checks: &checks,
+            given: opts.given_translation.unwrap_or(init.translation()),
+            margin: opts.translation_check_margin,
         };
         let (even, odd) = checks.split_at(if split { checks.len().div_ceil(2) } else { checks.len() });
         let mut window = None;
@@ -320,7 +325,7 @@ impl AverageStage {
                 let start = Se3::from_parts(p.to_se3().rotation() * init.rotation(), init.translation());
                 d = d.max(Spread::between(&polished, &keep_t(&polish(all, &start))));
             }
-            final_se3 = given(&polished);
+            final_se3 = vote.given(&polished);
             // Every result here keeps the given translation: the translation spread is 0.
             spread = d;
             translation_updated = false;
@@ -356,9 +361,8 @@ impl AverageStage {
             // made worse). Large initial errors: MI over six degrees of freedom proposes two more
             // poses, from the estimator's result and from its rotation with the initial
             // translation (the Chamfer translation can sit in MI's wrong basin).
-            let vote = Vote { checks: &checks, given: given_t, margin: opts.translation_check_margin };
             let mut mi_spread = None;
-            let mut pair_note = None;
+            let mut rule_note = None;
             let (estimated, voted) = match opts.mi_translation && averaged.is_some() {
                 true => {
                     // Streaming, the second search starts from the recent windows' median
@@ -385,13 +389,13 @@ impl AverageStage {
                         }
                     }
                     mi_spread = chosen.mi_spread;
-                    pair_note = chosen.note;
+                    rule_note = chosen.note;
                     (chosen.pose, chosen.passed)
                 }
                 false => (chamfer, translation::passes(&vote.votes_for(&chamfer))),
             };
             let mut estimated = estimated;
-            let rotation_only = given(&estimated);
+            let rotation_only = vote.given(&estimated);
             // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
             // the even frames; the verdict's check (and the consensus's MI check) the odd ones
             // (all when fewer than 4).
@@ -418,7 +422,7 @@ impl AverageStage {
                 translation_note = Some("the edge check did not support the estimated one".into());
                 false
             } else if !opts.confirm_translation {
-                translation_note = pair_note;
+                translation_note = rule_note;
                 true
             } else if self.translation_candidate.is_some_and(|c| (c - t_new).norm() <= TRANSLATION_CONFIRM_M) {
                 self.translation_candidate = None;
@@ -438,7 +442,7 @@ impl AverageStage {
                 if translation_updated {
                     polished
                 } else {
-                    given(&polished)
+                    vote.given(&polished)
                 }
             } else {
                 estimated_final

@@ -138,7 +138,12 @@ pub(super) fn choose(
     // Each candidate's MI over the window, once (both choices below rank by it).
     let mi: Vec<f64> =
         candidates.iter().map(|(t, _, _)| mutual_information(checks, t).unwrap_or(f64::NEG_INFINITY)).collect();
-    let mi_given = mutual_information(checks, &vote.given(&chamfer)).unwrap_or(f64::INFINITY);
+    // The given translation's MI, only where a rule compares with it (the stream's windows
+    // skip it).
+    let mi_given = match set.mi_pair || set.mi_rank {
+        true => mutual_information(checks, &vote.given(&chamfer)).unwrap_or(f64::INFINITY),
+        false => f64::NAN,
+    };
     for (k, (t, v, _)) in candidates.iter().enumerate() {
         tracing::debug!(
             candidate = k,
