@@ -209,20 +209,48 @@ pub fn front_stages_timed(
         .process(DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() })?
         .ok_or_else(none)?;
     times[0] = t.elapsed();
+    let [_, refine_time, infer_time] = times;
+    refine_and_infer_timed(f, &rel.values, current, refine, infer, [refine_time, infer_time])
+}
+
+/// The stages after the depth network: DAR with the scan at `current` on the relative depth
+/// `relative` (the depth stage's output for `f`), then the camera depth cloud. The dataset
+/// runs it once per pair on one frame's depth, the DAR anchored where that pair starts.
+pub fn refine_and_infer(
+    f: &SensorFrame,
+    relative: &[f32],
+    current: &Se3,
+    refine: &mut RefineStage,
+    infer: &mut InferStage,
+) -> Result<FrameCloud, Reject> {
+    let mut times = [std::time::Duration::ZERO; 2];
+    let [a, b] = &mut times;
+    refine_and_infer_timed(f, relative, current, refine, infer, [a, b])
+}
+
+fn refine_and_infer_timed(
+    f: &SensorFrame,
+    relative: &[f32],
+    current: &Se3,
+    refine: &mut RefineStage,
+    infer: &mut InferStage,
+    times: [&mut std::time::Duration; 2],
+) -> Result<FrameCloud, Reject> {
+    let none = || Reject::Failed("stage produced no output".into());
     let t = std::time::Instant::now();
     let metric = refine
         .process(RefineInput {
             seq: f.seq,
             points: &f.points,
             camera: &f.camera,
-            relative: &rel.values,
+            relative,
             camera_from_lidar: *current,
         })?
         .ok_or_else(none)?;
-    times[1] = t.elapsed();
+    *times[0] = t.elapsed();
     let t = std::time::Instant::now();
     let cloud = infer.process(InferInput::of(&metric, &f.camera))?.ok_or_else(none);
-    times[2] = t.elapsed();
+    *times[1] = t.elapsed();
     cloud
 }
 

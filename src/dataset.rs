@@ -14,7 +14,7 @@
 //! translation m), 6 f64 T_lidar, u32 n, n u32 pixel indices, n f32 LDP, n f32 CDP, u32 m,
 //! 3m f32 points.
 
-use crate::diffmap::{difference_map_sparse, sample_training_pair, AugmentConfig, DiffMapConfig};
+use crate::diffmap::{difference_map_sparse, render_training_pair, AugmentConfig, AugmentDraw, DiffMapConfig};
 use crate::geometry::{PinholeCamera, Se3, ZBuffer};
 use ipc_schemas::PointXYZI;
 use nalgebra::Vector3;
@@ -141,13 +141,29 @@ impl PairRenderer {
         frame: u32,
         pair: u32,
     ) -> PairRecord {
+        let draw = AugmentDraw::sample(rng, &self.augment);
+        self.render_drawn(rng, &draw, lidar_in_camera, camera_cloud, frame, pair)
+    }
+
+    /// [`PairRenderer::render`] with the pair's transforms drawn beforehand (the dataset draws
+    /// them first when DAR is anchored at the pair's start); `rng` then draws L_cloud's points
+    /// only, so `render` and `AugmentDraw::sample` + `render_drawn` give the same record.
+    pub fn render_drawn<R: Rng + ?Sized>(
+        &mut self,
+        rng: &mut R,
+        draw: &AugmentDraw,
+        lidar_in_camera: &[PointXYZI],
+        camera_cloud: &[PointXYZI],
+        frame: u32,
+        pair: u32,
+    ) -> PairRecord {
         self.cdp.clear();
         self.ldp.clear();
-        let draw = sample_training_pair(
-            rng,
+        render_training_pair(
+            draw,
             lidar_in_camera,
             camera_cloud,
-            &self.augment,
+            self.augment.mode,
             &self.virtual_camera,
             &mut self.cdp,
             &mut self.ldp,
@@ -192,6 +208,31 @@ pub fn xi_to_se3(xi: &[f64; 6]) -> Se3 {
     Se3::from_rotation_vector(Vector3::new(xi[0], xi[1], xi[2]), Vector3::new(xi[3], xi[4], xi[5]))
 }
 
+/// Where a dataset anchors the camera depth (DAR, METHOD §3) to the scan.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DarAnchor {
+    /// Once per frame, with the scan at the reference extrinsic: the camera depth is as right
+    /// as DAR can make it, whatever the pair's misalignment.
+    #[default]
+    Reference,
+    /// Once per pair, with the scan at the pair's start in the real camera
+    /// ([`AugmentDraw::start_in_real_camera`]), as the run time anchors it at its initial
+    /// guess: the camera depth then absorbs what DAR's monotone map can of the misalignment
+    /// (a forward offset shifts every depth alike), and the network trains on what it will see.
+    Start,
+}
+
+impl DarAnchor {
+    pub fn parse(s: &str) -> Result<Self, String> {
+        match s {
+            "reference" => Ok(Self::Reference),
+            "start" => Ok(Self::Start),
+            other => Err(format!("{other:?}: expected reference or start")),
+        }
+    }
+}
+
 /// One shard as the manifest lists it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ShardEntry {
@@ -209,8 +250,11 @@ pub struct Manifest {
     pub dstcalib_version: String,
     /// The recording (`--source`) and its rig, as the reader describes them.
     pub source: String,
-    /// The camera depth (simulated preset or depth model), refined by DAR at the reference.
+    /// The camera depth (simulated preset or depth model), refined by DAR where `dar_at` says.
     pub depth: String,
+    /// Where DAR's anchors come from (manifests written before it was recorded: the reference).
+    #[serde(default)]
+    pub dar_at: DarAnchor,
     pub augment: AugmentConfig,
     pub virtual_camera: PinholeCamera,
     pub seed: u64,
@@ -490,6 +534,7 @@ mod tests {
             dstcalib_version: "test".into(),
             source: "test".into(),
             depth: "test".into(),
+            dar_at: DarAnchor::Start,
             augment: AugmentConfig::default(),
             virtual_camera: PinholeCamera::virtual_camera(),
             seed: 0,
@@ -502,6 +547,28 @@ mod tests {
             q_stride: 1,
             shards: vec![],
             hash: String::new(),
+        }
+    }
+
+    /// Drawing the transforms first and rendering them gives the record `render` gives for
+    /// the same generator state (catches `render_drawn` drawing from the generator before
+    /// L_cloud's points, which would give a dataset anchored at each pair's start other pairs
+    /// than one anchored at the reference).
+    #[test]
+    fn rendering_a_drawn_pair_is_rendering_the_pair() {
+        use rand::SeedableRng;
+        let pts: Vec<PointXYZI> = (0..3000)
+            .map(|i| PointXYZI::new((i % 50) as f32 - 25.0, ((i / 50) % 12) as f32 - 6.0, 4.0 + (i % 23) as f32, 0.0))
+            .collect();
+        let mut renderer = PairRenderer::new(PinholeCamera::virtual_camera(), AugmentConfig::default(), 16);
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut b = a.clone();
+        for k in 0..4 {
+            let whole = renderer.render(&mut a, &pts, &pts, 0, k);
+            let draw = AugmentDraw::sample(&mut b, &renderer.augment);
+            let drawn = renderer.render_drawn(&mut b, &draw, &pts, &pts, 0, k);
+            assert_eq!(whole, drawn);
+            assert!(whole.pixels.len() > 100 && whole.points.len() == 16);
         }
     }
 

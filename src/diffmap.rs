@@ -128,6 +128,25 @@ pub struct AugmentDraw {
     pub t_gt: Se3,
 }
 
+impl AugmentDraw {
+    /// The transforms of one training pair drawn from `config`'s ranges (t_cam, then t_lidar
+    /// centred on it).
+    pub fn sample<R: Rng + ?Sized>(rng: &mut R, config: &AugmentConfig) -> Self {
+        let c_cam = if config.mode == AugmentMode::SingleSided { PerturbRange::ZERO } else { config.c_cam };
+        let t_cam = sample_perturbation(rng, c_cam).to_se3();
+        let t_lidar = sample_perturbation(rng, config.c_lidar).to_se3() * t_cam;
+        Self { t_cam, t_lidar, t_gt: t_cam * t_lidar.inverse() }
+    }
+
+    /// The pair as a start in the real camera: camera_from_lidar at which the real camera sees
+    /// the scan as misaligned as the virtual LiDAR view is from the virtual camera,
+    /// T_cam^-1 * T_lidar * `reference`. It is the reference itself when the two sides agree.
+    /// The run time anchors DAR at its start; a dataset that does the same anchors it here.
+    pub fn start_in_real_camera(&self, reference: &Se3) -> Se3 {
+        self.t_cam.inverse() * self.t_lidar * *reference
+    }
+}
+
 /// Renders one training pair in `virtual_camera`.
 /// `lidar_in_camera` = camera_from_lidar_gt * P and `camera_cloud` = Q, both in the real
 /// camera frame. Writes CDP and LDP; returns the transforms.
@@ -140,13 +159,25 @@ pub fn sample_training_pair<R: Rng + ?Sized>(
     cdp: &mut ZBuffer,
     ldp: &mut ZBuffer,
 ) -> AugmentDraw {
-    let c_cam = if config.mode == AugmentMode::SingleSided { PerturbRange::ZERO } else { config.c_cam };
-    let t_cam = sample_perturbation(rng, c_cam).to_se3();
-    let t_lidar = sample_perturbation(rng, config.c_lidar).to_se3() * t_cam;
-    let camera_side = if config.mode == AugmentMode::LdpLdp { lidar_in_camera } else { camera_cloud };
-    project_zbuffer(camera_side, &t_cam, virtual_camera, cdp);
-    project_zbuffer(lidar_in_camera, &t_lidar, virtual_camera, ldp);
-    AugmentDraw { t_cam, t_lidar, t_gt: t_cam * t_lidar.inverse() }
+    let draw = AugmentDraw::sample(rng, config);
+    render_training_pair(&draw, lidar_in_camera, camera_cloud, config.mode, virtual_camera, cdp, ldp);
+    draw
+}
+
+/// Renders the pair `draw` (see [`sample_training_pair`]): CDP from the camera side at t_cam,
+/// LDP from the scan at t_lidar.
+pub fn render_training_pair(
+    draw: &AugmentDraw,
+    lidar_in_camera: &[PointXYZI],
+    camera_cloud: &[PointXYZI],
+    mode: AugmentMode,
+    virtual_camera: &PinholeCamera,
+    cdp: &mut ZBuffer,
+    ldp: &mut ZBuffer,
+) {
+    let camera_side = if mode == AugmentMode::LdpLdp { lidar_in_camera } else { camera_cloud };
+    project_zbuffer(camera_side, &draw.t_cam, virtual_camera, cdp);
+    project_zbuffer(lidar_in_camera, &draw.t_lidar, virtual_camera, ldp);
 }
 
 #[cfg(test)]
@@ -229,5 +260,28 @@ mod tests {
         let single = AugmentConfig { mode: AugmentMode::SingleSided, ..Default::default() };
         let d = sample_training_pair(&mut rng, &pts, &pts, &single, &vc, &mut cdp, &mut ldp);
         assert_eq!(d.t_cam, Se3::identity());
+    }
+
+    /// The pair's start in the real camera, moved into the virtual camera, is where the
+    /// virtual LiDAR view puts the scan: t_cam * start = t_lidar * reference (catches the
+    /// composition reversed or an inverse missing, which would anchor a dataset's DAR at a
+    /// misalignment other than the pair's), and it is the reference when the sides agree.
+    #[test]
+    fn the_start_in_the_real_camera_is_the_pairs_misalignment() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let reference = Se3::from_rotation_vector(Vector3::new(1.2, -1.2, 1.2), Vector3::new(0.06, -0.08, -0.27));
+        for _ in 0..20 {
+            let draw = AugmentDraw::sample(&mut rng, &AugmentConfig::default());
+            let start = draw.start_in_real_camera(&reference);
+            for p in [Vector3::new(3.0, -1.0, 12.0), Vector3::new(-20.0, 4.0, 1.5)] {
+                let via_start = draw.t_cam.transform_point(&start.transform_point(&p));
+                let via_lidar_view = draw.t_lidar.transform_point(&reference.transform_point(&p));
+                assert!((via_start - via_lidar_view).norm() < 1e-9);
+            }
+            let agree = AugmentDraw { t_cam: draw.t_cam, t_lidar: draw.t_cam, t_gt: Se3::identity() };
+            let same = agree.start_in_real_camera(&reference);
+            assert!((same.translation() - reference.translation()).norm() < 1e-12);
+            assert!((same.rotation_vector() - reference.rotation_vector()).norm() < 1e-12);
+        }
     }
 }

@@ -112,4 +112,30 @@ fn dataset_writes_a_reproducible_manifest_and_refuses_bad_requests() {
     let bad = run(&tmp.path().join("c"), &["--mode", "triple"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("double-sided, single-sided or ldp-ldp"));
+    assert_eq!(m["dar_at"], "reference");
+
+    // DAR anchored at each pair's start: the same pairs (transforms, LiDAR side), another
+    // camera side, and the manifest says so (catches the flag ignored, or the pairs' draws
+    // depending on where DAR is anchored, which would make the two datasets incomparable).
+    let start = tmp.path().join("start");
+    let out = run(&start, &["--dar-at", "start"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mst: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(start.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(mst["dar_at"], "start");
+    assert_eq!(mst["records"], 6);
+    let records = |dir: &std::path::Path| {
+        let d = dstcalib::dataset::Dataset::open(dir).unwrap();
+        (0..d.manifest.shards.len()).flat_map(|k| d.read_shard(k).unwrap()).collect::<Vec<_>>()
+    };
+    let (at_reference, at_start) = (records(&a), records(&start));
+    let mut camera_sides_differ = 0;
+    for (r, s) in at_reference.iter().zip(&at_start) {
+        assert_eq!((r.t_cam, r.t_lidar, &r.pixels, &r.ldp_m), (s.t_cam, s.t_lidar, &s.pixels, &s.ldp_m));
+        camera_sides_differ += usize::from(r.cdp_m != s.cdp_m);
+    }
+    assert_eq!(camera_sides_differ, 6, "DAR at the start left a camera side as at the reference");
+    let bad = run(&tmp.path().join("d"), &["--dar-at", "truth"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("expected reference or start"));
 }

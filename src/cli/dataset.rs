@@ -2,13 +2,13 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use dstcalib::calibrate::{front_stages, SensorFrame};
+use dstcalib::calibrate::{refine_and_infer, SensorFrame};
 use dstcalib::dar::DarConfig;
-use dstcalib::dataset::{DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
-use dstcalib::diffmap::{AugmentConfig, AugmentMode};
+use dstcalib::dataset::{DarAnchor, DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
+use dstcalib::diffmap::{AugmentConfig, AugmentDraw, AugmentMode};
 use dstcalib::geometry::{PerturbRange, PinholeCamera};
 use dstcalib::sources::open_source;
-use dstcalib::stages::{DepthStage, InferStage, RefineStage};
+use dstcalib::stages::{DepthInput, DepthStage, InferStage, RefineStage, Stage};
 use dstcalib::PointXYZI;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
@@ -57,6 +57,11 @@ pub struct DatasetArgs {
     /// default).
     #[arg(long, default_value_t = dstcalib::dataset::DEFAULT_Q_STRIDE)]
     pub q_stride: usize,
+    /// Where DAR anchors the camera depth to the scan: `reference` (once per frame, at the
+    /// reference extrinsic) or `start` (once per pair, at the pair's start, as the run time
+    /// anchors it at its initial guess; ~2x the time).
+    #[arg(long, default_value = "reference", value_name = "reference|start")]
+    pub dar_at: String,
 }
 
 pub fn parse_mode(s: &str) -> Result<AugmentMode> {
@@ -76,6 +81,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
     if args.pairs_per_frame == 0 {
         bail!("--pairs-per-frame must be at least 1");
     }
+    let dar_at = DarAnchor::parse(&args.dar_at).map_err(|e| anyhow::anyhow!("--dar-at {e}"))?;
     if args.q_stride == 0 {
         bail!("--q-stride must be at least 1 (1 = every camera pixel)");
     }
@@ -94,8 +100,18 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
     let mut refine = RefineStage::new(DarConfig::default());
     let mut infer = InferStage::new(dstcalib::dataset::camera_cloud_config(args.q_stride));
     eprintln!(
-        "dataset: {} frames x {} pairs of {}, {:?}, c_cam {}, c_lidar {}, camera depth {} refined by DAR at the reference",
-        n, args.pairs_per_frame, source.describe(), mode, args.c_cam, args.c_lidar, depth_id
+        "dataset: {} frames x {} pairs of {}, {:?}, c_cam {}, c_lidar {}, camera depth {} refined by DAR at {}",
+        n,
+        args.pairs_per_frame,
+        source.describe(),
+        mode,
+        args.c_cam,
+        args.c_lidar,
+        depth_id,
+        match dar_at {
+            DarAnchor::Reference => "the reference",
+            DarAnchor::Start => "each pair's start",
+        }
     );
     let bar = ProgressBar::new((n * args.pairs_per_frame) as u64);
     bar.set_style(
@@ -108,26 +124,45 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         let Some(reference) = f.reference else {
             bail!("{} frame {i} has no reference extrinsic: training pairs need one", source.describe());
         };
-        let cloud = match front_stages(&f, &reference, &mut depth_stage, &mut refine, &mut infer) {
-            Ok(c) => c,
+        let relative = match depth_stage.process(DepthInput {
+            seq: f.seq,
+            index: f.index,
+            image: dstcalib::stages::rgb_view(&f.image),
+            truth: f.truth.as_ref(),
+        }) {
+            Ok(Some(r)) => r,
+            Ok(None) => {
+                bar.println(format!("frame {i} left out: the depth stage produced no output"));
+                bar.inc(args.pairs_per_frame as u64);
+                continue;
+            }
             Err(e) => {
                 bar.println(format!("frame {i} left out: {e}"));
                 bar.inc(args.pairs_per_frame as u64);
                 continue;
             }
         };
-        let q = match cloud.cloud {
-            Ok(q) if !q.is_empty() => q,
-            Ok(_) => {
-                bar.println(format!("frame {i} left out: the camera depth cloud is empty"));
-                bar.inc(args.pairs_per_frame as u64);
-                continue;
+        // The camera depth cloud Q for DAR anchored at `at`, or why there is none.
+        let mut camera_cloud = |at: &dstcalib::geometry::Se3| -> Result<Vec<PointXYZI>, String> {
+            match refine_and_infer(&f, &relative.values, at, &mut refine, &mut infer) {
+                Ok(c) => match c.cloud {
+                    Ok(q) if !q.is_empty() => Ok(q),
+                    Ok(_) => Err("the camera depth cloud is empty".into()),
+                    Err(why) => Err(why),
+                },
+                Err(e) => Err(e.to_string()),
             }
-            Err(why) => {
-                bar.println(format!("frame {i} left out: {why}"));
-                bar.inc(args.pairs_per_frame as u64);
-                continue;
-            }
+        };
+        let frame_q = match dar_at {
+            DarAnchor::Reference => match camera_cloud(&reference) {
+                Ok(q) => Some(q),
+                Err(why) => {
+                    bar.println(format!("frame {i} left out: {why}"));
+                    bar.inc(args.pairs_per_frame as u64);
+                    continue;
+                }
+            },
+            DarAnchor::Start => None,
         };
         let p_c: Vec<PointXYZI> = f
             .points
@@ -143,7 +178,24 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         let mut rng =
             rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ (i as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
         for k in 0..args.pairs_per_frame {
-            let r = renderer.render(&mut rng, &p_c, &q, i as u32, k as u32);
+            let draw = AugmentDraw::sample(&mut rng, &augment);
+            let pair_q;
+            let q = match &frame_q {
+                Some(q) => q,
+                None => match camera_cloud(&draw.start_in_real_camera(&reference)) {
+                    Ok(q) => {
+                        pair_q = q;
+                        &pair_q
+                    }
+                    Err(why) => {
+                        bar.println(format!("frame {i} pair {k} left out: {why}"));
+                        skipped += 1;
+                        bar.inc(1);
+                        continue;
+                    }
+                },
+            };
+            let r = renderer.render_drawn(&mut rng, &draw, &p_c, q, i as u32, k as u32);
             if r.pixels.len() < args.min_pixels {
                 skipped += 1;
             } else {
@@ -161,6 +213,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         dstcalib_version: env!("CARGO_PKG_VERSION").into(),
         source: source.describe(),
         depth: depth_id,
+        dar_at,
         augment,
         virtual_camera: vc,
         seed: args.seed,
