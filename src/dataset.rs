@@ -262,7 +262,8 @@ pub struct Manifest {
     pub pairs_per_frame: usize,
     pub points_per_pair: usize,
     pub records: usize,
-    /// Pairs left out because the LiDAR side had too few pixels (fewer than `min_pixels`).
+    /// Pairs left out: the LiDAR side had too few pixels (fewer than `min_pixels`), or (DAR at
+    /// each pair's start) DAR gave no camera depth there.
     pub skipped: usize,
     pub min_pixels: usize,
     /// Q's pixel stride (manifests written before it was recorded used 2).

@@ -119,6 +119,8 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
             .expect("valid template"),
     );
     let (mut frames, mut skipped, mut written) = (Vec::new(), 0usize, 0usize);
+    // Pairs left out because DAR at their start gave no camera depth (`--dar-at start` only).
+    let mut no_camera_depth = 0usize;
     for i in 0..n {
         let f = SensorFrame::load(source.as_ref(), i).with_context(|| format!("frame {i} of {}", source.describe()))?;
         let Some(reference) = f.reference else {
@@ -189,7 +191,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
                     }
                     Err(why) => {
                         bar.println(format!("frame {i} pair {k} left out: {why}"));
-                        skipped += 1;
+                        no_camera_depth += 1;
                         bar.inc(1);
                         continue;
                     }
@@ -205,7 +207,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
             bar.inc(1);
         }
         frames.push(i);
-        bar.set_message(format!("{written} written, {skipped} skipped"));
+        bar.set_message(format!("{written} written, {} skipped", skipped + no_camera_depth));
     }
     bar.finish_and_clear();
     let manifest = writer.finish(Manifest {
@@ -221,7 +223,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         pairs_per_frame: args.pairs_per_frame,
         points_per_pair: args.points_per_pair,
         records: 0,
-        skipped,
+        skipped: skipped + no_camera_depth,
         min_pixels: args.min_pixels,
         q_stride: args.q_stride,
         shards: vec![],
@@ -229,13 +231,14 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
     })?;
     let bytes: u64 = manifest.shards.iter().map(|s| s.bytes).sum();
     println!(
-        "dataset: {} pairs from {} frames in {} shards ({:.1} MB), {} skipped (fewer than {} LiDAR pixels), hash {} -> {}",
+        "dataset: {} pairs from {} frames in {} shards ({:.1} MB), {} skipped (fewer than {} LiDAR pixels), {} without a camera depth at their start, hash {} -> {}",
         manifest.records,
         manifest.frames.len(),
         manifest.shards.len(),
         bytes as f64 / 1e6,
         skipped,
         args.min_pixels,
+        no_camera_depth,
         manifest.hash,
         args.out.display()
     );

@@ -5,7 +5,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use dstcalib::calibrate::SensorFrame;
-use dstcalib::dataset::{Dataset, DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
+use dstcalib::dataset::{DarAnchor, Dataset, DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
 use dstcalib::diffmap::{AugmentConfig, AugmentMode};
 use dstcalib::geometry::PinholeCamera;
 use dstcalib::nn::{Network, NetworkError};
@@ -120,6 +120,7 @@ fn a_few_steps_lower_the_loss_and_the_checkpoint_exports() {
         dstcalib_version: "test".into(),
         source: source.describe(),
         depth: "lidar".into(),
+        dar_at: DarAnchor::Reference,
         augment,
         virtual_camera: vc,
         seed: 1,
