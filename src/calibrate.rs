@@ -203,38 +203,24 @@ pub fn front_stages_timed(
     infer: &mut InferStage,
     times: &mut [std::time::Duration; 3],
 ) -> Result<FrameCloud, Reject> {
-    let none = || Reject::Failed("stage produced no output".into());
     let t = std::time::Instant::now();
-    let rel = depth
-        .process(DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() })?
-        .ok_or_else(none)?;
+    let rel = depth.process(f.depth_input())?.ok_or_else(|| Reject::Failed("stage produced no output".into()))?;
     times[0] = t.elapsed();
-    let [_, refine_time, infer_time] = times;
-    refine_and_infer_timed(f, &rel.values, current, refine, infer, [refine_time, infer_time])
+    let [_, after @ ..] = times;
+    refine_and_infer(f, &rel.values, current, refine, infer, after)
 }
 
 /// The stages after the depth network: DAR with the scan at `current` on the relative depth
-/// `relative` (the depth stage's output for `f`), then the camera depth cloud. The dataset
-/// runs it once per pair on one frame's depth, the DAR anchored where that pair starts.
+/// `relative` (the depth stage's output for `f`), then the camera depth cloud, writing each
+/// stage's time into `times` (refine, infer). The dataset runs it once per pair on one frame's
+/// depth, the DAR anchored where that pair starts.
 pub fn refine_and_infer(
     f: &SensorFrame,
     relative: &[f32],
     current: &Se3,
     refine: &mut RefineStage,
     infer: &mut InferStage,
-) -> Result<FrameCloud, Reject> {
-    let mut times = [std::time::Duration::ZERO; 2];
-    let [a, b] = &mut times;
-    refine_and_infer_timed(f, relative, current, refine, infer, [a, b])
-}
-
-fn refine_and_infer_timed(
-    f: &SensorFrame,
-    relative: &[f32],
-    current: &Se3,
-    refine: &mut RefineStage,
-    infer: &mut InferStage,
-    times: [&mut std::time::Duration; 2],
+    times: &mut [std::time::Duration; 2],
 ) -> Result<FrameCloud, Reject> {
     let none = || Reject::Failed("stage produced no output".into());
     let t = std::time::Instant::now();
@@ -247,14 +233,19 @@ fn refine_and_infer_timed(
             camera_from_lidar: *current,
         })?
         .ok_or_else(none)?;
-    *times[0] = t.elapsed();
+    times[0] = t.elapsed();
     let t = std::time::Instant::now();
     let cloud = infer.process(InferInput::of(&metric, &f.camera))?.ok_or_else(none);
-    *times[1] = t.elapsed();
+    times[1] = t.elapsed();
     cloud
 }
 
 impl SensorFrame {
+    /// The depth stage's input for this frame.
+    pub fn depth_input(&self) -> DepthInput<'_> {
+        DepthInput { seq: self.seq, index: self.index, image: rgb_view(&self.image), truth: self.truth.as_ref() }
+    }
+
     /// The average stage's input for this frame with its camera depth cloud.
     pub fn average_input<'a>(&'a self, c: &'a FrameCloud) -> AverageInput<'a> {
         AverageInput {

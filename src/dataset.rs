@@ -231,6 +231,14 @@ impl DarAnchor {
             other => Err(format!("{other:?}: expected reference or start")),
         }
     }
+
+    /// Where DAR is anchored, in words ("refined by DAR at ...").
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::Reference => "the reference",
+            Self::Start => "each pair's start",
+        }
+    }
 }
 
 /// One shard as the manifest lists it.

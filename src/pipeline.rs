@@ -10,8 +10,7 @@ use crate::geometry::Se3;
 use crate::pose::Verdict;
 use crate::sources::Source;
 use crate::stages::{
-    rgb_view, AverageStage, DepthInput, DepthStage, FrameCloud, InferInput, InferStage, MetricDepth, RefineInput,
-    RefineStage,
+    AverageStage, DepthStage, FrameCloud, InferInput, InferStage, MetricDepth, RefineInput, RefineStage,
 };
 use crate::transport::{channel, drive, Outbox, Policy, StageStats};
 use std::sync::{Arc, Mutex};
@@ -88,13 +87,7 @@ pub fn run_threads(
             stats
         });
         let depth = s.spawn(move || {
-            drive(
-                &mut depth_stage,
-                &mut depth_in,
-                &mut to_refine,
-                |f| DepthInput { seq: f.seq, index: f.index, image: rgb_view(&f.image), truth: f.truth.as_ref() },
-                |f, rel| (f, rel),
-            )
+            drive(&mut depth_stage, &mut depth_in, &mut to_refine, |f| f.depth_input(), |f, rel| (f, rel))
         });
         let refine = s.spawn(move || {
             drive(

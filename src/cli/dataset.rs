@@ -8,7 +8,7 @@ use dstcalib::dataset::{DarAnchor, DatasetWriter, Manifest, PairRenderer, MANIFE
 use dstcalib::diffmap::{AugmentConfig, AugmentDraw, AugmentMode};
 use dstcalib::geometry::{PerturbRange, PinholeCamera};
 use dstcalib::sources::open_source;
-use dstcalib::stages::{DepthInput, DepthStage, InferStage, RefineStage, Stage};
+use dstcalib::stages::{DepthStage, InferStage, RefineStage, Stage};
 use dstcalib::PointXYZI;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
@@ -108,10 +108,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         args.c_cam,
         args.c_lidar,
         depth_id,
-        match dar_at {
-            DarAnchor::Reference => "the reference",
-            DarAnchor::Start => "each pair's start",
-        }
+        dar_at.describe()
     );
     let bar = ProgressBar::new((n * args.pairs_per_frame) as u64);
     bar.set_style(
@@ -126,12 +123,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         let Some(reference) = f.reference else {
             bail!("{} frame {i} has no reference extrinsic: training pairs need one", source.describe());
         };
-        let relative = match depth_stage.process(DepthInput {
-            seq: f.seq,
-            index: f.index,
-            image: dstcalib::stages::rgb_view(&f.image),
-            truth: f.truth.as_ref(),
-        }) {
+        let relative = match depth_stage.process(f.depth_input()) {
             Ok(Some(r)) => r,
             Ok(None) => {
                 bar.println(format!("frame {i} left out: the depth stage produced no output"));
@@ -146,7 +138,7 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         };
         // The camera depth cloud Q for DAR anchored at `at`, or why there is none.
         let mut camera_cloud = |at: &dstcalib::geometry::Se3| -> Result<Vec<PointXYZI>, String> {
-            match refine_and_infer(&f, &relative.values, at, &mut refine, &mut infer) {
+            match refine_and_infer(&f, &relative.values, at, &mut refine, &mut infer, &mut Default::default()) {
                 Ok(c) => match c.cloud {
                     Ok(q) if !q.is_empty() => Ok(q),
                     Ok(_) => Err("the camera depth cloud is empty".into()),
