@@ -162,13 +162,19 @@ fn the_shipped_module_loads() {
     assert!(m.path.display().to_string().starts_with("shipped:"));
 }
 
-/// The multi-rig module beside the shipped one (`models/sb_multi_double.onnx`, `--sb-model`)
-/// loads, takes the shipped module's input, and corrects a rotation error on the run-time path
-/// (bugs caught: a committed model file the runtime cannot read, or one that does not help,
-/// found only by the user who needs it).
+/// The multi-rig modules beside the shipped one (`models/sb_multi_double.onnx` and
+/// `models/sb_multi_start.onnx`, `--sb-model`) load, take the shipped module's input, and
+/// correct a rotation error on the run-time path (bugs caught: a committed model file the
+/// runtime cannot read, or one that does not help, found only by the user who needs it).
 #[test]
-fn the_multi_rig_module_loads_and_answers() {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../sb_multi_double.onnx");
+fn the_multi_rig_modules_load_and_answer() {
+    for file in ["sb_multi_double.onnx", "sb_multi_start.onnx"] {
+        a_committed_module_corrects_an_unseen_window(file);
+    }
+}
+
+fn a_committed_module_corrects_an_unseen_window(file: &str) {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(file);
     let mut m = EvalModule::load(&path).unwrap();
     let shipped = EvalModule::shipped().unwrap();
     assert_eq!(
@@ -187,7 +193,7 @@ fn the_multi_rig_module_loads_and_answers() {
     let r = dstcalib::sb::calibrate_sb(source.as_ref(), &[0, 1, 2, 3, 4, 5], &at, &mut depth, &mut m, &sb).unwrap();
     let before = at.compose(&reference.inverse()).angle_deg();
     let after = r.estimate.compose(&reference.inverse()).angle_deg();
-    assert!(after < 0.7 * before, "{before:.3}° -> {after:.3}°");
+    assert!(after < 0.7 * before, "{file}: {before:.3}° -> {after:.3}°");
 }
 
 /// With a refiner (`--sb-refiner`, a cascade) SB's first round is the first module's and every
