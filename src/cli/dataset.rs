@@ -4,7 +4,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::calibrate::{refine_and_infer, SensorFrame};
 use dstcalib::dar::DarConfig;
-use dstcalib::dataset::{DarAnchor, DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
+use dstcalib::dataset::{DarAnchor, DatasetWriter, Manifest, PairRenderer};
 use dstcalib::diffmap::{AugmentConfig, AugmentDraw, AugmentMode};
 use dstcalib::geometry::{PerturbRange, PinholeCamera};
 use dstcalib::sources::open_source;
@@ -203,8 +203,6 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
     }
     bar.finish_and_clear();
     let manifest = writer.finish(Manifest {
-        schema: MANIFEST_SCHEMA,
-        dstcalib_version: env!("CARGO_PKG_VERSION").into(),
         source: source.describe(),
         depth: depth_id,
         dar_at,
@@ -214,12 +212,10 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
         frames,
         pairs_per_frame: args.pairs_per_frame,
         points_per_pair: args.points_per_pair,
-        records: 0,
         skipped: skipped + no_camera_depth,
         min_pixels: args.min_pixels,
         q_stride: args.q_stride,
-        shards: vec![],
-        hash: String::new(),
+        ..Default::default()
     })?;
     let bytes: u64 = manifest.shards.iter().map(|s| s.bytes).sum();
     println!(

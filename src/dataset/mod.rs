@@ -294,6 +294,34 @@ impl DatasetWriter {
     }
 }
 
+/// An empty manifest of this build: schema, version, the virtual camera and Q's stride as
+/// `dstcalib dataset` writes them. [`DatasetWriter::finish`] fills `records`, `shards` and
+/// `hash`; a caller sets what made the dataset and leaves the rest (`..Default::default()`), so
+/// a field added to the manifest is not one more literal to mend in every test.
+impl Default for Manifest {
+    fn default() -> Self {
+        Self {
+            schema: MANIFEST_SCHEMA,
+            dstcalib_version: env!("CARGO_PKG_VERSION").into(),
+            source: String::new(),
+            depth: String::new(),
+            dar_at: DarAnchor::default(),
+            augment: AugmentConfig::default(),
+            virtual_camera: PinholeCamera::virtual_camera(),
+            seed: 0,
+            frames: vec![],
+            pairs_per_frame: 0,
+            points_per_pair: 0,
+            records: 0,
+            skipped: 0,
+            min_pixels: 0,
+            q_stride: DEFAULT_Q_STRIDE,
+            shards: vec![],
+            hash: String::new(),
+        }
+    }
+}
+
 /// A dataset on disk.
 pub struct Dataset {
     pub dir: PathBuf,
@@ -459,23 +487,15 @@ mod tests {
 
     fn manifest() -> Manifest {
         Manifest {
-            schema: MANIFEST_SCHEMA,
             dstcalib_version: "test".into(),
             source: "test".into(),
             depth: "test".into(),
             dar_at: DarAnchor::Start,
-            augment: AugmentConfig::default(),
-            virtual_camera: PinholeCamera::virtual_camera(),
-            seed: 0,
             frames: vec![0],
             pairs_per_frame: 5,
             points_per_pair: 4,
-            records: 0,
-            skipped: 0,
-            min_pixels: 0,
             q_stride: 1,
-            shards: vec![],
-            hash: String::new(),
+            ..Default::default()
         }
     }
 

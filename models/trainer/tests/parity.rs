@@ -5,7 +5,7 @@ mod common;
 
 use candle_core::{Device, Tensor};
 use dstcalib::calibrate::SensorFrame;
-use dstcalib::dataset::{DarAnchor, Dataset, DatasetWriter, Manifest, PairRenderer, MANIFEST_SCHEMA};
+use dstcalib::dataset::{DarAnchor, Dataset, DatasetWriter, Manifest, PairRenderer};
 use dstcalib::diffmap::{AugmentConfig, AugmentMode};
 use dstcalib::geometry::PinholeCamera;
 use dstcalib::nn::{Network, NetworkError};
@@ -116,7 +116,6 @@ fn a_few_steps_lower_the_loss_and_the_checkpoint_exports() {
         w.push(&renderer.render(&mut rng, &p_c, &p_c, 0, k)).unwrap();
     }
     w.finish(Manifest {
-        schema: MANIFEST_SCHEMA,
         dstcalib_version: "test".into(),
         source: source.describe(),
         depth: "lidar".into(),
@@ -127,12 +126,8 @@ fn a_few_steps_lower_the_loss_and_the_checkpoint_exports() {
         frames: vec![0],
         pairs_per_frame: 12,
         points_per_pair: 32,
-        records: 0,
-        skipped: 0,
-        min_pixels: 0,
         q_stride: 1,
-        shards: vec![],
-        hash: String::new(),
+        ..Default::default()
     })
     .unwrap();
     let ds = Dataset::open(&data).unwrap();
