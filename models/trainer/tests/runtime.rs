@@ -162,13 +162,14 @@ fn the_shipped_module_loads() {
     assert!(m.path.display().to_string().starts_with("shipped:"));
 }
 
-/// The multi-rig modules beside the shipped one (`models/sb_multi_double.onnx` and
-/// `models/sb_multi_start.onnx`, `--sb-model`) load, take the shipped module's input, and
-/// correct a rotation error on the run-time path (bugs caught: a committed model file the
-/// runtime cannot read, or one that does not help, found only by the user who needs it).
+/// The multi-rig modules beside the shipped one (`models/sb_multi_double.onnx`,
+/// `models/sb_multi_start.onnx` and `models/sb_scenes_start.onnx`, `--sb-model`) load, take
+/// the shipped module's input, and correct a rotation error on the run-time path (bugs caught:
+/// a committed model file the runtime cannot read, or one that does not help, found only by the
+/// user who needs it).
 #[test]
 fn the_multi_rig_modules_load_and_answer() {
-    for file in ["sb_multi_double.onnx", "sb_multi_start.onnx"] {
+    for file in ["sb_multi_double.onnx", "sb_multi_start.onnx", "sb_scenes_start.onnx"] {
         a_committed_module_corrects_an_unseen_window(file);
     }
 }
