@@ -177,8 +177,9 @@ fn a_prefix_in_use_by_another_pipeline_is_refused() {
     let _ = dstcalib::transport::ipc::cleanup_prefix(&prefix);
 }
 
-/// `launch` on a deploy whose heartbeat limit (4 s) is far shorter than a window solve in a
-/// debug build (10-30 s). Bug caught: a stage that stops beating while it works (the average
+/// `launch` on a deploy whose heartbeat limit (2.5 s) is shorter than a 40-frame window solve
+/// (~4 s in the debug build on session 29's fast machine, 10-40 s on slower ones; the stage beats
+/// every second, so 2.5 s still leaves an idle loop its margin). Bug caught: a stage that stops beating while it works (the average
 /// stage solving on its receive thread) is taken for hung and killed in a loop.
 #[test]
 fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
@@ -193,7 +194,7 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
              init = \"reference+perturb:3,0.05\"\nseed = 2\n\
              [stages.ingest]\nargs = [\"--rate-hz\", \"10\", \"--loop\", \"--truth\"]\n\
              [stages.depth]\nargs = [\"--depth\", \"simulated:good\", \"--seed\", \"2\"]\n\
-             [stages.average]\nargs = [\"--window\", \"30\"]\nheartbeat_timeout_s = 4.0\n",
+             [stages.average]\nargs = [\"--window\", \"40\"]\nheartbeat_timeout_s = 2.5\n",
             run.display()
         ),
     )
@@ -231,15 +232,16 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
     for (stage, n) in r["restarts"].as_object().unwrap() {
         assert_eq!(n.as_u64(), Some(0), "{stage} was restarted (taken for hung?): {stdout}");
     }
-    // The claim is only exercised if a solve outlasted the 4 s limit (30-frame windows: ~8 s
-    // each in the debug build; 10-frame ones took ~2 s once the MI searches sampled points).
+    // The claim is only exercised if a solve outlasted the 2.5 s limit (30-frame windows took
+    // ~8 s each in the debug build on session 19's machine and 3.1 s on session 29's, which made
+    // the old 4 s limit untestable there; 10-frame ones ~2 s once the MI searches sampled points).
     let avg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("status/average.json")).unwrap()).unwrap();
     let busy = avg["stage"]["busy_s"].as_f64().unwrap();
     let windows = avg["stage"]["sent"].as_u64().unwrap().max(1) as f64;
     eprintln!("average solves: {busy:.1} s for {windows} window(s)");
     assert!(
-        busy / windows > 4.0,
+        busy / windows > 2.5,
         "solves took {busy:.1} s for {windows} window(s): faster than the limit, nothing tested"
     );
     assert_ne!(r["state"], "not converged", "{r}");
