@@ -177,12 +177,14 @@ fn a_prefix_in_use_by_another_pipeline_is_refused() {
     let _ = dstcalib::transport::ipc::cleanup_prefix(&prefix);
 }
 
-/// `launch` on a deploy whose heartbeat limit (2.5 s) is shorter than a 40-frame window solve
-/// (~4 s in the debug build on session 29's fast machine, 10-40 s on slower ones; the stage beats
-/// every second, so 2.5 s still leaves an idle loop its margin). Bug caught: a stage that stops beating while it works (the average
-/// stage solving on its receive thread) is taken for hung and killed in a loop.
+/// `launch` on a deploy whose heartbeat limit (`LIMIT_S`) is shorter than a 40-frame window
+/// solve (5.2 s in the debug build on session 29's fast machine, 10-40 s on slower ones; the
+/// stage beats every second, so the limit still leaves an idle loop its margin). Bug caught: a
+/// stage that stops beating while it works (the average stage solving on its receive thread) is
+/// taken for hung and killed in a loop.
 #[test]
 fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
+    const LIMIT_S: f64 = 2.5;
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
     let prefix = format!("dstcalib_t_{}_launch_", std::process::id());
@@ -194,7 +196,7 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
              init = \"reference+perturb:3,0.05\"\nseed = 2\n\
              [stages.ingest]\nargs = [\"--rate-hz\", \"10\", \"--loop\", \"--truth\"]\n\
              [stages.depth]\nargs = [\"--depth\", \"simulated:good\", \"--seed\", \"2\"]\n\
-             [stages.average]\nargs = [\"--window\", \"40\"]\nheartbeat_timeout_s = 2.5\n",
+             [stages.average]\nargs = [\"--window\", \"40\"]\nheartbeat_timeout_s = {LIMIT_S}\n",
             run.display()
         ),
     )
@@ -232,7 +234,7 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
     for (stage, n) in r["restarts"].as_object().unwrap() {
         assert_eq!(n.as_u64(), Some(0), "{stage} was restarted (taken for hung?): {stdout}");
     }
-    // The claim is only exercised if a solve outlasted the 2.5 s limit (30-frame windows took
+    // The claim is only exercised if a solve outlasted the limit (30-frame windows took
     // ~8 s each in the debug build on session 19's machine and 3.1 s on session 29's, which made
     // the old 4 s limit untestable there; 10-frame ones ~2 s once the MI searches sampled points).
     let avg: serde_json::Value =
@@ -241,8 +243,8 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
     let windows = avg["stage"]["sent"].as_u64().unwrap().max(1) as f64;
     eprintln!("average solves: {busy:.1} s for {windows} window(s)");
     assert!(
-        busy / windows > 2.5,
-        "solves took {busy:.1} s for {windows} window(s): faster than the limit, nothing tested"
+        busy / windows > LIMIT_S,
+        "solves took {busy:.1} s for {windows} window(s): faster than the {LIMIT_S} s limit, nothing tested"
     );
     assert_ne!(r["state"], "not converged", "{r}");
     let e = r["error_vs_reference"]["e_r_deg"].as_f64().unwrap();
