@@ -9,8 +9,9 @@
 use dstcalib::dar::DarConfig;
 use dstcalib::dar_eval::DarEvaluator;
 use dstcalib::depth::{DepthSource, RelativeDepth};
+use dstcalib::sources::spearman_at_lidar_pixels;
 use dstcalib::sources::{Source, SynthSource};
-use dstcalib::synth::{mono_preset, spearman_at_lidar_pixels};
+use dstcalib::synth::mono_preset;
 
 fn main() {
     let mut args = std::env::args().skip(1);

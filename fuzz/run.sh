@@ -2,7 +2,7 @@
 # Runs every fuzz target (or those named) for SECONDS each, one after another, on one core:
 #   fuzz/run.sh [SECONDS] [TARGET ...]        (default 600 s, every target)
 # Needs the nightly toolchain and cargo-fuzz (`cargo install cargo-fuzz`). Corpora start from
-# the built-in seeds (`dstcalib::cli::fuzz::seeds`, written by `dstcalib fuzz-seeds`) and the
+# the built-in seeds (`dstcalib_runtime::fuzz::seeds`, written by `dstcalib fuzz-seeds`) and the
 # real files under ../shared/data; they grow in fuzz/corpus/<target>/ (not committed). A crash
 # leaves its input in fuzz/artifacts/<target>/: copy it to fuzz/regressions/<target>/ under a
 # name that says what broke, fix the bug, and tests/fuzz_regressions.rs replays it forever.

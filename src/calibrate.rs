@@ -6,7 +6,7 @@ use crate::dar::DarConfig;
 use crate::depth::DepthSource;
 use crate::geometry::{PinholeCamera, Se3};
 use crate::pose::{
-    edge_score, global_rotation_search, CheckFrame, GlobalSearch, PeConfig, SearchBox, Spread, Verdict, VerdictLimits,
+    edge_score, global_rotation_search, CheckFrame, GlobalSearch, PeConfig, SearchBox, Verdict, VerdictLimits,
 };
 use crate::sources::Source;
 use crate::stages::{
@@ -16,7 +16,8 @@ use crate::stages::{
 use crate::synth::SyntheticTruth;
 use image::RgbImage;
 use ipc_schemas::PointXYZI;
-use serde::Serialize;
+
+pub use crate::report::{CalibrationReport, CoarseSearchReport, TransformOut};
 
 /// Options of a calibration run.
 #[derive(Debug, Clone, Copy)]
@@ -67,67 +68,6 @@ impl Default for CalibrateOptions {
             candidates: Default::default(),
         }
     }
-}
-
-/// A transform in every form a result file gives.
-#[derive(Debug, Clone, Serialize)]
-pub struct TransformOut {
-    pub matrix: [[f64; 4]; 4],
-    pub quaternion_wxyz: [f64; 4],
-    pub translation_m: [f64; 3],
-    /// ZYX Euler angles (a, b, c), R = Rz(a) Ry(b) Rx(c), degrees.
-    pub euler_zyx_deg: [f64; 3],
-}
-
-impl From<&Se3> for TransformOut {
-    fn from(t: &Se3) -> Self {
-        let v = t.translation();
-        Self {
-            matrix: t.to_rows(),
-            quaternion_wxyz: t.quaternion_wxyz(),
-            translation_m: [v.x, v.y, v.z],
-            euler_zyx_deg: t.euler_zyx_deg(),
-        }
-    }
-}
-
-/// What a calibration produced.
-#[derive(Debug, Clone, Serialize)]
-pub struct CalibrationReport {
-    pub source: String,
-    pub depth: String,
-    pub camera_from_lidar: TransformOut,
-    pub lidar_from_camera: TransformOut,
-    pub initial_camera_from_lidar: TransformOut,
-    pub verdict: Verdict,
-    pub reason: String,
-    pub spread: Spread,
-    pub frames_used: usize,
-    pub frames_skipped: usize,
-    /// Median robust-DAR held-out AbsRel of the used frames.
-    pub depth_quality_abs_rel: f64,
-    pub edge_score_initial: f64,
-    pub edge_score_final: f64,
-    /// What the verdict held against zero: the edge score at the result minus at the baseline
-    /// it was compared with (the initial guess, or the initial rotation about a new camera
-    /// centre); `-inf` when there was nothing to score.
-    pub check_gain: f64,
-    pub mi_initial: f64,
-    pub mi_final: f64,
-    pub pe_loss_initial: f64,
-    pub pe_loss_final: f64,
-    /// Errors against the recording's reference, where it has one.
-    pub error_vs_reference: Option<crate::metrics::ExtrinsicError>,
-    pub initial_error_vs_reference: Option<crate::metrics::ExtrinsicError>,
-    pub seconds: f64,
-    /// Whether the camera centre moved (false: the estimator's translation was not supported
-    /// by the edge check and the initial camera centre was kept).
-    pub translation_updated: bool,
-    /// The coarse rotation search (`--coarse`), when it ran.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub coarse_search: Option<CoarseSearchReport>,
-    #[serde(skip)]
-    pub final_se3: Se3,
 }
 
 impl CalibrateOptions {
@@ -372,28 +312,6 @@ struct CoarseRun {
     seconds: f64,
 }
 
-/// What the report says of the coarse search.
-#[derive(Debug, Clone, Serialize)]
-pub struct CoarseSearchReport {
-    /// Where the search put the rotation (translation as given), and the window started.
-    pub found: TransformOut,
-    pub frames: usize,
-    pub hypotheses: usize,
-    /// MI at the initial guess and at the search's result; the best distinct optimum.
-    pub mi_initial: f64,
-    pub mi_found: f64,
-    pub mi_runner_up: f64,
-    pub runner_up_deg: f64,
-    /// The edge-alignment score on the search's frames at the initial guess, the search's
-    /// result and the final result.
-    pub edge_score_initial: f64,
-    pub edge_score_found: f64,
-    pub edge_score_final: f64,
-    pub seconds: f64,
-    #[serde(skip)]
-    pub found_se3: Se3,
-}
-
 impl CoarseRun {
     fn summary(&self) -> CoarseSearchReport {
         CoarseSearchReport {
@@ -450,6 +368,85 @@ fn coarse_search(
         search,
         seconds: t.elapsed().as_secs_f64(),
     }))
+}
+
+/// SB*'s spread below which `calibrate --pathway sb-star` publishes its result.
+pub const SB_STAR_MAX_SPREAD: (f64, f64) = (0.5, 0.05);
+
+/// The report of `--pathway sb-star`: SB*'s average, published when its kept estimates agree
+/// and it raises the depth-free edge-alignment score over the initial guess (`edges`: the
+/// score at the initial guess and at SB*'s result).
+pub fn sb_star_report(
+    source: &str,
+    depth: &crate::depth::DepthSource,
+    first: &crate::sources::Frame,
+    init: &Se3,
+    sb: &crate::sb::SbReport,
+    edges: (f64, f64),
+) -> crate::calibrate::CalibrationReport {
+    use crate::pose::Verdict;
+    let spread = sb.averaged.as_ref().map(|a| a.spread).unwrap_or_default();
+    let (max_r, max_t) = SB_STAR_MAX_SPREAD;
+    let (verdict, reason) = if sb.per_frame.len() < 2 {
+        (Verdict::NotEnoughFrames, "one frame: SB* needs several to average and to measure their agreement".to_string())
+    } else if spread.max_rotation_deg() > max_r || spread.max_translation_m() > max_t {
+        (
+            Verdict::SpreadTooLarge,
+            format!(
+                "the kept SB estimates disagree: spread {:.2}° / {:.3} m, above {max_r}° / {max_t} m",
+                spread.max_rotation_deg(),
+                spread.max_translation_m()
+            ),
+        )
+    } else if edges.1.partial_cmp(&edges.0) != Some(std::cmp::Ordering::Greater) {
+        (
+            Verdict::FailedIndependentCheck,
+            format!(
+                "SB*'s result does not raise the edge-alignment score over the initial guess ({:.4} -> {:.4})",
+                edges.0, edges.1
+            ),
+        )
+    } else {
+        (
+            Verdict::Converged,
+            format!(
+                "{} of {} SB estimates kept, spread {:.2}° / {:.3} m; edge score {:.4} -> {:.4}",
+                sb.averaged.as_ref().map_or(0, |a| a.kept.len()),
+                sb.per_frame.len(),
+                spread.max_rotation_deg(),
+                spread.max_translation_m(),
+                edges.0,
+                edges.1
+            ),
+        )
+    };
+    let reference = first.reference.as_ref().map(|r| r.camera_from_lidar);
+    crate::calibrate::CalibrationReport {
+        source: source.to_string(),
+        depth: depth.id(),
+        camera_from_lidar: (&sb.estimate).into(),
+        lidar_from_camera: (&sb.estimate.inverse()).into(),
+        initial_camera_from_lidar: init.into(),
+        verdict,
+        reason,
+        spread,
+        frames_used: sb.per_frame.len(),
+        frames_skipped: sb.skipped,
+        depth_quality_abs_rel: f64::NAN,
+        edge_score_initial: edges.0,
+        edge_score_final: edges.1,
+        check_gain: edges.1 - edges.0,
+        mi_initial: f64::NAN,
+        mi_final: f64::NAN,
+        pe_loss_initial: f64::NAN,
+        pe_loss_final: f64::NAN,
+        error_vs_reference: reference.map(|r| crate::metrics::extrinsic_error(&sb.estimate, &r)),
+        initial_error_vs_reference: reference.map(|r| crate::metrics::extrinsic_error(init, &r)),
+        seconds: sb.seconds,
+        translation_updated: true,
+        coarse_search: None,
+        final_se3: sb.estimate,
+    }
 }
 
 #[cfg(test)]

@@ -1,11 +1,14 @@
-//! Reading an extrinsic from a file the user gives (`--extrinsic`, `--compare`).
+//! Reading an extrinsic from a file the user gives (`--extrinsic`, `--compare`), and the
+//! `--init` specs (`file:PATH`, `reference`, `reference+perturb:DEG,M`, ...).
 //!
 //! Accepted: JSON with `camera_from_lidar` as a 4x4 row-major array, or as an object with a
 //! `matrix` 4x4 array (our result files); or plain text with 12 (3x4) or 16 (4x4) numbers,
 //! row-major, whitespace or comma separated. Every form means `camera_from_lidar`.
 
-use crate::geometry::Se3;
-use nalgebra::Matrix4;
+use crate::geometry::{sample_perturbation, PerturbRange, Se3};
+use anyhow::Context;
+use nalgebra::{Matrix3, Matrix4, Vector3};
+use rand::SeedableRng;
 use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
@@ -54,6 +57,36 @@ pub fn parse_extrinsic(path: &str, text: &str) -> Result<Se3, ExtrinsicFileError
     Se3::from_matrix4(&m).map_err(|e| fmt(format!("not a rigid transform: {e}")))
 }
 
+/// Parses an init spec against the recording's reference.
+pub fn parse_init(spec: &str, reference: Option<Se3>, seed: u64) -> anyhow::Result<Se3> {
+    let need_ref =
+        || reference.context("this recording has no reference extrinsic: give --init file:PATH or identity-axes");
+    if let Some(path) = spec.strip_prefix("file:") {
+        return Ok(read_extrinsic(std::path::Path::new(path))?);
+    }
+    if spec == "reference" {
+        return need_ref();
+    }
+    if let Some(range) = spec.strip_prefix("reference+perturb:") {
+        let range = PerturbRange::parse(range).map_err(anyhow::Error::msg).context("--init reference+perturb:DEG,M")?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        return Ok(sample_perturbation(&mut rng, range).apply(&need_ref()?));
+    }
+    // Two draws composed: the paper's 2*[±DEG, ±M] (what `eval --double` draws).
+    if let Some(range) = spec.strip_prefix("reference+perturb2:") {
+        let range =
+            PerturbRange::parse(range).map_err(anyhow::Error::msg).context("--init reference+perturb2:DEG,M")?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let a = sample_perturbation(&mut rng, range).to_se3();
+        return Ok(sample_perturbation(&mut rng, range).to_se3() * a * need_ref()?);
+    }
+    if spec == "identity-axes" {
+        let r = Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0);
+        return Ok(Se3::from_rt(&r, &Vector3::zeros())?);
+    }
+    anyhow::bail!("unknown --init {spec:?}: expected file:PATH, reference, reference+perturb:DEG,M, reference+perturb2:DEG,M or identity-axes")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -68,5 +101,22 @@ mod tests {
         assert!(e.contains("c.txt") && e.contains("3 numbers"), "{e}");
         let e = parse_extrinsic("d.txt", "2 0 0 0 0 1 0 0 0 0 1 0").unwrap_err().to_string();
         assert!(e.contains("not a rigid transform"), "{e}");
+    }
+
+    /// `reference+perturb2` is the composition `eval --double` draws (same seed, same two
+    /// draws, second applied after the first): catches a swapped order or a reseeded draw.
+    #[test]
+    fn perturb2_composes_two_draws_like_eval_double() {
+        let reference = Se3::from_euler_zyx_deg([-90.0, 0.0, -90.0], Vector3::new(0.1, -0.2, 0.3));
+        let got = parse_init("reference+perturb2:5,0.5", Some(reference), 7).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let range = PerturbRange::new(5.0, 0.5);
+        let a = sample_perturbation(&mut rng, range).to_se3();
+        let want = sample_perturbation(&mut rng, range).to_se3() * a * reference;
+        let d = got.inverse() * want;
+        assert!(d.translation().norm() < 1e-12 && d.rotation().angle() < 1e-12);
+        let single = parse_init("reference+perturb:5,0.5", Some(reference), 7).unwrap();
+        assert!((single.inverse() * got).rotation().angle() > 1e-6);
+        assert!(parse_init("reference+perturb2:5", Some(reference), 7).is_err());
     }
 }

@@ -1,18 +1,14 @@
 //! dstcalib: online, target-free LiDAR-camera extrinsic calibration (DST-Calib).
 //!
-//! The core (geometry, DAR, difference map, metrics) is pure and does no I/O; readers,
-//! models and the command line live at the edges. See ARCHITECTURE.md and METHOD.md in
-//! the shared docs for the design and the conventions (`camera_from_lidar`, OpenCV axes).
-
-// The command line lives in the library (the binary is `main` only) so that the fuzz
-// targets (`fuzz/`) reach the deploy-file and wire-header entry points it owns.
-extern crate self as dstcalib;
+//! The method: geometry, DAR, the difference map, the pose estimator, the learned module,
+//! the checks and the verdict, the stages as plain structs, the readers of recordings and the
+//! synthetic world. The core (geometry, DAR, difference map, metrics) is pure and does no I/O;
+//! readers and models are its edges. No process, signal or shared memory lives here: that is
+//! the runtime (`runtime/`). ARCHITECTURE.md at the repository root has the code map.
 
 pub mod allocator;
 pub mod calibrate;
 pub mod checkpoint;
-#[doc(hidden)]
-pub mod cli;
 pub mod dar;
 pub mod dar_eval;
 pub mod dataset;
@@ -25,6 +21,7 @@ pub mod nn;
 pub mod overlay;
 pub mod pipeline;
 pub mod pose;
+pub mod report;
 pub mod sb;
 pub mod shipped;
 pub mod sources;

@@ -1,16 +1,17 @@
 //! The stages on threads joined by bounded crossbeam channels (ARCHITECTURE.md,
-//! `--single-process`): ingest -> depth -> refine -> infer -> average, with each window's
-//! converged result fed back to refine as the current extrinsic. The same stage structs run
-//! sequentially in [`crate::calibrate::calibrate`] and as processes over iceoryx2.
+//! `--single-process`): ingest -> depth -> refine -> infer -> average, with the published
+//! estimate ([`WindowPublisher`], the same policy as the `average` process's) fed back to
+//! refine as the current extrinsic. The same stage structs run sequentially in
+//! [`crate::calibrate::calibrate`] and as processes over iceoryx2.
 
 use crate::calibrate::{CalibrateOptions, CalibrationReport, SensorFrame};
 use crate::dar::DarConfig;
 use crate::depth::{DepthSource, RelativeDepth};
 use crate::geometry::Se3;
-use crate::pose::Verdict;
 use crate::sources::Source;
 use crate::stages::{
-    AverageStage, DepthStage, FrameCloud, InferInput, InferStage, MetricDepth, RefineInput, RefineStage,
+    AverageStage, DepthStage, FrameCloud, InferInput, InferStage, MetricDepth, Published, RefineInput, RefineStage,
+    WindowPublisher,
 };
 use crate::transport::{channel, drive, Outbox, Policy, StageStats};
 use std::sync::{Arc, Mutex};
@@ -31,6 +32,8 @@ pub struct PipelineConfig {
 pub struct PipelineRun {
     /// One report per window, in order.
     pub reports: Vec<CalibrationReport>,
+    /// What each window published (the stream's estimate after it), in order.
+    pub published: Vec<Published>,
     /// Per stage, ingest first.
     pub stages: Vec<StageStats>,
 }
@@ -54,7 +57,8 @@ pub fn run_threads(
     let (mut to_infer, mut infer_in) = channel::<(Arc<SensorFrame>, MetricDepth)>(cap, policy);
     let (mut to_average, mut average_in) = channel::<(Arc<SensorFrame>, FrameCloud)>(cap, policy);
     // Results are never dropped.
-    let (mut to_main, results) = channel::<CalibrationReport>(16, Policy::Lossless);
+    let (mut to_main, results) = channel::<(CalibrationReport, Published)>(16, Policy::Lossless);
+    let mut policy = WindowPublisher::new(*init);
     let depth_id = depth.id();
     let mut depth_stage = DepthStage::new(depth);
     let mut refine = RefineStage::new(DarConfig::default());
@@ -120,23 +124,25 @@ pub fn run_threads(
                 &mut to_main,
                 |(f, cloud)| f.average_input(cloud),
                 |_, report| {
-                    if report.verdict == Verdict::Converged {
-                        *feedback.lock().expect("extrinsic lock") = report.final_se3;
+                    let published = policy.publish(&report);
+                    if published.has_estimate() {
+                        *feedback.lock().expect("extrinsic lock") = published.estimate;
                     }
-                    report
+                    (report, published)
                 },
             )
         });
-        let mut reports = Vec::new();
+        let (mut reports, mut published) = (Vec::new(), Vec::new());
         let mut results = results;
-        while let Some(r) = crate::transport::Inbox::recv(&mut results) {
+        while let Some((r, p)) = crate::transport::Inbox::recv(&mut results) {
             on_report(&r);
             reports.push(r);
+            published.push(p);
         }
         let mut stages = Vec::new();
         for h in [ingest, depth, refine, infer, average] {
             stages.push(h.join().map_err(|_| anyhow::anyhow!("a pipeline stage thread panicked"))?);
         }
-        Ok(PipelineRun { reports, stages })
+        Ok(PipelineRun { reports, published, stages })
     })
 }

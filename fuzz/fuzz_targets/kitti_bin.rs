@@ -1,3 +1,3 @@
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| dstcalib::cli::fuzz::kitti_bin(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dstcalib_runtime::fuzz::kitti_bin(data));

@@ -1,3 +1,3 @@
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| dstcalib::cli::fuzz::model_card(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dstcalib_runtime::fuzz::model_card(data));

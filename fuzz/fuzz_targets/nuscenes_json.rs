@@ -1,3 +1,3 @@
 #![no_main]
 
-libfuzzer_sys::fuzz_target!(|data: &[u8]| dstcalib::cli::fuzz::nuscenes_json(data));
+libfuzzer_sys::fuzz_target!(|data: &[u8]| dstcalib_runtime::fuzz::nuscenes_json(data));

@@ -19,6 +19,9 @@ use std::mem::MaybeUninit;
 pub enum IpcError {
     #[error("iceoryx2: {what} failed: {detail}")]
     Iceoryx { what: String, detail: String },
+    /// A publish whose fill wrote fewer elements than it loaned: refused, nothing sent.
+    #[error("{stream}: the sample was loaned for {len} elements but {written} were written; not sent")]
+    ShortFill { stream: &'static str, written: usize, len: usize },
 }
 
 fn err(what: impl Into<String>, e: impl Debug) -> IpcError {
@@ -207,15 +210,24 @@ where
     H: Debug + ZeroCopySend + Default + Copy + 'static,
     T: Debug + ZeroCopySend + Copy + 'static,
 {
-    /// Loans a sample of `len` elements, lets `fill` write the header and every element in
-    /// place, sends it and wakes the subscribers. Returns the subscribers reached.
-    pub fn publish(&self, len: usize, fill: impl FnOnce(&mut H, &mut [MaybeUninit<T>])) -> Result<usize, IpcError> {
+    /// Loans a sample of `len` elements, lets `fill` write the header and the payload in place
+    /// through a [`SliceWriter`], sends it and wakes the subscribers. Returns the subscribers
+    /// reached. A fill that writes fewer than `len` elements is refused
+    /// ([`IpcError::ShortFill`]) and nothing is sent: no subscriber ever reads memory that was
+    /// not written.
+    pub fn publish(&self, len: usize, fill: impl FnOnce(&mut H, &mut SliceWriter<'_, T>)) -> Result<usize, IpcError> {
         let mut sample = self.loan(len)?;
         let mut header = H::default();
-        fill(&mut header, sample.payload_mut());
+        let mut writer = SliceWriter { out: sample.payload_mut(), filled: 0 };
+        fill(&mut header, &mut writer);
+        let written = writer.filled;
+        if written != len {
+            // The loan goes back to the pool unsent when `sample` drops.
+            return Err(IpcError::ShortFill { stream: self.stream.name(), written, len });
+        }
         *sample.user_header_mut() = header;
-        // SAFETY: `fill` is required to initialise every element; every caller writes the
-        // whole slice (see the call sites), and T is Copy (no drop).
+        // SAFETY: the writer wrote elements 0..filled in order and filled == len, the payload's
+        // length; T is Copy (no drop).
         unsafe { self.send(sample) }
     }
 
@@ -248,19 +260,61 @@ where
     pub fn publish_copy(&self, header: H, data: &[T]) -> Result<usize, IpcError> {
         self.publish(data.len(), |h, out| {
             *h = header;
-            write_slice(out, data);
+            out.extend_from_slice(data);
         })
+    }
+}
+
+/// Writes a loaned payload front to back and counts what it wrote: the only way
+/// [`SlicePublisher::publish`] lets safe code fill shared memory, so that what is sent is
+/// exactly what was written.
+pub struct SliceWriter<'a, T> {
+    out: &'a mut [MaybeUninit<T>],
+    filled: usize,
+}
+
+impl<T: Copy> SliceWriter<'_, T> {
+    /// Copies as much of `src` as fits after what is written (one memcpy, see
+    /// [`write_slice`]); returns how many elements it copied.
+    pub fn extend_from_slice(&mut self, src: &[T]) -> usize {
+        let n = write_slice(&mut self.out[self.filled..], src);
+        self.filled += n;
+        n
+    }
+
+    /// Appends one element; false when the payload is full.
+    pub fn push(&mut self, value: T) -> bool {
+        match self.out.get_mut(self.filled) {
+            Some(slot) => {
+                slot.write(value);
+                self.filled += 1;
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Elements written so far.
+    pub fn written(&self) -> usize {
+        self.filled
+    }
+
+    /// Elements still to write.
+    pub fn remaining(&self) -> usize {
+        self.out.len() - self.filled
     }
 }
 
 /// Copies `src` into the start of a loaned payload with one memcpy: large blocks are then
 /// written with non-temporal stores (a per-element loop made the subscriber's wake-up 4x
-/// slower at 8 MB, BENCHMARKS.md). Copies `min(out.len(), src.len())` elements.
-pub fn write_slice<T: Copy>(out: &mut [MaybeUninit<T>], src: &[T]) {
+/// slower at 8 MB, BENCHMARKS.md). Copies `min(out.len(), src.len())` elements and returns
+/// that count.
+pub fn write_slice<T: Copy>(out: &mut [MaybeUninit<T>], src: &[T]) -> usize {
     let n = out.len().min(src.len());
     // SAFETY: MaybeUninit<T> has the layout of T; both ranges hold at least n elements, and a
     // `&mut` loan cannot overlap a shared `&` slice.
-    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), out.as_mut_ptr().cast::<T>(), n) }
+    unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), out.as_mut_ptr().cast::<T>(), n) };
+    n
 }
 
 pub struct SliceSubscriber<H: Debug + ZeroCopySend + 'static, T: Debug + ZeroCopySend + 'static> {
@@ -483,5 +537,45 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ValueSubscriber<T> {
             latest = Some(*s.payload());
         }
         Ok(latest)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ipc_schemas::ScanHeader;
+
+    /// `publish` is safe code over shared memory: a fill that writes less than it loaned must
+    /// be refused and send nothing (before, the unwritten tail went out as "initialised"
+    /// memory), and a full fill arrives whole.
+    #[test]
+    fn a_short_fill_is_refused_and_a_full_one_arrives_whole() {
+        let prefix = format!("dstcalib_ut_shortfill_{}_", std::process::id());
+        {
+            let node = IpcNode::new(&prefix, "shortfill", "ut").unwrap();
+            let publisher = node.publisher::<ScanHeader, f32>(Stream::RelativeDepth, 8).unwrap();
+            let subscriber = node.subscriber::<ScanHeader, f32>(Stream::RelativeDepth, 8).unwrap();
+            let e = publisher.publish(8, |_, out| {
+                out.extend_from_slice(&[1.0, 2.0, 3.0]);
+            });
+            match e {
+                Err(IpcError::ShortFill { written: 3, len: 8, .. }) => {}
+                other => panic!("expected a short-fill error, got {other:?}"),
+            }
+            assert!(subscriber.receive().unwrap().is_none(), "a refused sample was sent");
+            publisher
+                .publish(4, |h, out| {
+                    h.seq = 7;
+                    assert_eq!(out.extend_from_slice(&[1.0, 2.0]), 2);
+                    assert!(out.push(3.0) && out.push(4.0));
+                    assert!(!out.push(5.0), "wrote past the loan");
+                    assert_eq!((out.written(), out.remaining()), (4, 0));
+                })
+                .unwrap();
+            let s = subscriber.receive().unwrap().expect("the full sample");
+            assert_eq!((s.user_header().seq, s.payload()), (7, &[1.0f32, 2.0, 3.0, 4.0][..]));
+        }
+        cleanup_prefix(&prefix).unwrap();
+        assert!(files_of_prefix(&prefix).is_empty(), "the test left shared memory behind");
     }
 }

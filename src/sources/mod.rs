@@ -25,7 +25,7 @@ pub use kitti::{object_calib, KittiObject, KittiOdometry, KittiRaw};
 pub use kitti_calib::CalibFile;
 pub use nuscenes::NuScenesSample;
 pub use opencalib::OpenCalibSource;
-pub use synth_source::{read_synthetic_truth, write_synthetic_truth, SynthSource};
+pub use synth_source::{read_synthetic_truth, spearman_at_lidar_pixels, write_synthetic_truth, SynthSource};
 
 use crate::geometry::{PinholeCamera, Se3};
 use image::RgbImage;

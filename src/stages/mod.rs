@@ -15,9 +15,9 @@ mod infer;
 mod refine;
 
 pub use average::{
-    translation_consensus, window_state, AverageInput, AverageStage, Consensus, ConvergedWindows, MiHistory,
-    TranslationCandidates, Window, WindowConfig, WindowState, CHECK_NOISE, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING,
-    MI_MOVE_M, MI_SEARCH_POINTS,
+    state_name, translation_consensus, window_state, AverageInput, AverageStage, Consensus, ConvergedWindows,
+    MiHistory, Published, TranslationCandidates, Window, WindowConfig, WindowPublisher, WindowState, CHECK_NOISE,
+    MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M, MI_SEARCH_POINTS,
 };
 pub use depth::{DepthInput, DepthStage};
 pub use infer::{FrameCloud, InferConfig, InferInput, InferStage};

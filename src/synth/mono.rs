@@ -270,26 +270,3 @@ fn box_blur(values: &mut [f32], w: usize, h: usize, r: usize) {
         }
     }
 }
-
-/// The honesty measure of a preset (issue 3): Spearman rank correlation of the simulated
-/// disparity with the true inverse depth at the pixels the LiDAR hits at the reference, on one
-/// synthetic frame. True inverse depth is the exact camera depth there (the LiDAR's own range
-/// differs at occlusion edges: it sees from 0.27 m behind the camera). None without the
-/// synthetic truth or the reference.
-pub fn spearman_at_lidar_pixels(frame: &crate::sources::Frame, params: &MonoSimParams) -> Option<f64> {
-    let truth = frame.synthetic.as_ref()?;
-    let reference = frame.reference.as_ref()?;
-    let mut disp = Vec::new();
-    simulate_disparity(truth, params, frame.index as u64, &mut disp);
-    let mut zb = crate::geometry::ZBuffer::new(1, 1);
-    crate::geometry::project_zbuffer(&frame.points, &reference.camera_from_lidar, &frame.camera, &mut zb);
-    let (mut sim, mut inv) = (Vec::new(), Vec::new());
-    for (pix, _, _) in zb.iter_filled() {
-        let z = truth.depth_m[pix];
-        if z > 0.0 {
-            sim.push(f64::from(disp[pix]));
-            inv.push(1.0 / f64::from(z));
-        }
-    }
-    Some(crate::metrics::spearman(&sim, &inv))
-}

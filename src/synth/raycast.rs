@@ -2,16 +2,7 @@
 //! with Amanatides-Woo DDA) and analytic intersections. One tracer per thread; it keeps a
 //! mailbox so a primitive spanning several cells is tested once per ray.
 
-use super::scene::{Material, Primitive, RoadGeometry, Shape};
-
-/// What the plane z = 0 is.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Ground {
-    /// A road with lane paint, carriageway out to `half_width` around `road`'s centre line.
-    Road { half_width: f32, road: RoadGeometry },
-    /// An indoor floor.
-    Floor,
-}
+use super::scene::{Ground, Material, Primitive, Shape};
 
 /// Where a ray hit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -204,8 +195,8 @@ impl Tracer {
         // Grid traversal in x, y.
         let gx = (o[0] - self.origin[0]) / CELL_M;
         let gy = (o[1] - self.origin[1]) / CELL_M;
-        let mut cx = super::render::fast_floor(gx) as i64;
-        let mut cy = super::render::fast_floor(gy) as i64;
+        let mut cx = fast_floor(gx) as i64;
+        let mut cy = fast_floor(gy) as i64;
         let step_x: i64 = if d[0] >= 0.0 { 1 } else { -1 };
         let step_y: i64 = if d[1] >= 0.0 { 1 } else { -1 };
         let inv_dx = if d[0].abs() > 1e-9 { 1.0 / d[0] } else { f32::INFINITY };
@@ -363,6 +354,17 @@ fn intersect_with(shape: &Shape, o: [f32; 3], d: [f32; 3], s: f32, c: f32) -> Op
             let h = [p[0] + t * d[0], p[1] + t * d[1], p[2] + t * d[2]];
             Some((t, [h[0] / radius, h[1] / radius, h[2] / radius]))
         }
+    }
+}
+
+/// floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`); |x| < 2^31.
+#[inline]
+pub(crate) fn fast_floor(x: f32) -> f32 {
+    let t = x as i32 as f32;
+    if t > x {
+        t - 1.0
+    } else {
+        t
     }
 }
 

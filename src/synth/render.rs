@@ -1,7 +1,7 @@
 //! Camera rendering: RGB with procedural textures and simple sun shading, the exact depth
 //! map (camera z, metres) and an object-id map, by casting one ray per pixel.
 
-use super::raycast::{Hit, Tracer};
+use super::raycast::{fast_floor, Hit, Tracer};
 use super::scene::Material;
 use crate::geometry::{PinholeCamera, Se3};
 use image::RgbImage;
@@ -73,17 +73,6 @@ fn hash3(x: i32, y: i32, z: i32) -> f32 {
     h = h.wrapping_mul(0x5bd1_e995);
     h ^= h >> 15;
     (h & 0xFFFF) as f32 / 65535.0
-}
-
-/// floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`); |x| < 2^31.
-#[inline]
-pub(crate) fn fast_floor(x: f32) -> f32 {
-    let t = x as i32 as f32;
-    if t > x {
-        t - 1.0
-    } else {
-        t
-    }
 }
 
 /// Smooth value noise in [0, 1] at a 3D point (lattice spacing 1).

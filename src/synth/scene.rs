@@ -222,12 +222,10 @@ impl Scene {
     }
 
     /// What the ground plane is for the tracer.
-    pub fn ground(&self) -> super::raycast::Ground {
+    pub fn ground(&self) -> Ground {
         match self.kind {
-            SceneKind::Street => {
-                super::raycast::Ground::Road { half_width: self.params.road_half_width, road: self.road() }
-            }
-            SceneKind::Indoor => super::raycast::Ground::Floor,
+            SceneKind::Street => Ground::Road { half_width: self.params.road_half_width, road: self.road() },
+            SceneKind::Indoor => Ground::Floor,
         }
     }
 
@@ -455,6 +453,15 @@ pub fn generate_street(seed: u64, params: StreetParams) -> Scene {
         }
     }
     Scene { primitives: prims, params, seed, kind: SceneKind::Street }
+}
+
+/// What the plane z = 0 is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Ground {
+    /// A road with lane paint, carriageway out to `half_width` around `road`'s centre line.
+    Road { half_width: f32, road: RoadGeometry },
+    /// An indoor floor.
+    Floor,
 }
 
 #[cfg(test)]

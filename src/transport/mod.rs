@@ -1,11 +1,10 @@
 //! The one transport trait of ARCHITECTURE.md: stage logic ([`crate::stages`]) never names a
 //! transport; a driver ([`drive`]) takes messages from an [`Inbox`], hands the stage a view
 //! of each, and sends what it makes to an [`Outbox`]. Here: threads joined by bounded
-//! crossbeam channels (single process). The iceoryx2 transport implements the same traits
-//! over shared-memory samples.
+//! crossbeam channels (single process). The iceoryx2 transport is the `dstcalib_ipc` crate,
+//! driven by the runtime's stage processes.
 
 mod channel;
-pub mod ipc;
 
 pub use channel::{channel, ChannelInbox, ChannelOutbox, Policy};
 

@@ -9,7 +9,9 @@ use std::path::PathBuf;
 pub fn data_dir(test: &str) -> Option<PathBuf> {
     match std::env::var_os("DSTCALIB_DATA") {
         Some(d) => {
-            let p = PathBuf::from(d);
+            // A relative path is meant from the repository root (the README's test command),
+            // whichever package's folder the test runs in.
+            let p = repo_root().join(d);
             assert!(p.join("kitti_raw_2011_09_26").is_dir(), "DSTCALIB_DATA={} has no kitti_raw_2011_09_26/", p.display());
             Some(p)
         }
@@ -27,7 +29,14 @@ pub fn pydnet(data: &std::path::Path) -> PathBuf {
 }
 
 pub fn pydnet_card() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pydnet_card.toml")
+    repo_root().join("tests/fixtures/pydnet_card.toml")
+}
+
+/// The repository root: the first folder above this package's that holds `ipc_schemas/` (the
+/// tests of the root package and of `cli/` share this file).
+pub fn repo_root() -> PathBuf {
+    let here = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    here.ancestors().find(|p| p.join("ipc_schemas/Cargo.toml").is_file()).unwrap_or(&here).to_path_buf()
 }
 
 /// Symlinks `src` at `dst`, creating parents.

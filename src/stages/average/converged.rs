@@ -1,8 +1,8 @@
 //! The stream's published estimate: the mean of the last converged windows.
 
-use crate::calibrate::CalibrationReport;
 use crate::geometry::Se3;
 use crate::pose::Verdict;
+use crate::report::CalibrationReport;
 
 /// What a solved window says about the stream's published estimate (the wire's state).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -4,7 +4,6 @@
 //! verdict. After each window its result becomes the current estimate (fed back upstream).
 
 use super::{Reject, RgbView, Seq, Stage};
-use crate::calibrate::CalibrationReport;
 use crate::geometry::PinholeCamera;
 use crate::geometry::Se3;
 use crate::pose::Spread;
@@ -12,15 +11,18 @@ use crate::pose::{
     average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information, refine_rotation_bounded,
     CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
 };
+use crate::report::CalibrationReport;
 use ipc_schemas::PointXYZI;
 
 mod consensus;
 mod converged;
+mod publish;
 mod translation;
 
 use consensus::consensus_step;
 pub use consensus::{translation_consensus, Consensus, MiHistory, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M};
 pub use converged::{window_state, ConvergedWindows, WindowState, CHECK_NOISE};
+pub use publish::{state_name, Published, WindowPublisher};
 pub use translation::TranslationCandidates;
 use translation::{MiSearch, Vote};
 

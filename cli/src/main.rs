@@ -1,0 +1,106 @@
+//! The command line: argument structs and printing. `main` only sets up; each command is a
+//! call into the method (`dstcalib`) or the runtime (`dstcalib_runtime`).
+
+mod calibrate;
+mod dar_eval;
+mod dataset;
+mod eval;
+mod launch;
+mod overlay;
+mod synth;
+
+use clap::{Parser, Subcommand};
+use dstcalib_runtime::{bench, fuzz, run, soak, stage, status, Refused};
+use std::process::ExitCode;
+
+#[derive(Debug, Parser)]
+#[command(name = "dstcalib", version, about = "Online target-free LiDAR-camera extrinsic calibration (DST-Calib)")]
+#[command(after_help = SOURCES_HELP)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+const SOURCES_HELP: &str = "Source specs (KIND:PATH):
+  kitti-raw:DIR       a KITTI raw drive (image_02|image_03, velodyne_points, calib/ or the date folder)
+  kitti-odometry:DIR  a KITTI odometry sequence (calib.txt with P0..P3 and Tr, image_2, velodyne)
+  kitti-object:DIR    the KITTI object layout (calib/N.txt, image_2, velodyne)
+  nuscenes:DIR        a nuScenes sample exported with calib.json (--camera CAM_FRONT, CAM_BACK_LEFT, ...)
+  opencalib:DIR       OpenCalib: calib.txt + calib.pcd + calib.jpg, or *-intrinsic/extrinsic.json + N.pcd + N.png
+  folder:DIR          calib.toml + lidar/*.bin|*.pcd + images/*.png|*.jpg (format in the README)
+  synth:RIG[,seed=S][,frames=N]  frames generated on the fly by the synthetic world (see `dstcalib synth --help`)";
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Draw the LiDAR points on a camera image with an extrinsic: how a calibration is checked.
+    Overlay(overlay::OverlayArgs),
+    /// Depth metrics of DAR against least-squares and median scaling over a recording.
+    DarEval(dar_eval::DarEvalArgs),
+    /// Calibrate the extrinsic over a window of frames from an initial guess.
+    Calibrate(calibrate::CalibrateArgs),
+    /// The paper's evaluation protocol: seeded (or CSV) initial errors, one calibration each.
+    Eval(eval::EvalArgs),
+    /// Training pairs for the single-branch evaluation module: double-sided (or single-sided,
+    /// LDP-LDP) augmentation of a recording's frames, sharded, with a manifest.
+    Dataset(dataset::DatasetArgs),
+    /// Write a synthetic recording (KITTI raw layout) from a rig preset.
+    Synth(synth::SynthArgs),
+    /// Benchmarks: the per-frame budget (networks on tract against onnxruntime, every stage,
+    /// the pipeline end to end, the iceoryx2 hop); `bench ipc` runs only the hop.
+    Bench(bench::BenchArgs),
+    /// The pipeline on a synthetic stream under injected faults (kill -9, SIGSTOP, dead
+    /// publishers and subscribers, a read-only run folder, a clock step, malformed samples),
+    /// with its invariants checked throughout; a table and --json at the end.
+    Soak(soak::SoakArgs),
+    /// Soak helper: holds a pipeline's shared memory until killed.
+    #[command(hide = true)]
+    SoakInject(soak::InjectArgs),
+    /// Write the fuzz targets' built-in seeds into DIR/<target>/ (used by fuzz/run.sh).
+    #[command(hide = true)]
+    FuzzSeeds(fuzz::SeedsArgs),
+    /// The supervisor: starts, watches and restarts the stage processes of a deploy file.
+    Launch(launch::LaunchArgs),
+    /// The embedded default: the five stage processes over iceoryx2 on a synthetic stream,
+    /// from a perturbed extrinsic, until an estimate converges.
+    Run(run::RunArgs),
+    /// What a pipeline is doing: stages, rates, skips, rejects, input ages, nodes, services,
+    /// the current estimate.
+    Status(status::StatusArgs),
+    #[command(flatten)]
+    Stage(stage::StageCommand),
+}
+
+/// Parses the arguments, runs the command, prints an error chain once.
+fn main() -> ExitCode {
+    dstcalib::tune_process();
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let result = match cli.command {
+        Command::Overlay(args) => overlay::run(&args),
+        Command::DarEval(args) => dar_eval::run(&args),
+        Command::Synth(args) => synth::run(&args),
+        Command::Dataset(args) => dataset::run(&args),
+        Command::Calibrate(args) => calibrate::run(&args),
+        Command::Eval(args) => eval::run(&args),
+        Command::Bench(args) => bench::run(&args),
+        Command::Soak(args) => soak::soak(&args),
+        Command::SoakInject(args) => soak::inject_process(&args),
+        Command::FuzzSeeds(args) => fuzz::write_seeds(&args),
+        Command::Run(args) => run::run(&args),
+        Command::Launch(args) => launch::launch(&args),
+        Command::Status(args) => status::status(&args),
+        Command::Stage(stage) => stage.run(),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<Refused>().is_some() => {
+            eprintln!("refused: {e}");
+            ExitCode::from(3)
+        }
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,93 @@
+//! `dstcalib depth`: camera/image -> depth/relative.
+
+use super::*;
+
+#[derive(Debug, Args)]
+pub struct DepthStageArgs {
+    #[command(flatten)]
+    pub common: Common,
+    #[command(flatten)]
+    pub depth: DepthArgs,
+    /// Seed of the simulated monocular depth.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+pub fn depth(a: &DepthStageArgs) -> Result<()> {
+    let source = a.depth.open(a.seed, "the depth stage's camera stream")?;
+    let simulated = matches!(source, dstcalib::depth::DepthSource::Simulated { .. });
+    let mut stage = DepthStage::new(source);
+    let node = IpcNode::for_process(&a.common.prefix, "depth", &a.common.rig)?;
+    let mut status = Status::new(&a.common, "depth")?;
+    let images = node.subscriber::<ImageHeader, u8>(Stream::Image, 0)?;
+    let truths = if simulated { Some(node.subscriber::<DepthHeader, f32>(Stream::TruthDepth, 0)?) } else { None };
+    let mut out: Option<dstcalib_ipc::SlicePublisher<DepthHeader, f32>> = None;
+    let ws = waitset()?;
+    let _g1 = ws.attach_notification(&images.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let _g2 = match &truths {
+        Some(t) => Some(ws.attach_notification(&t.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?),
+        None => None,
+    };
+    let mut newest: Option<Slice<ImageHeader, u8>> = None;
+    let mut pending_truth = Pending::<DepthHeader, f32>::new();
+    while wait(&ws)? {
+        if let Some(t) = &truths {
+            receive_pending(t, &mut status, |h, n| h.validate(n, DEPTH_TRUTH), &mut pending_truth)?;
+        }
+        receive_all(&images, &mut status, |h, n| h.validate(n), |s| newest.replace(s).is_some())?;
+        status.beat(false);
+        let Some(img) = newest.take() else { continue };
+        let h = *img.user_header();
+        let cam = match camera_of_image(&h) {
+            Ok(c) => c,
+            Err(e) => {
+                status.reject(&e);
+                continue;
+            }
+        };
+        // The simulated depth needs the frame's exact depth (published just before the image).
+        let truth = match &truths {
+            None => None,
+            Some(_) => match pending_truth.find(|t| t.seq, h.seq) {
+                // Copied into the struct the simulator takes (this path stands in for a
+                // network; a real depth model reads only the image, in place).
+                Some(t) => {
+                    let n = (t.user_header().width * t.user_header().height) as usize;
+                    let p = t.payload();
+                    Some(SyntheticTruth {
+                        width: t.user_header().width,
+                        height: t.user_header().height,
+                        depth_m: p[..n].to_vec(),
+                        object_id: p[n..].iter().map(|&v| v as u16).collect(),
+                    })
+                }
+                None if pending_truth.may_arrive(|t| t.seq, h.seq) => {
+                    newest = Some(img);
+                    continue;
+                }
+                None => {
+                    status.reject(&Reject::Unusable(format!("no sim/depth for image {}", h.seq)));
+                    continue;
+                }
+            },
+        };
+        pending_truth.drop_older(|t| t.seq, h.seq);
+        let input = DepthInput {
+            seq: h.seq,
+            index: h.seq as usize,
+            image: image_view(&h, img.payload()),
+            truth: truth.as_ref(),
+        };
+        let Some(rel) = process(&mut stage, &mut status, input) else { continue };
+        drop(img);
+        let n = rel.values.len();
+        node.publisher_in(&mut out, Stream::RelativeDepth, n)?.publish(n, |hd, o| {
+            *hd = depth_header(h.seq, h.stamp_ns, &cam, DEPTH_RELATIVE);
+            // The stage's output, written once into the loan.
+            o.extend_from_slice(&rel.values);
+        })?;
+        status.stats.sent += 1;
+    }
+    status.beat(true);
+    Ok(())
+}

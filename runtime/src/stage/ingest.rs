@@ -1,0 +1,130 @@
+//! `dstcalib ingest`: plays a recording or synthetic stream into shared memory.
+
+use super::*;
+
+#[derive(Debug, Args)]
+pub struct IngestArgs {
+    #[command(flatten)]
+    pub common: Common,
+    /// The recording or synthetic rig to play (see `dstcalib --help` for specs).
+    #[arg(long)]
+    pub source: String,
+    #[arg(long)]
+    pub camera: Option<String>,
+    /// Frames per second (LiDAR rate).
+    #[arg(long, default_value_t = 10.0)]
+    pub rate_hz: f64,
+    /// Play the first N frames (default: all).
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Start again at the first frame after the last (soak runs, `run`).
+    #[arg(long)]
+    pub r#loop: bool,
+    /// Also publish the exact depth (`sim/depth`) for the simulated monocular depth.
+    #[arg(long)]
+    pub truth: bool,
+    /// Fault injection (`dstcalib soak`): when this file appears it is removed and the
+    /// stream's clock steps back 5 s and its seq starts over at 0, as when a sensor driver
+    /// restarts or its clock is corrected.
+    #[arg(long, hide = true)]
+    pub clock_step_file: Option<PathBuf>,
+}
+
+pub fn ingest(a: &IngestArgs) -> Result<()> {
+    let source = dstcalib::sources::open_source(&a.source, a.camera.as_deref())?;
+    let n = a.frames.unwrap_or(source.len()).min(source.len());
+    if n == 0 {
+        bail!("{} has no frames", source.describe());
+    }
+    let node = IpcNode::for_process(&a.common.prefix, "ingest", &a.common.rig)?;
+    let mut status = Status::new(&a.common, "ingest")?;
+    let first = SensorFrame::load(source.as_ref(), 0)?;
+    let (w, h) = (first.camera.width as usize, first.camera.height as usize);
+    let max_points = (first.points.len() * 2).clamp(1, ipc_schemas::MAX_SCAN_POINTS);
+    let scans = node.publisher::<ScanHeader, PointXYZI>(Stream::Scan, max_points)?;
+    let images = node.publisher::<ImageHeader, u8>(Stream::Image, 3 * w * h)?;
+    let truths = if a.truth { Some(node.publisher::<DepthHeader, f32>(Stream::TruthDepth, 2 * w * h)?) } else { None };
+    drop(first);
+    let period = Duration::from_secs_f64(1.0 / a.rate_hz.max(0.01));
+    let mut next = Instant::now();
+    let mut seq = 0u64;
+    let mut clock_back_ns = 0i64;
+    'play: loop {
+        for i in 0..n {
+            // The reader decodes (or the world renders) into its own buffers; each is copied
+            // once into its loaned sample below: the ingest is where data enters shared memory.
+            let f = match SensorFrame::load(source.as_ref(), i) {
+                Ok(f) => f,
+                Err(e) => {
+                    status.reject(&Reject::BadInput(format!("frame {i}: {e:#}")));
+                    continue;
+                }
+            };
+            if a.clock_step_file.as_ref().is_some_and(|p| std::fs::remove_file(p).is_ok()) {
+                clock_back_ns += 5_000_000_000;
+                seq = 0;
+                tracing::warn!("clock stepped back 5 s and seq restarted (injected fault)");
+            }
+            let stamp = crate::sys::monotonic_ns() - clock_back_ns;
+            let cam = f.camera;
+            if f.points.len() > scans.max_slice_len || (cam.width as usize, cam.height as usize) != (w, h) {
+                status.reject(&Reject::BadInput(format!(
+                    "frame {i}: {} points / {}x{} image exceed the stream's capacity ({} points, {w}x{h})",
+                    f.points.len(),
+                    cam.width,
+                    cam.height,
+                    scans.max_slice_len
+                )));
+                continue;
+            }
+            if let (Some(tp), Some(t)) = (&truths, &f.truth) {
+                tp.publish(2 * w * h, |hd, out| {
+                    *hd = depth_header(seq, stamp, &cam, DEPTH_TRUTH);
+                    out.extend_from_slice(&t.depth_m);
+                    for v in &t.object_id {
+                        out.push(f32::from(*v));
+                    }
+                })?;
+            }
+            scans.publish(f.points.len(), |hd, out| {
+                *hd = ScanHeader {
+                    schema_version: SCHEMA_VERSION,
+                    seq,
+                    stamp_ns: stamp,
+                    point_count: f.points.len() as u32,
+                    ..Default::default()
+                };
+                out.extend_from_slice(&f.points);
+            })?;
+            images.publish(3 * w * h, |hd, out| {
+                *hd = ImageHeader {
+                    seq,
+                    stamp_ns: stamp,
+                    ..ImageHeader::rgb8(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy)
+                };
+                out.extend_from_slice(f.image.as_raw());
+            })?;
+            status.stats.sent += 1;
+            seq += 1;
+            status.beat(false);
+            next += period;
+            let now = Instant::now();
+            if next > now {
+                if node.node.wait(next - now).is_err() {
+                    break 'play;
+                }
+            } else {
+                // Behind the sensor rate (frame generation is slower than the period).
+                next = now;
+                if node.node.wait(Duration::ZERO).is_err() {
+                    break 'play;
+                }
+            }
+        }
+        if !a.r#loop {
+            break;
+        }
+    }
+    status.beat(true);
+    Ok(())
+}

@@ -1,0 +1,95 @@
+//! `dstcalib refine`: depth/relative + lidar/scan + calib/extrinsic -> depth/metric.
+
+use super::*;
+
+#[derive(Debug, Args)]
+pub struct RefineArgs {
+    #[command(flatten)]
+    pub common: Common,
+    /// The initial camera_from_lidar (a file `calibrate --init file:` reads), until the
+    /// average stage publishes an estimate.
+    #[arg(long)]
+    pub init: PathBuf,
+}
+
+pub fn refine(a: &RefineArgs) -> Result<()> {
+    let mut current = read_init(&a.init)?;
+    let mut extrinsic_seq = 0u64;
+    let mut stage = RefineStage::default();
+    let node = IpcNode::for_process(&a.common.prefix, "refine", &a.common.rig)?;
+    let mut status = Status::new(&a.common, "refine")?;
+    let rels = node.subscriber::<DepthHeader, f32>(Stream::RelativeDepth, 0)?;
+    let scans = node.subscriber::<ScanHeader, PointXYZI>(Stream::Scan, 0)?;
+    let estimates = node.value_subscriber::<Extrinsic>(Stream::Extrinsic)?;
+    let mut out: Option<dstcalib_ipc::SlicePublisher<DepthHeader, f32>> = None;
+    let ws = waitset()?;
+    let _g = [&rels.listener, &scans.listener, &estimates.listener]
+        .map(|l| ws.attach_notification(l).map_err(|e| anyhow::anyhow!("{e:?}")))
+        .into_iter()
+        .collect::<Result<Vec<_>>>()?;
+    let mut pending_scans = Pending::<ScanHeader, PointXYZI>::new();
+    let mut newest: Option<Slice<DepthHeader, f32>> = None;
+    while wait(&ws)? {
+        if let Some(e) = estimates.latest()? {
+            match e.validate() {
+                Ok(()) if e.state == STATE_CONVERGED || e.state == STATE_DEGRADED => {
+                    current = extrinsic_se3(&e);
+                    extrinsic_seq = e.seq;
+                }
+                Ok(()) => {}
+                Err(err) => status.reject(&Reject::BadInput(format!("calib/extrinsic: {err}"))),
+            }
+        }
+        receive_pending(&scans, &mut status, |h, n| h.validate(n), &mut pending_scans)?;
+        receive_all(&rels, &mut status, |h, n| h.validate(n, DEPTH_RELATIVE), |s| newest.replace(s).is_some())?;
+        status.beat(false);
+        let Some(rel) = newest.take() else { continue };
+        let h = *rel.user_header();
+        let Some(scan) = pending_scans.find(|s| s.seq, h.seq) else {
+            if pending_scans.may_arrive(|s| s.seq, h.seq) {
+                newest = Some(rel);
+            } else {
+                status.reject(&Reject::Unusable(format!("no scan {} held for its depth (it expired)", h.seq)));
+            }
+            continue;
+        };
+        let cam = match camera_of_depth(&h) {
+            Ok(c) => c,
+            Err(e) => {
+                status.reject(&e);
+                continue;
+            }
+        };
+        let input = RefineInput {
+            seq: h.seq,
+            points: scan.payload(),
+            camera: &cam,
+            relative: rel.payload(),
+            camera_from_lidar: current,
+        };
+        let Some(m) = process(&mut stage, &mut status, input) else { continue };
+        pending_scans.drop_older(|s| s.seq, h.seq);
+        let n = m.metres.as_ref().map_or(0, Vec::len);
+        let cap = (cam.width * cam.height) as usize;
+        node.publisher_in(&mut out, Stream::MetricDepth, cap)?.publish(n, |hd, o| {
+            let mut header = DepthHeader {
+                status: if m.metres.is_ok() { STATUS_OK } else { STATUS_UNUSABLE },
+                anchors: m.anchors as u32,
+                points_in_view: m.points_in_view as u32,
+                heldout_abs_rel: m.heldout_abs_rel,
+                extrinsic_seq,
+                ..depth_header(h.seq, h.stamp_ns, &cam, DEPTH_METRIC)
+            };
+            if let Err(why) = &m.metres {
+                set_reason(&mut header.reason, why);
+            }
+            *hd = header;
+            if let Ok(v) = &m.metres {
+                o.extend_from_slice(v);
+            }
+        })?;
+        status.stats.sent += 1;
+    }
+    status.beat(true);
+    Ok(())
+}
