@@ -10,6 +10,7 @@ pub mod run;
 pub mod soak;
 pub mod stage;
 pub mod status;
+pub mod status_file;
 pub mod supervisor;
 pub mod sys;
 

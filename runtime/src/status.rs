@@ -4,6 +4,7 @@
 //! estimate from `result.json`. Reads files and shared-memory metadata only: safe to run
 //! beside a live pipeline, as often as wanted.
 
+pub use crate::status_file::{AgePercentiles, StatusFile};
 use crate::supervisor::STAGES;
 use crate::sys::pid_alive;
 use anyhow::{Context, Result};

@@ -32,7 +32,8 @@ pub trait Outbox<M> {
 }
 
 /// What a driven stage did, for `status` and the run summary.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct StageStats {
     pub name: String,
     /// Inputs taken.

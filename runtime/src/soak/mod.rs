@@ -195,14 +195,17 @@ impl Soak {
         self.sup.stage_stats()[stage].clone()
     }
 
+    fn status_file(&self, stage: &str) -> Option<crate::status_file::StatusFile> {
+        crate::status_file::StatusFile::read(&self.sup.status_dir, stage)
+    }
+
     fn pid(&self, stage: &str) -> Option<i32> {
-        self.status(stage)["pid"].as_u64().map(|p| p as i32)
+        self.status_file(stage).map(|f| f.pid as i32)
     }
 
     /// The counter that shows a stage takes input (the source: what it sends).
     fn progress(&self, stage: &str) -> u64 {
-        let field = if stage == "ingest" { "sent" } else { "received" };
-        self.status(stage)["stage"][field].as_u64().unwrap_or(0)
+        self.status_file(stage).map_or(0, |f| if stage == "ingest" { f.stage.sent } else { f.stage.received })
     }
 
     fn stages(&self) -> Vec<&'static str> {

@@ -6,6 +6,7 @@
 //! file per stage; this one holds what they share and the stages' command lines.
 
 use crate::args::DepthArgs;
+use crate::status_file::{AgePercentiles, StatusFile};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::calibrate::{CalibrateOptions, SensorFrame};
@@ -129,7 +130,7 @@ impl Status {
         let path = match &common.status_dir {
             Some(d) => {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
-                Some(d.join(format!("{name}.json")))
+                Some(StatusFile::path(d, name))
             }
             None => None,
         };
@@ -183,15 +184,18 @@ impl Status {
         self.stats.last_rejects.push(e.to_string());
     }
 
-    fn age_percentiles(&self) -> serde_json::Value {
-        let mut m = serde_json::Map::new();
+    fn age_percentiles(&self) -> std::collections::BTreeMap<String, AgePercentiles> {
+        let mut m = std::collections::BTreeMap::new();
         for (stream, h) in &self.ages_ms {
             let mut v: Vec<f32> = h.as_slice().to_vec();
+            if v.is_empty() {
+                continue;
+            }
             v.sort_by(f32::total_cmp);
             let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-            m.insert(stream.name().into(), serde_json::json!({"p50": at(0.5), "p99": at(0.99), "n": v.len()}));
+            m.insert(stream.name().into(), AgePercentiles { p50: at(0.5), p99: at(0.99), n: v.len() });
         }
-        serde_json::Value::Object(m)
+        m
     }
 
     /// Writes the status file if a second has passed (or `force`).
@@ -201,17 +205,18 @@ impl Status {
         }
         self.last = Instant::now();
         if let Some(p) = &self.path {
-            let v = serde_json::json!({
-                "stage": self.stats,
-                "pid": std::process::id(),
-                "uptime_s": self.started.elapsed().as_secs_f64(),
-                "heartbeat_ns": crate::sys::monotonic_ns(),
-                "input_age_ms": self.age_percentiles(),
-                "header_rejects": self.header_rejects,
-                "rss_kb": rss_kb(),
-                "rss_anon_kb": rss_anon_kb(),
-            });
-            if let Err(e) = crate::write_atomic(p, v.to_string().as_bytes()) {
+            let file = StatusFile {
+                stage: self.stats.clone(),
+                pid: std::process::id(),
+                uptime_s: self.started.elapsed().as_secs_f64(),
+                heartbeat_ns: crate::sys::monotonic_ns(),
+                input_age_ms: self.age_percentiles(),
+                header_rejects: self.header_rejects.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+                rss_kb: rss_kb(),
+                rss_anon_kb: rss_anon_kb(),
+            };
+            let text = serde_json::to_string(&file).expect("a status file serialises");
+            if let Err(e) = crate::write_atomic(p, text.as_bytes()) {
                 tracing::warn!("status file {}: {e:#}", p.display());
             }
         }

@@ -493,13 +493,8 @@ pub fn init_text(t: &Se3) -> String {
 
 /// Age of a stage's heartbeat, if its status file is from this process (`pid`).
 fn heartbeat_age(dir: &Path, stage: &str, pid: u32) -> Option<Duration> {
-    let text = std::fs::read_to_string(dir.join(format!("{stage}.json"))).ok()?;
-    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
-    if v["pid"].as_u64()? != u64::from(pid) {
-        return None;
-    }
-    let beat = v["heartbeat_ns"].as_i64()?;
-    Some(Duration::from_nanos(crate::sys::monotonic_ns().saturating_sub(beat).max(0) as u64))
+    let file = crate::status_file::StatusFile::read(dir, stage)?;
+    (file.pid == pid).then(|| file.heartbeat_age())
 }
 
 /// Every stage's status file (null where there is none).
