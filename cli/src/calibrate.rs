@@ -42,8 +42,8 @@ pub struct CalibrateArgs {
     #[arg(long)]
     pub coarse: bool,
     /// Weight of the squared translation prior |t - t_init|² (the paper's L_tini); 0 lets
-    /// translation move freely (default: measured in the issue-4 note, a prior of 1 holds a
-    /// wrong initial translation and bends the rotation to fit it).
+    /// translation move freely (the default: a prior of 1 holds a wrong initial translation
+    /// and bends the rotation to fit it).
     #[arg(long, default_value_t = 0.0)]
     pub translation_prior: f64,
     /// Threads of the pose estimator (over the window's frames; the same result up to the

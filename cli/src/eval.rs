@@ -34,8 +34,7 @@ pub struct EvalArgs {
     /// Two draws (the paper's 2*[...] setting); --second-draw says where the second goes.
     #[arg(long)]
     pub double: bool,
-    /// With --double: `init` composes both draws into the initial extrinsic (the harder test,
-    /// every number before session 16); `virtual-camera` perturbs the initial extrinsic by the
+    /// With --double: `init` composes both draws into the initial extrinsic (the harder test); `virtual-camera` perturbs the initial extrinsic by the
     /// first and the learned module's virtual camera by the second, METHOD §0's test-time
     /// reading of the double-sided protocol (the misalignment then has the training pairs'
     /// range). The pose estimator renders no virtual camera, so `pe` takes only `init`.
@@ -64,25 +63,25 @@ pub struct EvalArgs {
     #[arg(long)]
     pub coarse: bool,
     /// Weight of the squared translation prior |t - t_init|² (the paper's L_tini); 0 lets
-    /// translation move freely (default: measured in the issue-4 note, a prior of 1 holds a
-    /// wrong initial translation and bends the rotation to fit it).
+    /// translation move freely (the default: a prior of 1 holds a wrong initial translation
+    /// and bends the rotation to fit it).
     #[arg(long, default_value_t = 0.0)]
     pub translation_prior: f64,
     /// Threads of the pose estimator (over the window's frames; the same result up to the
     /// order of its sums).
     #[arg(long, default_value_t = 1)]
     pub pe_threads: usize,
-    /// The pose estimator's correspondences per direction and frame (0: all; issue 8).
+    /// The pose estimator's correspondences per direction and frame (0: all).
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().max_correspondences)]
     pub pe_correspondences: usize,
     /// The pose estimator stops once a step is below this (radians and metres).
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().step_tolerance)]
     pub pe_tolerance: f64,
     /// The pose estimator's Chamfer residuals along Q's normals (point-to-plane) instead of
-    /// full distances (issue 8).
+    /// full distances.
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().point_to_plane, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub pe_point_to_plane: bool,
-    /// The pose estimator tries agreeing steps extrapolated x2..x16 first (issue 8).
+    /// The pose estimator tries agreeing steps extrapolated x2..x16 first.
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().extrapolate, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub pe_extrapolate: bool,
     /// The pose estimator stops once a step lowers its loss by less than this fraction.

@@ -49,15 +49,13 @@ pub struct SbArgs {
     #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
     pub sb_prior_translation: f64,
     /// PE+SB*: polish the estimator's rotation by MI then the edge score (off by default: the
-    /// polish sees neither L_CD nor L_eva'; models/EXPERIMENTS.md, session 22)
+    /// polish sees neither L_CD nor L_eva'; models/EXPERIMENTS.md has the measurements)
     #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().polish, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub sb_polish: bool,
     /// Passes of SB over the window: each after the first refines the camera depth (DAR) at the
     /// previous pass's result and runs SB from there (SB*: from the previous average). Default
-    /// 6 passes of one round for SB* (models/EXPERIMENTS.md, session 19: SB* on kitti-right 0.730° ->
-    /// 0.471° against 1 pass of 3 rounds); 1 pass for `eval --pathway sb` (one frame gains
-    /// nothing from passes: 0.840° with 1, 0.895° with 4) and for PE+SB*, with 3 rounds (on
-    /// the real KITTI frames 6 x 1 pulled the estimator to 1.650° against 0.890°).
+    /// 6 passes of one round for SB*; 1 pass for `eval --pathway sb` (one frame gains nothing
+    /// from passes) and for PE+SB*, with 3 rounds (models/EXPERIMENTS.md has the measurements).
     #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub sb_passes: Option<u64>,
     /// PE+SB*: start SB* at the pose estimator's result (run first from the initial guess, with

@@ -26,8 +26,8 @@ pub struct AverageArgs {
     #[arg(long)]
     pub single_window_translation: bool,
     /// Take translations from the Chamfer estimator only, published on the per-frame edge vote
-    /// and the next window's confirmation (before session 12: from 0.2-0.5 m off it never
-    /// published one). By default each window runs two six-degree-of-freedom MI searches and
+    /// and the next window's confirmation (from 0.2-0.5 m off this seldom publishes one). By
+    /// default each window runs two six-degree-of-freedom MI searches and
     /// the translation is the median of the last windows' best ones once they agree
     /// (`dstcalib::stages::translation_consensus`).
     #[arg(long)]
