@@ -1,4 +1,4 @@
-//! Criterion benchmarks of the per-frame core on a real KITTI frame (issue 2, item 10):
+//! Criterion benchmarks of the per-frame core on a real KITTI frame:
 //! projecting a full HDL-64E scan into 1242x375, DAR (paper-exact and robust) with the real
 //! PyDNet relative depth, and the difference map in the virtual camera.
 //!

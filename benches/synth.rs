@@ -1,4 +1,4 @@
-//! Criterion benchmarks of the synthetic world (issue 3): one 64-beam sweep plus one
+//! Criterion benchmarks of the synthetic world: one 64-beam sweep plus one
 //! 1242x375 RGB + exact-depth frame, on one core.
 //!
 //! `cargo bench --bench synth`

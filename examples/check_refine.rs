@@ -1,6 +1,6 @@
 //! Rotation refinement by the depth-free checks (edge score, MI) from seeded draws, on the
-//! synthetic kitti-left rig and (with DSTCALIB_DATA) the real KITTI frames (issue 4:
-//! "measure whether either helps as a final refinement").
+//! synthetic kitti-left rig and (with DSTCALIB_DATA) the real KITTI frames (does either
+//! help as a final refinement?).
 //! `DSTCALIB_DATA=../shared/data cargo run --release --example check_refine -- [DEG] [M] [N]`
 use dstcalib::geometry::{sample_perturbation, PerturbRange};
 use dstcalib::metrics::extrinsic_error;

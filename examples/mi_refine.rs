@@ -1,5 +1,5 @@
 //! Measures the MI rotation refinement on the real KITTI frames from seeded 5° draws
-//! (issue 4: "measure whether MI helps as a final refinement").
+//! (does MI help as a final refinement?).
 //! `DSTCALIB_DATA=../shared/data cargo run --release --example mi_refine`
 use dstcalib::geometry::{sample_perturbation, PerturbRange};
 use dstcalib::metrics::extrinsic_error;

@@ -1,4 +1,4 @@
-//! Where tract spends an ONNX network's time, node by node (issue 8: tract against
+//! Where tract spends an ONNX network's time, node by node (to compare tract with
 //! onnxruntime): `cargo run --release --example net_profile -- FILE.onnx 1,3,256,512 [RUNS]`.
 //! Prints the optimised plan's nodes by total time over RUNS runs (after one warm-up), each
 //! with its op, and the sum per op kind.

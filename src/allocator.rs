@@ -1,5 +1,5 @@
 //! The process allocator's policy: keep freed memory for the next frame instead of returning it
-//! to the kernel (issue 8).
+//! to the kernel.
 //!
 //! Every frame allocates and frees the same large buffers: tract's per-node tensors (PyDNet's
 //! are 0.5-4 MB each), its input and output tensors, the stages' frame-sized vectors. glibc's

@@ -1,4 +1,4 @@
-//! `dar-eval`: depth metrics of DAR against the baselines over a recording (issue 2, item 9).
+//! `dar-eval`: depth metrics of DAR against the baselines over a recording.
 //!
 //! Per frame: the depth network gives d^C; LiDAR pixels are split by a checkerboard — the
 //! "white" half gives anchors (projected at the extrinsic under test), the "black" half,

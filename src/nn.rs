@@ -1,5 +1,5 @@
 //! Any ONNX network on tract with one fixed input shape: the plan is typed, optimised and made
-//! runnable once at load (the single-branch network of issue 5 and the benchmarks use it; the
+//! runnable once at load (the single-branch evaluation module and the benchmarks use it; the
 //! depth networks have [`crate::depth::DepthModel`], which adds their pre/post-processing).
 
 use std::path::{Path, PathBuf};
@@ -141,9 +141,9 @@ pub fn tract_cpu_isa() -> Option<String> {
 /// keeps every kernel).
 ///
 /// Elsewhere tract keeps every kernel it detects. On the Intel Xeon @ 2.60 GHz (Sapphire Rapids,
-/// family 6) this project runs on since session 10, AVX-512 is as fast or faster. The figures
+/// family 6), one of the machines this project runs on, AVX-512 is as fast or faster. The figures
 /// are the fastest of N runs in `examples/net_profile`, six interleaved rounds (means drift by
-/// 30 % on this shared machine, which misled session 11 into switching it off everywhere):
+/// 30 % on this shared machine, enough to suggest switching it off everywhere):
 /// - the shipped SB module 4.47 ms with AVX-512, 4.85 ms without;
 /// - PyDNet 150.5 / 151.9 ms;
 /// - the shipped depth network 9.20 / 8.94 ms;

@@ -260,7 +260,7 @@ pub struct SbReport {
 }
 
 /// Which of SB's rounds per frame may move the translation; the others correct the rotation
-/// only. Each round adds the translation head's bias once (models/EXPERIMENTS.md, session 16: ~0.02 m
+/// only. Each round adds the translation head's bias once (models/EXPERIMENTS.md: ~0.02 m
 /// of y per round on kitti-right), so fewer translating rounds can be more accurate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -305,11 +305,11 @@ pub struct SbOptions {
     pub polish: bool,
     /// Passes over the window: each after the first runs the front stages again (DAR anchors
     /// the camera depth at the previous pass's result) and SB from that result. The default,
-    /// 6 passes of 1 round, was measured against 1 pass of 3 rounds (models/EXPERIMENTS.md, session 19).
+    /// 6 passes of 1 round, was measured against 1 pass of 3 rounds (models/EXPERIMENTS.md).
     pub passes: usize,
     /// PE+SB*: SB* starts at the pose estimator's result from the user's guess (with the coarse
     /// search when asked) instead of at the coarse search's rotation or the guess itself: the
-    /// estimator corrects the translation SB* does not learn to. The default since session 23
+    /// estimator corrects the translation SB* does not learn to. The default
     /// (models/EXPERIMENTS.md: from 2*[±30°, ±0.5 m], kitti-right 0.527° / 0.227 m -> 0.281° /
     /// 0.178 m).
     pub pe_first: bool,
@@ -447,7 +447,7 @@ pub fn calibrate_pe_sb_star(
     let sb_star = calibrate_sb(source, frames, start.as_ref().unwrap_or(init), depth, module, sb)?;
     // The second estimator window starts at SB*'s estimate, and L_eva' pulls towards it (from
     // the first window's translation instead, kitti-right came out 0.344° / 0.161 m against
-    // 0.281° / 0.139 m; models/EXPERIMENTS.md, session 23).
+    // 0.281° / 0.139 m; models/EXPERIMENTS.md).
     let anchor = sb_star.estimate;
     let mut o = *opts;
     // SB* replaced the coarse rotation search; its 6-DoF MI translation search stays (SB*'s

@@ -176,7 +176,7 @@ fn depth_and_window_intake_allocate_no_more_than_today_per_frame() {
 /// Measured on these frames (2026-12-15): almost all tract's (every node's output tensor; an
 /// allocation-free tract run would need tract's own buffer reuse, which 0.23 does not offer
 /// for plain plans); ours are the input tensor, the output and the upsampled map. 115 measured
-/// (121 while each run built a new tract state; `nn::Network` keeps one since session 14); the
+/// (121 while each run built a new tract state; `nn::Network` now keeps one); the
 /// limit leaves 4 for tract's kernel choice on another CPU (its packing scratch), so a few
 /// allocations added in our code may pass here.
 const DEPTH_ALLOCS: usize = 119;

@@ -69,7 +69,7 @@ fn each_window_starts_from_the_fed_back_estimate() {
     assert_eq!(b.initial_camera_from_lidar.matrix, expected_b_init.to_rows(), "window 1: {:?} {}", a.verdict, a.reason);
 }
 
-/// Bug caught: a stream that never moves a translation 20 cm off (session 11: the per-frame
+/// Bug caught: a stream that never moves a translation 20 cm off (as when the per-frame
 /// edge vote refused every MI translation and passed only biased Chamfer ones, which the next
 /// window never confirmed), or one that moves it the wrong way.
 #[test]

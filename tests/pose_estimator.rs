@@ -32,10 +32,10 @@ fn pose_estimator_converges_with_true_depth() {
     for seed in 0..3 {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let init = sample_perturbation(&mut rng, PerturbRange::new(5.0, 0.3)).apply(&gt);
-        // PE_BETA / PE_TRUNC let a developer measure other variants (issue 4 note).
+        // PE_BETA / PE_TRUNC let a developer measure other variants.
         let beta: f64 = std::env::var("PE_BETA").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
         let trunc: f32 = std::env::var("PE_TRUNC").ok().and_then(|v| v.parse().ok()).unwrap_or(0.5);
-        // PE_BUDGET / PE_TOL: the correspondence budget and the step tolerance (issue 8).
+        // PE_BUDGET / PE_TOL: the correspondence budget and the step tolerance.
         let budget: usize = std::env::var("PE_BUDGET")
             .ok()
             .and_then(|v| v.parse().ok())

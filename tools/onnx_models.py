@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """ONNX files with the architecture of the networks dstcalib runs, random weights (seeded).
 
-They exist to measure what inference costs per frame (tract against onnxruntime, issue 8) and
+They exist to measure what inference costs per frame (tract against onnxruntime) and
 to prove the depth stage loads a model of that shape; their outputs mean nothing.
 
   dav2s  Depth Anything V2 Small (Apache-2.0), the model a user brings for real cameras:
@@ -10,7 +10,7 @@ to prove the depth stage loads a model of that shape; their outputs mean nothing
          input 1x3xHxW with H, W multiples of 14 (default 266x882, KITTI's aspect),
          ImageNet normalisation, relative disparity out [1, 1, H, W] (ReLU, >= 0).
   sb     the single-branch evaluation module of METHOD section 6 sized for CPU training
-         (issue 5 trains it): difference map 1x3x256x512 -> ResNet-18-style backbone at half
+         (models/trainer trains its real counterpart): difference map 1x3x256x512 -> ResNet-18-style backbone at half
          width with a strided stem -> CBAM -> 5x5 block processing -> FC -> rotation [1, 3]
          (axis-angle, rad) and translation [1, 3] (m).
   matmul one 1x512x512 by 512x512 f32 MatMul: no convolution, no packing of ours, so its

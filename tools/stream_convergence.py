@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Convergence of the multi-process stream from 2*[±5°, ±0.5 m] (issue 8), seed by seed.
+"""Convergence of the multi-process stream from 2*[±5°, ±0.5 m], seed by seed.
 
 Runs `dstcalib run --init reference+perturb2:5,0.5 --seed S --duration D --no-exit-on-converge`
 for each seed (one after the other: each run takes both cores) and prints, from the lines `run`

@@ -39,7 +39,7 @@ fn dar_eval_writes_the_documented_json() {
         }
     }
     // On the object frames the model ranks depth well: robust DAR is at least as good as
-    // the best baseline at the reference (issue 2).
+    // the best baseline at the reference.
     let r = &v["at_reference"];
     let best = r["affine"]["abs_rel"].as_f64().unwrap().min(r["median"]["abs_rel"].as_f64().unwrap());
     assert!(r["dar_robust"]["abs_rel"].as_f64().unwrap() <= best + 1e-9, "{r}");

@@ -12,10 +12,10 @@ fn a_short_soak_recovers_from_every_fault_it_injects() {
     let json = tmp.path().join("soak.json");
     let o = Command::new(env!("CARGO_BIN_EXE_dstcalib"))
         // A debug build beside the other tests solves a window in 40-70 s on a slow machine, ~3 s
-        // on session 29's (9 faults in 60 s alone): the first faults only. 90 s, so faults until
-        // 60 s: on session 29's machine the 150 s of before reached the seventh `stop`, of
-        // `ingest` (at 86 s), after which no window converged within 300 s. That is an open bug
-        // this short soak does not cover (session 29's note on issue 5 has the repro).
+        // on a fast one (9 faults in 60 s alone): the first faults only. 90 s, so faults until
+        // 60 s: on a fast machine 150 s reached the seventh `stop`, of `ingest` (at 86 s), after
+        // which no window converged within 300 s. That is an open bug (the reliability issue
+        // has the repro) this short soak does not cover.
         .args(["soak", "--duration", "90", "--in-order", "--faults", "stop,malformed"])
         // Memory growth needs three warm-ups of run (the 10-minute soak measures it): 4 minutes
         // of a debug build only tell the allocator's warm-up.

@@ -179,7 +179,7 @@ fn a_prefix_in_use_by_another_pipeline_is_refused() {
 }
 
 /// `launch` on a deploy whose heartbeat limit (`LIMIT_S`) is shorter than a 40-frame window
-/// solve (5.2 s in the debug build on session 29's fast machine, 10-40 s on slower ones; the
+/// solve (5.2 s in the debug build on a fast machine, 10-40 s on slower ones; the
 /// stage beats every second, so the limit still leaves an idle loop its margin). Bug caught: a
 /// stage that stops beating while it works (the average stage solving on its receive thread) is
 /// taken for hung and killed in a loop.
@@ -236,7 +236,7 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
         assert_eq!(n.as_u64(), Some(0), "{stage} was restarted (taken for hung?): {stdout}");
     }
     // The claim is only exercised if a solve outlasted the limit (30-frame windows took
-    // ~8 s each in the debug build on session 19's machine and 3.1 s on session 29's, which made
+    // ~3-8 s each in the debug build depending on the machine, which made
     // the old 4 s limit untestable there; 10-frame ones ~2 s once the MI searches sampled points).
     let avg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("status/average.json")).unwrap()).unwrap();

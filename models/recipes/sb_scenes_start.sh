@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# Reproduces models/sb_scenes_start.onnx (models/README.md; models/EXPERIMENTS.md, session 29):
+# Reproduces models/sb_scenes_start.onnx (models/README.md, its model card):
 # 168 short synthetic worlds (28 of each of six training rigs, 30 frames x 16 start-anchored
 # pairs each: 80,640 pairs, 5.4 GB), then 10,000 steps of 8 from nothing, then the export.
-# On session 29's machine: ~21 min of data on two cores, 3,311 s of training, ~6 GB of RAM.
+# Cost (the card has the measurement): ~21 min of data on two cores, ~55 min of training, ~6 GB of RAM.
 #
 #   models/recipes/sb_scenes_start.sh WORKDIR [OUT.onnx]
 set -euo pipefail
@@ -33,7 +33,7 @@ for v in "kitti-right vkr9_start" "rig-1200x800 vr12_start"; do
   [ -f "$2/manifest.json" ] || "$dstcalib" dataset --source "synth:$1,seed=9,frames=30" \
     --depth simulated:good --out "$2" --pairs-per-frame 8 --seed 9 --dar-at start
 done
-echo "== training 10,000 steps (session 29: 3,311 s)"
+echo "== training 10,000 steps (about an hour on two cores)"
 "$trainer" train $(for d in d_*; do echo --data "$d"; done) --val vkr9_start --val vr12_start \
   --out ck_scenes --steps 10000 --checkpoint-every 1000
 "$trainer" export --checkpoint ck_scenes --out "$out"

@@ -200,8 +200,7 @@ mod tests {
     }
 
     /// Differential: the robust mode's cross-validated scores equal those of the blend maps
-    /// built and scored one by one (`blend_of` + `abs_rel_on`, how they were computed before
-    /// issue 8) on convex, affine and noisy anchors (catches a blend weight applied the wrong
+    /// built and scored one by one (`blend_of` + `abs_rel_on`, the straightforward way) on convex, affine and noisy anchors (catches a blend weight applied the wrong
     /// way round, or a candidate scored on the wrong fold).
     #[test]
     fn robust_scores_equal_the_blend_maps_scored_one_by_one() {

@@ -1,4 +1,4 @@
-//! Independent checks that need no depth network (beyond the paper, issue 4): an
+//! Independent checks that need no depth network (beyond the paper): an
 //! edge-alignment score (LiDAR range discontinuities against image gradients) and mutual
 //! information between LiDAR reflectance and image intensity (Pandey et al.).
 

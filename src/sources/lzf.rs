@@ -1,5 +1,5 @@
 //! LZF decompression, as used by PCD `binary_compressed`. Written here because the one LZF
-//! crate is deprecated; 40 lines, every read and write bounds-checked (fuzzed in issue 7).
+//! crate is deprecated; 40 lines, every read and write bounds-checked (and fuzzed: `fuzz/`).
 
 /// Decompresses `input` into exactly `expected_len` bytes.
 pub fn decompress(input: &[u8], expected_len: usize) -> Result<Vec<u8>, String> {

@@ -1,6 +1,6 @@
 //! The infer stage: the frame's camera depth cloud Q, the metric depth back-projected and
-//! subsampled (METHOD §7). The learned evaluation module (issue 5) plugs in here: it will add
-//! a supervised per-frame estimate to [`FrameCloud`].
+//! subsampled (METHOD §7). The learned evaluation module is meant to plug in here, adding a
+//! supervised per-frame estimate to [`FrameCloud`]; today it runs only in `calibrate` and `eval`.
 
 use super::{Reject, Seq, Stage};
 use crate::geometry::{backproject_depth, PinholeCamera};

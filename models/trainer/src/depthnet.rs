@@ -1,4 +1,4 @@
-//! A small monocular depth network for the synthetic world (issue 5, item 3): RGB -> relative
+//! A small monocular depth network for the synthetic world: RGB -> relative
 //! disparity, a four-level U-Net sized to train on two CPU cores, trained with the scale- and
 //! shift-invariant loss on the synthetic renders' true depth, exported to ONNX with a model
 //! card so dstcalib's depth stage runs it on tract like any depth network.

@@ -48,11 +48,11 @@ enum Command {
         #[arg(long)]
         init: Option<PathBuf>,
         /// Batch normalisation after the backbone's convolutions (folded at export; it did not
-        /// help in session 15's probes, models/EXPERIMENTS.md).
+        /// help in the probes of models/EXPERIMENTS.md).
         #[arg(long)]
         batch_norm: bool,
-        /// Clamp [Δ]+ to ±M metres; 0: unclamped (as models before session 15, which then did not
-        /// learn translation at all: models/EXPERIMENTS.md, session 15).
+        /// Clamp [Δ]+ to ±M metres; 0: unclamped (unclamped models did not learn translation at
+        /// all: models/EXPERIMENTS.md).
         #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
         delta_clip: f32,
         /// The weight of L_t in the loss (METHOD §6: 1). Higher asks the translation head for

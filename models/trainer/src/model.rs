@@ -71,7 +71,7 @@ pub struct SbConfig {
     pub rotation_scale: f32,
     pub translation_scale: f32,
     /// Batch normalisation after the backbone's convolutions (folded into them at export).
-    /// Off by default: in session 15's probes it did not help (models/README).
+    /// Off by default: in the probes of models/EXPERIMENTS.md it did not help.
     #[serde(default)]
     pub batch_norm: bool,
 }

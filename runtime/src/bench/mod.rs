@@ -1,4 +1,4 @@
-//! `dstcalib bench`: the per-frame budget in one invocation (issue 8). Networks on tract
+//! `dstcalib bench`: the per-frame budget in one invocation. Networks on tract
 //! against onnxruntime on the same files, inputs and thread counts; every stage's per-frame
 //! work on the synthetic stream; the five-process pipeline end to end; the iceoryx2 hop
 //! against a copying socket (`bench ipc` alone runs only that).

@@ -180,7 +180,7 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
             nets.push(Net { key: "sb_arch", path: sb.clone(), shape: vec![1, 3, 256, 512] });
             notes.push(
                 "sb is the shipped evaluation module (models/sb_kitti_double.onnx; --sb-model times another); sb_arch the \
-                 issue-8 architecture sketch and depth_dav2s Depth Anything V2-S, both with random weights \
+                 paper-sized architecture sketch and depth_dav2s Depth Anything V2-S, both with random weights \
                  (tools/onnx_models.py)"
                     .into(),
             );

@@ -55,7 +55,7 @@ pub struct PeConfig {
     /// --window 10 --seed 10` mean e_r / e_t 0.718° / 0.206 m at 1024, 0.716° / 0.220 m at 2048,
     /// 0.692° / 0.270 m with all (and 8 frame iterations); the CI soak keeps its 0.3° / 3 cm
     /// recovery bounds (with the point-to-point loss, 8192 had let the soak confirm a
-    /// translation 3.7 cm off; BENCHMARKS.md, issue 8).
+    /// translation 3.7 cm off; BENCHMARKS.md).
     pub max_correspondences: usize,
     /// Stop once a step turns by less than this (radians) and moves by less than this (metres).
     pub step_tolerance: f64,

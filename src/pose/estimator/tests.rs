@@ -4,7 +4,7 @@ use super::*;
 use crate::geometry::Perturbation;
 use rand::{Rng, SeedableRng};
 
-// The estimator as it was before the one-pass linearisation (issue 8): a Gauss-Newton
+// The estimator as it was before the one-pass linearisation: a Gauss-Newton
 // system from 3x6 Jacobians at the iterate, then a separate loss pass per candidate.
 fn estimate_two_pass(frames: &[PeFrame], init: &Se3, cfg: &PeConfig) -> PeResult {
     let t_init = init.translation();

@@ -40,8 +40,7 @@ impl Consensus {
 /// The translation the recent windows' MI searches agree on: the per-axis median of
 /// `history`, trusted when [`Consensus::agreed`]. On synthetic kitti-left the single windows'
 /// MI translations were 1-8 cm from the reference, while the Chamfer estimator's were 10-40 cm
-/// off and the per-frame edge vote passed those and refused the MI ones (BENCHMARKS.md,
-/// session 12). `None` for an empty history.
+/// off and the per-frame edge vote passed those and refused the MI ones (BENCHMARKS.md). `None` for an empty history.
 pub fn translation_consensus(history: &[Vector3<f64>]) -> Option<Consensus> {
     if history.is_empty() {
         return None;

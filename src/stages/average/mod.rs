@@ -356,7 +356,7 @@ impl AverageStage {
             frames_used = estimates.len();
             let averaged = average(&estimates, opts.keep_fraction, Weighting::Score);
             let chamfer = averaged.as_ref().map_or(init, |a| a.camera_from_lidar);
-            // Translation is what the Chamfer estimator gets wrong (issue 4 note): publish a
+            // Translation is what the Chamfer estimator gets wrong (biased by the camera depth): publish a
             // new translation only if the depth-free edge check prefers it to the same rotation
             // with the given translation, frame by frame (`translation::Vote`); otherwise the
             // user's translation is returned unchanged (so an uncalibrated translation is never

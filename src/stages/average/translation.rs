@@ -16,7 +16,7 @@ use nalgebra::Vector3;
 pub struct TranslationCandidates {
     /// The MI candidates keep the estimator's rotation with MI's translation (false: MI's
     /// pose as found). PE+SB*'s estimator rotation is balanced against L_eva'; MI's own was
-    /// 0.3-0.4° worse on two kitti-right trials (models/EXPERIMENTS.md, session 24).
+    /// 0.3-0.4° worse on two kitti-right trials (models/EXPERIMENTS.md).
     pub mi_with_estimator_rotation: bool,
     /// The window start's translation, at the estimator's rotation, is one more candidate:
     /// it goes out only if it wins the vote like the others. Meaningful when the vote holds
@@ -112,7 +112,7 @@ pub(super) struct Chosen {
 /// or [`TranslationCandidates::mi_pair`]), the one with the highest MI over the window; none passing, the Chamfer estimate with its votes
 /// (the caller then publishes its rotation at the given translation). The vote only says a
 /// translation beats the given one: it passed Chamfer translations 0.26-0.33 m off on
-/// synthetic kitti-left whose MI candidates were 3-5 cm off (issue 4 note).
+/// synthetic kitti-left whose MI candidates were 3-5 cm off.
 pub(super) fn choose(
     vote: &Vote<'_>,
     chamfer: Se3,
