@@ -156,7 +156,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     bar.finish_and_clear();
     let mut json = serde_json::to_value(&report)?;
     json["pathway"] = serde_json::json!(args.pathway);
-    dstcalib_runtime::merge_fields(&mut json, dstcalib_runtime::args::SbArgs::report_fields(module.as_ref(), &sb_opts));
+    crate::merge_fields(&mut json, dstcalib_runtime::args::SbArgs::report_fields(module.as_ref(), &sb_opts));
     if let Some(sb) = &sb_star {
         json["sb_star"] = sb_star_json(sb, first.reference.as_ref().map(|r| &r.camera_from_lidar));
     }

@@ -405,11 +405,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         "seconds_per_frame": seconds / (n * frames.len().max(1) as f64),
         "verdicts": verdicts,
     });
-    dstcalib_runtime::merge_fields(&mut report, bias_and_kept(&finals, &inits));
-    dstcalib_runtime::merge_fields(
-        &mut report,
-        dstcalib_runtime::args::SbArgs::report_fields(module.as_ref(), &sb_opts),
-    );
+    crate::merge_fields(&mut report, bias_and_kept(&finals, &inits));
+    crate::merge_fields(&mut report, dstcalib_runtime::args::SbArgs::report_fields(module.as_ref(), &sb_opts));
     let g = |k: &str, s: &str| report[k][s].as_f64().unwrap_or(f64::NAN);
     let a = |k: &str, s: &str| report["per_axis"][k][s].as_f64().unwrap_or(f64::NAN);
     println!(

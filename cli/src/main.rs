@@ -70,6 +70,14 @@ enum Command {
     Stage(stage::StageCommand),
 }
 
+/// Copies the keys of the object `fields` into the object `report` (the same keys in every
+/// command's report).
+fn merge_fields(report: &mut serde_json::Value, fields: serde_json::Value) {
+    if let (Some(r), serde_json::Value::Object(f)) = (report.as_object_mut(), fields) {
+        r.extend(f);
+    }
+}
+
 /// Parses the arguments, runs the command, prints an error chain once.
 fn main() -> ExitCode {
     dstcalib::tune_process();

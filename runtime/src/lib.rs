@@ -21,14 +21,6 @@ pub use sys::monotonic_ns;
 #[error("{0}")]
 pub struct Refused(pub String);
 
-/// Copies the keys of the object `fields` into the object `report` (the same keys in every
-/// command's report).
-pub fn merge_fields(report: &mut serde_json::Value, fields: serde_json::Value) {
-    if let (Some(r), serde_json::Value::Object(f)) = (report.as_object_mut(), fields) {
-        r.extend(f);
-    }
-}
-
 /// Writes bytes atomically ([`dstcalib::checkpoint::write_atomic`]: temp file beside it, fsync,
 /// rename, fsync of the folder), creating the folder first.
 pub fn write_atomic(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {

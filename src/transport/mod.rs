@@ -57,11 +57,19 @@ pub struct StageStats {
 }
 
 impl StageStats {
-    fn note(&mut self, why: String) {
+    /// Counts a rejected input by its kind (bad input, or unusable/failed), logs it, and keeps
+    /// its reason among the last eight: what every driver does with a [`Reject`], threads and
+    /// processes alike.
+    pub fn count_reject(&mut self, e: &Reject) {
+        match e {
+            Reject::BadInput(_) => self.rejected += 1,
+            Reject::Unusable(_) | Reject::Failed(_) => self.failed += 1,
+        }
+        tracing::warn!(stage = %self.name, "{e}");
         if self.last_rejects.len() == 8 {
             self.last_rejects.remove(0);
         }
-        self.last_rejects.push(why);
+        self.last_rejects.push(e.to_string());
     }
 }
 
@@ -96,14 +104,7 @@ where
                 stats.sent += 1;
             }
             Ok(None) => {}
-            Err(e) => {
-                match e {
-                    Reject::BadInput(_) => stats.rejected += 1,
-                    Reject::Unusable(_) | Reject::Failed(_) => stats.failed += 1,
-                }
-                tracing::warn!(stage = stage.name(), "{e}");
-                stats.note(e.to_string());
-            }
+            Err(e) => stats.count_reject(&e),
         }
     }
     stats.skipped = inbox.skipped();

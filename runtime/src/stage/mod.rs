@@ -173,15 +173,7 @@ impl Status {
     }
 
     fn reject(&mut self, e: &Reject) {
-        match e {
-            Reject::BadInput(_) => self.stats.rejected += 1,
-            Reject::Unusable(_) | Reject::Failed(_) => self.stats.failed += 1,
-        }
-        tracing::warn!(stage = %self.stats.name, "{e}");
-        if self.stats.last_rejects.len() == 8 {
-            self.stats.last_rejects.remove(0);
-        }
-        self.stats.last_rejects.push(e.to_string());
+        self.stats.count_reject(e);
     }
 
     fn age_percentiles(&self) -> std::collections::BTreeMap<String, AgePercentiles> {
@@ -422,6 +414,7 @@ pub fn read_init(path: &std::path::Path) -> Result<Se3> {
     dstcalib::extrinsic_file::read_extrinsic(path).context("--init")
 }
 
-pub(crate) fn extrinsic_se3(e: &Extrinsic) -> Se3 {
+/// The `camera_from_lidar` an `Extrinsic` sample carries.
+pub fn extrinsic_se3(e: &Extrinsic) -> Se3 {
     Se3::from_quaternion_wxyz(e.quaternion_wxyz, nalgebra::Vector3::from(e.translation_m))
 }

@@ -5,6 +5,7 @@ mod deploy;
 
 pub use deploy::{deploy_toml, Deploy, PipelineSection, StageSection, SupervisorSection, CHECKPOINT_FILE, STAGES};
 
+pub use crate::stage::extrinsic_se3;
 use crate::stage::read_init;
 use anyhow::{bail, Context, Result};
 use dstcalib::extrinsic_file::parse_init;
@@ -481,10 +482,6 @@ pub fn print_event(sup: &Supervisor, e: &Event, t0: Instant) {
     }
 }
 
-pub fn extrinsic_se3(e: &Extrinsic) -> Se3 {
-    Se3::from_quaternion_wxyz(e.quaternion_wxyz, nalgebra::Vector3::from(e.translation_m))
-}
-
 pub fn init_text(t: &Se3) -> String {
     let rows: Vec<String> =
         t.to_rows().iter().map(|r| r.iter().map(|v| format!("{v:.12}")).collect::<Vec<_>>().join(" ")).collect();
@@ -501,7 +498,7 @@ fn heartbeat_age(dir: &Path, stage: &str, pid: u32) -> Option<Duration> {
 pub fn stage_stats(dir: &Path) -> serde_json::Value {
     let mut m = serde_json::Map::new();
     for s in STAGES.iter().rev() {
-        let v = std::fs::read_to_string(dir.join(format!("{s}.json")))
+        let v = std::fs::read_to_string(crate::status_file::StatusFile::path(dir, s))
             .ok()
             .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
             .unwrap_or(serde_json::Value::Null);
