@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use dstcalib::calibrate::{calibrate, CalibrateOptions};
+use dstcalib::calibrate::calibrate;
 use dstcalib::geometry::{undistort_image, Se3};
 use dstcalib::overlay::{draw_points, stack_vertically};
 use dstcalib::sources::open_source;
@@ -35,21 +35,8 @@ pub struct CalibrateArgs {
     pub start: usize,
     #[command(flatten)]
     pub depth: dstcalib_runtime::args::DepthArgs,
-    /// Large initial errors (tens of degrees): search rotations by mutual information
-    /// (±40° yaw, ±15° pitch and roll) before the depth stages, and let a 6-DoF MI search
-    /// propose a translation next to the estimator's. Measured on synthetic rigs; on the real
-    /// KITTI frames MI has a spurious optimum ~18° off in pitch (BENCHMARKS.md).
-    #[arg(long)]
-    pub coarse: bool,
-    /// Weight of the squared translation prior |t - t_init|² (the paper's L_tini); 0 lets
-    /// translation move freely (the default: a prior of 1 holds a wrong initial translation
-    /// and bends the rotation to fit it).
-    #[arg(long, default_value_t = 0.0)]
-    pub translation_prior: f64,
-    /// Threads of the pose estimator (over the window's frames; the same result up to the
-    /// order of its sums).
-    #[arg(long, default_value_t = 1)]
-    pub pe_threads: usize,
+    #[command(flatten)]
+    pub solve: crate::SolveArgs,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// pe (the self-supervised pose estimator with its checks), sb-star (the learned
@@ -124,9 +111,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
         ProgressStyle::with_template("calibrate {bar:30} {pos}/{len} frames prepared, {elapsed} {msg}")
             .expect("valid template"),
     );
-    let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
-    opts.pe.translation_prior = args.translation_prior;
-    opts.pe.threads = args.pe_threads.max(1);
+    let opts = args.solve.options();
     let (report, sb_star) = match (module.as_mut(), args.pathway.as_str()) {
         (None, _) => {
             bar.set_message("(then the pose estimator runs)");

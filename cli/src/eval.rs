@@ -3,7 +3,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use dstcalib::calibrate::{calibrate, CalibrateOptions};
+use dstcalib::calibrate::calibrate;
 use dstcalib::geometry::{sample_perturbation, PerturbRange, Perturbation, Se3};
 use dstcalib::metrics::ExtrinsicError;
 use dstcalib::pose::Verdict;
@@ -56,21 +56,8 @@ pub struct EvalArgs {
     /// LCCNet-style CSV (id,tx,ty,tz,rx,ry,rz in metres/radians): trial k uses row k.
     #[arg(long)]
     pub perturbations: Option<PathBuf>,
-    /// Large initial errors (tens of degrees): search rotations by mutual information
-    /// (±40° yaw, ±15° pitch and roll) before the depth stages, and let a 6-DoF MI search
-    /// propose a translation next to the estimator's. Measured on synthetic rigs; on the real
-    /// KITTI frames MI has a spurious optimum ~18° off in pitch (BENCHMARKS.md).
-    #[arg(long)]
-    pub coarse: bool,
-    /// Weight of the squared translation prior |t - t_init|² (the paper's L_tini); 0 lets
-    /// translation move freely (the default: a prior of 1 holds a wrong initial translation
-    /// and bends the rotation to fit it).
-    #[arg(long, default_value_t = 0.0)]
-    pub translation_prior: f64,
-    /// Threads of the pose estimator (over the window's frames; the same result up to the
-    /// order of its sums).
-    #[arg(long, default_value_t = 1)]
-    pub pe_threads: usize,
+    #[command(flatten)]
+    pub solve: crate::SolveArgs,
     /// The pose estimator's correspondences per direction and frame (0: all).
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().max_correspondences)]
     pub pe_correspondences: usize,
@@ -250,9 +237,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             args.frame_stride
         );
     }
-    let mut opts = CalibrateOptions { coarse_search: args.coarse, ..Default::default() };
-    opts.pe.translation_prior = args.translation_prior;
-    opts.pe.threads = args.pe_threads.max(1);
+    let mut opts = args.solve.options();
     opts.pe.max_correspondences = args.pe_correspondences;
     opts.pe.point_to_plane = args.pe_point_to_plane;
     opts.pe.extrapolate = args.pe_extrapolate;

@@ -70,6 +70,36 @@ enum Command {
     Stage(stage::StageCommand),
 }
 
+/// How a window is solved (shared by calibrate and eval).
+#[derive(Debug, clap::Args)]
+pub struct SolveArgs {
+    /// Large initial errors (tens of degrees): search rotations by mutual information
+    /// (±40° yaw, ±15° pitch and roll) before the depth stages, and let a 6-DoF MI search
+    /// propose a translation next to the estimator's. Measured on synthetic rigs; on the real
+    /// KITTI frames MI has a spurious optimum ~18° off in pitch (BENCHMARKS.md).
+    #[arg(long)]
+    pub coarse: bool,
+    /// Weight of the squared translation prior |t - t_init|² (the paper's L_tini); 0 lets
+    /// translation move freely (the default: a prior of 1 holds a wrong initial translation
+    /// and bends the rotation to fit it).
+    #[arg(long, default_value_t = 0.0)]
+    pub translation_prior: f64,
+    /// Threads of the pose estimator (over the window's frames; the same result up to the
+    /// order of its sums).
+    #[arg(long, default_value_t = 1)]
+    pub pe_threads: usize,
+}
+
+impl SolveArgs {
+    /// The calibration options these flags set (the rest at their defaults).
+    pub fn options(&self) -> dstcalib::calibrate::CalibrateOptions {
+        let mut opts = dstcalib::calibrate::CalibrateOptions { coarse_search: self.coarse, ..Default::default() };
+        opts.pe.translation_prior = self.translation_prior;
+        opts.pe.threads = self.pe_threads.max(1);
+        opts
+    }
+}
+
 /// Copies the keys of the object `fields` into the object `report` (the same keys in every
 /// command's report).
 fn merge_fields(report: &mut serde_json::Value, fields: serde_json::Value) {
