@@ -116,11 +116,6 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let scans = node.subscriber::<ScanHeader, PointXYZI>(Stream::Scan, 0)?;
     let images = node.subscriber::<ImageHeader, u8>(Stream::Image, 0)?;
     let publisher = node.value_publisher::<Extrinsic>(Stream::Extrinsic)?;
-    let ws = waitset()?;
-    let _g = [&clouds.listener, &scans.listener, &images.listener]
-        .map(|l| ws.attach_notification(l).map_err(|e| anyhow::anyhow!("{e:?}")))
-        .into_iter()
-        .collect::<Result<Vec<_>>>()?;
     let mut pending_scans = Pending::<ScanHeader, PointXYZI>::new();
     let mut pending_images = Pending::<ImageHeader, u8>::new();
     let mut queue: heapless::Deque<Slice<CloudHeader, PointXYZI>, PENDING_FRAMES> = heapless::Deque::new();
@@ -134,11 +129,11 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     if let Some(c) = &resumed {
         results.resume(c, &mut status)?;
     }
-    while wait(&ws)? {
-        receive_pending(&scans, &mut status, |h, n| h.validate(n), &mut pending_scans)?;
-        receive_pending(&images, &mut status, |h, n| h.validate(n), &mut pending_images)?;
-        receive_all(&clouds, &mut status, |h, n| h.validate(n), |s| push_newest(&mut queue, s))?;
-        status.beat(false);
+    let wakeups = Wakeups::on([&clouds.listener, &scans.listener, &images.listener]);
+    run_stage(&mut status, wakeups, |status| {
+        receive_pending(&scans, status, |h, n| h.validate(n), &mut pending_scans)?;
+        receive_pending(&images, status, |h, n| h.validate(n), &mut pending_images)?;
+        receive_all(&clouds, status, |h, n| h.validate(n), |s| push_newest(&mut queue, s))?;
         while let Some(c) = queue.pop_front() {
             let h = *c.user_header();
             let (Some(scan), Some(img)) = (pending_scans.find(|s| s.seq, h.seq), pending_images.find(|s| s.seq, h.seq))
@@ -170,7 +165,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
                 status.stats.skipped += 1;
                 None
             } else {
-                process_push(&mut collector, &mut status, input)
+                process_push(&mut collector, status, input)
             };
             pending_scans.drop_older(|s| s.seq, h.seq);
             pending_images.drop_older(|s| s.seq, h.seq);
@@ -182,14 +177,15 @@ pub fn average(a: &AverageArgs) -> Result<()> {
         match reports.try_recv() {
             Ok(solved) => {
                 solving = false;
-                results.publish(solved, &mut status)?;
+                results.publish(solved, status)?;
             }
             // The solver panicked: exit (non-zero) so that the supervisor restarts the stage,
             // instead of beating on without ever publishing again.
             Err(crossbeam_channel::TryRecvError::Disconnected) => bail!("the window solver thread died (see above)"),
             Err(crossbeam_channel::TryRecvError::Empty) => {}
         }
-    }
+        Ok(Flow::Continue)
+    })?;
     // SIGTERM during a solve: the supervisor's grace period lets it finish and be published.
     if solving {
         match reports.recv_timeout(Duration::from_secs(25)) {

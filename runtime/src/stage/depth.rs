@@ -22,27 +22,21 @@ pub fn depth(a: &DepthStageArgs) -> Result<()> {
     let images = node.subscriber::<ImageHeader, u8>(Stream::Image, 0)?;
     let truths = if simulated { Some(node.subscriber::<DepthHeader, f32>(Stream::TruthDepth, 0)?) } else { None };
     let mut out: Option<dstcalib_ipc::SlicePublisher<DepthHeader, f32>> = None;
-    let ws = waitset()?;
-    let _g1 = ws.attach_notification(&images.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    let _g2 = match &truths {
-        Some(t) => Some(ws.attach_notification(&t.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?),
-        None => None,
-    };
     let mut newest: Option<Slice<ImageHeader, u8>> = None;
     let mut pending_truth = Pending::<DepthHeader, f32>::new();
-    while wait(&ws)? {
+    let wakeups = Wakeups::on(std::iter::once(&images.listener).chain(truths.as_ref().map(|t| &t.listener)));
+    run_stage(&mut status, wakeups, |status| {
         if let Some(t) = &truths {
-            receive_pending(t, &mut status, |h, n| h.validate(n, DEPTH_TRUTH), &mut pending_truth)?;
+            receive_pending(t, status, |h, n| h.validate(n, DEPTH_TRUTH), &mut pending_truth)?;
         }
-        receive_all(&images, &mut status, |h, n| h.validate(n), |s| newest.replace(s).is_some())?;
-        status.beat(false);
-        let Some(img) = newest.take() else { continue };
+        receive_all(&images, status, |h, n| h.validate(n), |s| newest.replace(s).is_some())?;
+        let Some(img) = newest.take() else { return Ok(Flow::Continue) };
         let h = *img.user_header();
         let cam = match camera_of_image(&h) {
             Ok(c) => c,
             Err(e) => {
                 status.reject(&e);
-                continue;
+                return Ok(Flow::Continue);
             }
         };
         // The simulated depth needs the frame's exact depth (published just before the image).
@@ -63,11 +57,11 @@ pub fn depth(a: &DepthStageArgs) -> Result<()> {
                 }
                 None if pending_truth.may_arrive(|t| t.seq, h.seq) => {
                     newest = Some(img);
-                    continue;
+                    return Ok(Flow::Continue);
                 }
                 None => {
                     status.reject(&Reject::Unusable(format!("no sim/depth for image {}", h.seq)));
-                    continue;
+                    return Ok(Flow::Continue);
                 }
             },
         };
@@ -78,7 +72,7 @@ pub fn depth(a: &DepthStageArgs) -> Result<()> {
             image: image_view(&h, img.payload()),
             truth: truth.as_ref(),
         };
-        let Some(rel) = process(&mut stage, &mut status, input) else { continue };
+        let Some(rel) = process(&mut stage, status, input) else { return Ok(Flow::Continue) };
         drop(img);
         let n = rel.values.len();
         node.publisher_in(&mut out, Stream::RelativeDepth, n)?.publish(n, |hd, o| {
@@ -87,7 +81,6 @@ pub fn depth(a: &DepthStageArgs) -> Result<()> {
             o.extend_from_slice(&rel.values);
         })?;
         status.stats.sent += 1;
-    }
-    status.beat(true);
-    Ok(())
+        Ok(Flow::Continue)
+    })
 }

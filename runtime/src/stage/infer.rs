@@ -14,12 +14,9 @@ pub fn infer(a: &InferArgs) -> Result<()> {
     let mut status = Status::new(&a.common, "infer")?;
     let metrics = node.subscriber::<DepthHeader, f32>(Stream::MetricDepth, 0)?;
     let mut out: Option<dstcalib_ipc::SlicePublisher<CloudHeader, PointXYZI>> = None;
-    let ws = waitset()?;
-    let _g = ws.attach_notification(&metrics.listener).map_err(|e| anyhow::anyhow!("{e:?}"))?;
     let mut queue: heapless::Deque<Slice<DepthHeader, f32>, PENDING_FRAMES> = heapless::Deque::new();
-    while wait(&ws)? {
-        receive_all(&metrics, &mut status, |h, n| h.validate(n, DEPTH_METRIC), |s| push_newest(&mut queue, s))?;
-        status.beat(false);
+    run_stage(&mut status, Wakeups::on([&metrics.listener]), |status| {
+        receive_all(&metrics, status, |h, n| h.validate(n, DEPTH_METRIC), |s| push_newest(&mut queue, s))?;
         while let Some(m) = queue.pop_front() {
             let h = *m.user_header();
             let cam = match camera_of_depth(&h) {
@@ -33,7 +30,7 @@ pub fn infer(a: &InferArgs) -> Result<()> {
             let metres = if h.status == STATUS_OK { Ok(m.payload()) } else { Err(why.as_str()) };
             let done = process(
                 &mut stage,
-                &mut status,
+                status,
                 InferInput {
                     seq: h.seq,
                     camera: &cam,
@@ -67,7 +64,6 @@ pub fn infer(a: &InferArgs) -> Result<()> {
             })?;
             status.stats.sent += 1;
         }
-    }
-    status.beat(true);
-    Ok(())
+        Ok(Flow::Continue)
+    })
 }

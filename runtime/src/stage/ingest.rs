@@ -46,17 +46,29 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
     let truths = if a.truth { Some(node.publisher::<DepthHeader, f32>(Stream::TruthDepth, 2 * w * h)?) } else { None };
     drop(first);
     let period = Duration::from_secs_f64(1.0 / a.rate_hz.max(0.01));
-    let mut next = Instant::now();
     let mut seq = 0u64;
     let mut clock_back_ns = 0i64;
-    'play: loop {
-        for i in 0..n {
+    // The next frame to play.
+    let mut i = 0usize;
+    // One frame per tick of the sensor period; when frames take longer than the period to make,
+    // the ticks are already due and ingest plays as fast as it can. A frame that cannot be read
+    // or does not fit is counted and the next one is tried at once.
+    run_stage(&mut status, Wakeups::every(period), |status| {
+        for _ in 0..n {
+            if i == n {
+                if !a.r#loop {
+                    return Ok(Flow::Stop);
+                }
+                i = 0;
+            }
+            let index = i;
+            i += 1;
             // The reader decodes (or the world renders) into its own buffers; each is copied
             // once into its loaned sample below: the ingest is where data enters shared memory.
-            let f = match SensorFrame::load(source.as_ref(), i) {
+            let f = match SensorFrame::load(source.as_ref(), index) {
                 Ok(f) => f,
                 Err(e) => {
-                    status.reject(&Reject::BadInput(format!("frame {i}: {e:#}")));
+                    status.reject(&Reject::BadInput(format!("frame {index}: {e:#}")));
                     continue;
                 }
             };
@@ -69,7 +81,7 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
             let cam = f.camera;
             if f.points.len() > scans.max_slice_len || (cam.width as usize, cam.height as usize) != (w, h) {
                 status.reject(&Reject::BadInput(format!(
-                    "frame {i}: {} points / {}x{} image exceed the stream's capacity ({} points, {w}x{h})",
+                    "frame {index}: {} points / {}x{} image exceed the stream's capacity ({} points, {w}x{h})",
                     f.points.len(),
                     cam.width,
                     cam.height,
@@ -106,25 +118,8 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
             })?;
             status.stats.sent += 1;
             seq += 1;
-            status.beat(false);
-            next += period;
-            let now = Instant::now();
-            if next > now {
-                if node.node.wait(next - now).is_err() {
-                    break 'play;
-                }
-            } else {
-                // Behind the sensor rate (frame generation is slower than the period).
-                next = now;
-                if node.node.wait(Duration::ZERO).is_err() {
-                    break 'play;
-                }
-            }
+            return Ok(Flow::Continue);
         }
-        if !a.r#loop {
-            break;
-        }
-    }
-    status.beat(true);
-    Ok(())
+        Ok(Flow::Continue)
+    })
 }

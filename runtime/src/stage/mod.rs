@@ -20,7 +20,6 @@ use dstcalib::transport::StageStats;
 use dstcalib_ipc::{IpcNode, SliceSubscriber};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
-use iceoryx2::waitset::WaitSetRunResult;
 use ipc_schemas::{
     reason_text, set_reason, CloudHeader, DepthHeader, Extrinsic, ImageHeader, PointXYZI, ScanHeader, Stream,
     DEPTH_METRIC, DEPTH_RELATIVE, DEPTH_TRUTH, PENDING_FRAMES, SCHEMA_VERSION, STATE_CONVERGED, STATE_DEGRADED,
@@ -31,12 +30,14 @@ use std::time::{Duration, Instant};
 
 mod average;
 mod depth;
+mod driver;
 mod infer;
 mod ingest;
 mod refine;
 
 pub use average::{average, AverageArgs};
 pub use depth::{depth, DepthStageArgs};
+use driver::{run_stage, Flow, Wakeups};
 pub use infer::{infer, InferArgs};
 pub use ingest::{ingest, IngestArgs};
 pub use refine::{refine, RefineArgs};
@@ -231,25 +232,6 @@ pub fn rss_anon_kb() -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = status.lines().find(|l| l.starts_with("RssAnon:"))?;
     line.split_whitespace().nth(1)?.parse().ok()
-}
-
-fn waitset() -> Result<WaitSet<ipc::Service>> {
-    WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| anyhow::anyhow!("creating the WaitSet: {e:?}"))
-}
-
-/// Sleeps until a listener fires or a second passes; false on SIGINT/SIGTERM.
-///
-/// iceoryx2 0.10 reports any EINTR of its reactor as `Interrupt` (documented as SIGINT), and
-/// epoll_wait returns EINTR after a SIGSTOP/SIGCONT even without a handler: a stage that was
-/// only paused (a debugger, a soak's SIGSTOP, a cgroup freeze) took it for Ctrl-C and exited.
-/// A real SIGINT or SIGTERM is seen by the WaitSet's own check on the next call.
-fn wait(ws: &WaitSet<ipc::Service>) -> Result<bool> {
-    match ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_secs(1)) {
-        Ok(WaitSetRunResult::TerminationRequest) => Ok(false),
-        Ok(WaitSetRunResult::Interrupt) => Ok(true),
-        Ok(_) => Ok(true),
-        Err(e) => bail!("WaitSet: {e:?}"),
-    }
 }
 
 type Slice<H, T> = Sample<ipc::Service, [T], H>;

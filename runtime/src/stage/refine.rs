@@ -22,14 +22,10 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
     let scans = node.subscriber::<ScanHeader, PointXYZI>(Stream::Scan, 0)?;
     let estimates = node.value_subscriber::<Extrinsic>(Stream::Extrinsic)?;
     let mut out: Option<dstcalib_ipc::SlicePublisher<DepthHeader, f32>> = None;
-    let ws = waitset()?;
-    let _g = [&rels.listener, &scans.listener, &estimates.listener]
-        .map(|l| ws.attach_notification(l).map_err(|e| anyhow::anyhow!("{e:?}")))
-        .into_iter()
-        .collect::<Result<Vec<_>>>()?;
     let mut pending_scans = Pending::<ScanHeader, PointXYZI>::new();
     let mut newest: Option<Slice<DepthHeader, f32>> = None;
-    while wait(&ws)? {
+    let wakeups = Wakeups::on([&rels.listener, &scans.listener, &estimates.listener]);
+    run_stage(&mut status, wakeups, |status| {
         if let Some(e) = estimates.latest()? {
             match e.validate() {
                 Ok(()) if e.state == STATE_CONVERGED || e.state == STATE_DEGRADED => {
@@ -40,10 +36,9 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
                 Err(err) => status.reject(&Reject::BadInput(format!("calib/extrinsic: {err}"))),
             }
         }
-        receive_pending(&scans, &mut status, |h, n| h.validate(n), &mut pending_scans)?;
-        receive_all(&rels, &mut status, |h, n| h.validate(n, DEPTH_RELATIVE), |s| newest.replace(s).is_some())?;
-        status.beat(false);
-        let Some(rel) = newest.take() else { continue };
+        receive_pending(&scans, status, |h, n| h.validate(n), &mut pending_scans)?;
+        receive_all(&rels, status, |h, n| h.validate(n, DEPTH_RELATIVE), |s| newest.replace(s).is_some())?;
+        let Some(rel) = newest.take() else { return Ok(Flow::Continue) };
         let h = *rel.user_header();
         let Some(scan) = pending_scans.find(|s| s.seq, h.seq) else {
             if pending_scans.may_arrive(|s| s.seq, h.seq) {
@@ -51,13 +46,13 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
             } else {
                 status.reject(&Reject::Unusable(format!("no scan {} held for its depth (it expired)", h.seq)));
             }
-            continue;
+            return Ok(Flow::Continue);
         };
         let cam = match camera_of_depth(&h) {
             Ok(c) => c,
             Err(e) => {
                 status.reject(&e);
-                continue;
+                return Ok(Flow::Continue);
             }
         };
         let input = RefineInput {
@@ -67,7 +62,7 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
             relative: rel.payload(),
             camera_from_lidar: current,
         };
-        let Some(m) = process(&mut stage, &mut status, input) else { continue };
+        let Some(m) = process(&mut stage, status, input) else { return Ok(Flow::Continue) };
         pending_scans.drop_older(|s| s.seq, h.seq);
         let n = m.metres.as_ref().map_or(0, Vec::len);
         let cap = (cam.width * cam.height) as usize;
@@ -89,7 +84,6 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
             }
         })?;
         status.stats.sent += 1;
-    }
-    status.beat(true);
-    Ok(())
+        Ok(Flow::Continue)
+    })
 }
