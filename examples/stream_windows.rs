@@ -29,7 +29,8 @@ fn main() -> anyhow::Result<()> {
     let source = open_source(&format!("synth:kitti-left,frames={frames}"), None)?;
     let reference = source.frame(0)?.reference.expect("synthetic frames carry their reference").camera_from_lidar;
     let range = PerturbRange::parse(&format!("{deg},{m}")).map_err(anyhow::Error::msg)?;
-    let cfg = PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true };
+    let cfg =
+        PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true, lockstep: false };
     let opts = CalibrateOptions::default();
     let order: Vec<usize> = (0..frames).collect();
     let (mut refused_total, mut never, mut degraded_total, mut inconclusive_total) = (0, 0, 0, 0);

@@ -13,7 +13,7 @@ use crate::stages::{
     AverageStage, DepthStage, FrameCloud, InferInput, InferStage, MetricDepth, Published, RefineInput, RefineStage,
     WindowPublisher,
 };
-use crate::transport::{channel, drive, Outbox, Policy, StageStats};
+use crate::transport::{channel, drive, drive_then, Outbox, Policy, StageStats};
 use std::sync::{Arc, Mutex};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -26,7 +26,15 @@ pub struct PipelineConfig {
     /// Decide each window as the streaming average stage does (`WindowConfig::streaming`: the
     /// translation from the MI consensus over windows) instead of as `calibrate` does.
     pub streaming: bool,
+    /// Lockstep: ingest sends a frame only once the previous one is through the average
+    /// stage (and its window, if it completed one, solved and fed back), so that which frames
+    /// make a window and which extrinsic refines them do not depend on timing (`ingest
+    /// --lockstep` does the same over iceoryx2).
+    pub lockstep: bool,
 }
+
+/// How long a lockstep ingest waits for a frame to come through before it goes on.
+const LOCKSTEP_WAIT: std::time::Duration = std::time::Duration::from_secs(120);
 
 /// What a threaded run produced.
 pub struct PipelineRun {
@@ -68,6 +76,9 @@ pub fn run_threads(
     let mut avg = AverageStage::new(window, *init, source.describe(), depth_id);
     avg.reference = reference.map(|r| r.camera_from_lidar);
     let feedback = current.clone();
+    // Lockstep: the average stage acknowledges every frame it has handled.
+    let (ack_tx, ack_rx) = crossbeam_channel::bounded::<()>(frames.len().max(1));
+    let lockstep = cfg.lockstep;
     std::thread::scope(|s| {
         let ingest = s.spawn(move || {
             let mut stats = StageStats { name: "ingest".into(), ..Default::default() };
@@ -79,6 +90,12 @@ pub fn run_threads(
                             break;
                         }
                         stats.sent += 1;
+                        // A frame a stage before average rejects is never acknowledged.
+                        if lockstep && ack_rx.recv_timeout(LOCKSTEP_WAIT).is_err() {
+                            stats
+                                .last_rejects
+                                .push(format!("frame {i}: lockstep: not through within {LOCKSTEP_WAIT:?}"));
+                        }
                     }
                     Err(e) => {
                         stats.rejected += 1;
@@ -118,7 +135,7 @@ pub fn run_threads(
             )
         });
         let average = s.spawn(move || {
-            drive(
+            drive_then(
                 &mut avg,
                 &mut average_in,
                 &mut to_main,
@@ -129,6 +146,11 @@ pub fn run_threads(
                         *feedback.lock().expect("extrinsic lock") = published.estimate;
                     }
                     (report, published)
+                },
+                || {
+                    if lockstep {
+                        let _ = ack_tx.try_send(());
+                    }
                 },
             )
         });

@@ -26,7 +26,13 @@ fn threaded_pipeline_matches_sequential_calibrate_exactly() {
     let opts = CalibrateOptions::default();
     let mut depth = DepthSource::simulated("simulated:good", 7).unwrap();
     let seq = calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| {}).unwrap();
-    let cfg = PipelineConfig { window_frames: frames.len(), policy: Policy::Lossless, capacity: 2, streaming: false };
+    let cfg = PipelineConfig {
+        window_frames: frames.len(),
+        policy: Policy::Lossless,
+        capacity: 2,
+        streaming: false,
+        lockstep: false,
+    };
     let depth = DepthSource::simulated("simulated:good", 7).unwrap();
     let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| {}).unwrap();
     assert_eq!(run.reports.len(), 1);
@@ -57,7 +63,8 @@ fn each_window_starts_from_the_fed_back_estimate() {
         limits: dstcalib::pose::VerdictLimits { min_frames: 2, ..Default::default() },
         ..Default::default()
     };
-    let cfg = PipelineConfig { window_frames: 4, policy: Policy::Lossless, capacity: 2, streaming: false };
+    let cfg =
+        PipelineConfig { window_frames: 4, policy: Policy::Lossless, capacity: 2, streaming: false, lockstep: false };
     let depth = DepthSource::simulated("simulated:ideal", 1).unwrap();
     let mut seen = 0;
     let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| seen += 1).unwrap();
@@ -79,7 +86,8 @@ fn the_stream_calibrates_a_translation_20_cm_off() {
     let init = Se3::from_euler_zyx_deg([1.0, -0.5, 0.5], nalgebra::Vector3::new(0.14, -0.10, 0.10)) * reference;
     let frames: Vec<usize> = (0..80).collect();
     let opts = CalibrateOptions::default();
-    let cfg = PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true };
+    let cfg =
+        PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true, lockstep: false };
     let depth = DepthSource::simulated("simulated:good", 1).unwrap();
     let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| {}).unwrap();
     let before = dstcalib::metrics::extrinsic_error(&init, &reference);

@@ -83,7 +83,25 @@ pub fn drive<S, I, O, M>(
     inbox: &mut I,
     outbox: &mut O,
     view: impl for<'a> Fn(&'a mut I::Msg) -> S::In<'a>,
+    wrap: impl FnMut(I::Msg, S::Out) -> M,
+) -> StageStats
+where
+    S: Stage,
+    I: Inbox,
+    O: Outbox<M>,
+{
+    drive_then(stage, inbox, outbox, view, wrap, || {})
+}
+
+/// [`drive`], calling `after` once each message has been handled (processed, and its output
+/// sent): how a lockstep replay learns that a frame is through.
+pub fn drive_then<S, I, O, M>(
+    stage: &mut S,
+    inbox: &mut I,
+    outbox: &mut O,
+    view: impl for<'a> Fn(&'a mut I::Msg) -> S::In<'a>,
     mut wrap: impl FnMut(I::Msg, S::Out) -> M,
+    mut after: impl FnMut(),
 ) -> StageStats
 where
     S: Stage,
@@ -106,6 +124,7 @@ where
             Ok(None) => {}
             Err(e) => stats.count_reject(&e),
         }
+        after();
     }
     stats.skipped = inbox.skipped();
     stats.dropped = outbox.dropped();

@@ -28,6 +28,94 @@ pub struct IngestArgs {
     /// restarts or its clock is corrected.
     #[arg(long, hide = true)]
     pub clock_step_file: Option<PathBuf>,
+    /// Lossless, in-order replay (reproducible runs; the test that the threaded and the
+    /// multi-process runtimes publish the same): publish a frame only once its camera depth
+    /// cloud came out of `infer`, and the frame after every WINDOW usable frames only once that
+    /// window's result is on calib/extrinsic. A wait that lasts over 120 s is given up, counted
+    /// and logged.
+    #[arg(long, value_name = "WINDOW")]
+    pub lockstep: Option<usize>,
+}
+
+/// How long a lockstep wait may last before the frame is given up on.
+const LOCKSTEP_WAIT: Duration = Duration::from_secs(120);
+
+/// Ingest's side of a lockstep replay: what came out of the pipeline so far.
+struct Lockstep {
+    clouds: SliceSubscriber<CloudHeader, PointXYZI>,
+    estimates: dstcalib_ipc::ValueSubscriber<Extrinsic>,
+    window: usize,
+    /// Frames whose cloud came out usable (what fills the average stage's windows).
+    usable: usize,
+    /// The newest window result seen.
+    windows: u64,
+}
+
+impl Lockstep {
+    fn new(node: &IpcNode, window: usize) -> Result<Self> {
+        Ok(Self {
+            clouds: node.subscriber::<CloudHeader, PointXYZI>(Stream::Cloud, 0)?,
+            estimates: node.value_subscriber::<Extrinsic>(Stream::Extrinsic)?,
+            window: window.max(1),
+            usable: 0,
+            windows: 0,
+        })
+    }
+
+    /// Waits until frame `seq` is through the pipeline (and, when it completes a window, that
+    /// window's result is out). False when the process was asked to stop meanwhile.
+    fn after_frame(&mut self, node: &IpcNode, status: &mut Status, seq: u64) -> Result<bool> {
+        let mut usable = None;
+        let through = |l: &mut Self, usable: &mut Option<bool>| -> Result<bool> {
+            while let Some(c) = l.clouds.receive()? {
+                if c.user_header().seq == seq {
+                    *usable = Some(c.user_header().status == STATUS_OK);
+                }
+            }
+            Ok(usable.is_some())
+        };
+        if !self.wait_for(node, status, |l| through(l, &mut usable), &format!("the depth/cloud of frame {seq}"))? {
+            return Ok(false);
+        }
+        if usable == Some(true) {
+            self.usable += 1;
+            if self.usable.is_multiple_of(self.window) {
+                let want = (self.usable / self.window) as u64;
+                let what = format!("the result of window {want}");
+                let solved = |l: &mut Self| -> Result<bool> {
+                    if let Some(e) = l.estimates.latest()? {
+                        l.windows = l.windows.max(e.seq);
+                    }
+                    Ok(l.windows >= want)
+                };
+                return self.wait_for(node, status, solved, &what);
+            }
+        }
+        Ok(true)
+    }
+
+    /// Polls `done` until it holds, beating meanwhile; gives up after [`LOCKSTEP_WAIT`]
+    /// (counted as an unusable frame). False on SIGINT/SIGTERM.
+    fn wait_for(
+        &mut self,
+        node: &IpcNode,
+        status: &mut Status,
+        mut done: impl FnMut(&mut Self) -> Result<bool>,
+        what: &str,
+    ) -> Result<bool> {
+        let deadline = Instant::now() + LOCKSTEP_WAIT;
+        while !done(self)? {
+            if Instant::now() > deadline {
+                status.reject(&Reject::Unusable(format!("lockstep: {what} did not come within {LOCKSTEP_WAIT:?}")));
+                return Ok(true);
+            }
+            status.beat(false);
+            if node.node.wait(Duration::from_millis(2)).is_err() {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
 }
 
 pub fn ingest(a: &IngestArgs) -> Result<()> {
@@ -48,6 +136,7 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
     let period = Duration::from_secs_f64(1.0 / a.rate_hz.max(0.01));
     let mut seq = 0u64;
     let mut clock_back_ns = 0i64;
+    let mut lockstep = a.lockstep.map(|w| Lockstep::new(&node, w)).transpose()?;
     // The next frame to play.
     let mut i = 0usize;
     // One frame per tick of the sensor period; when frames take longer than the period to make,
@@ -118,6 +207,11 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
             })?;
             status.stats.sent += 1;
             seq += 1;
+            if let Some(l) = &mut lockstep {
+                if !l.after_frame(&node, status, seq - 1)? {
+                    return Ok(Flow::Stop);
+                }
+            }
             return Ok(Flow::Continue);
         }
         Ok(Flow::Continue)

@@ -85,11 +85,20 @@ pub struct Supervisor {
     pub stopped_with: Option<Extrinsic>,
     last_sweep: Instant,
     started: Instant,
+    /// The `dstcalib` binary the stages are started from.
+    exe: PathBuf,
 }
 
 impl Supervisor {
     /// Writes the init file and starts every enabled stage, subscribers first.
     pub fn start(deploy: Deploy) -> Result<Self> {
+        let exe = std::env::current_exe().context("finding the dstcalib binary to start the stages from")?;
+        Self::start_with(deploy, exe)
+    }
+
+    /// [`Supervisor::start`] with the stages started from the `dstcalib` binary `exe` (a
+    /// caller that is not that binary: a test, another program).
+    pub fn start_with(deploy: Deploy, exe: PathBuf) -> Result<Self> {
         deploy.check()?;
         let p = &deploy.pipeline;
         let truth = match &p.source {
@@ -170,6 +179,7 @@ impl Supervisor {
             windows: 0,
             stopped_with: None,
             last_sweep: now,
+            exe,
             started: now,
             deploy,
         };
@@ -195,7 +205,7 @@ impl Supervisor {
             .append(true)
             .open(&log_path)
             .with_context(|| format!("opening {}", log_path.display()))?;
-        let mut cmd = Command::new(std::env::current_exe()?);
+        let mut cmd = Command::new(&self.exe);
         cmd.arg(st.name).args(&args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
         // The stage stops (SIGTERM) when the supervisor dies, even by SIGKILL.
         crate::sys::bind_child_to_parent(&mut cmd, std::process::id(), st.cpus.clone());
