@@ -48,8 +48,8 @@ pub fn launch(a: &LaunchArgs) -> Result<()> {
             p.rig,
             p.run_dir.display()
         );
-        for name in STAGES.iter().rev() {
-            let s = deploy.stages.get(*name);
+        for name in STAGES.into_iter().rev() {
+            let s = deploy.stages.get(name.as_str());
             match deploy.enabled(name) {
                 true => println!("  dstcalib {name} {}", s.map(|s| s.args.join(" ")).unwrap_or_default()),
                 false => println!("  {name}: not run (another process publishes its streams)"),

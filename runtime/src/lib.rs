@@ -9,6 +9,7 @@ pub mod fuzz;
 pub mod run;
 pub mod soak;
 pub mod stage;
+pub mod stage_name;
 pub mod status;
 pub mod status_file;
 pub mod supervisor;

@@ -4,6 +4,7 @@
 //! synthetic ground truth, restarts a stage that dies, and exits 0 once an estimate converges
 //! (or after `--duration`, exit 3 if none did).
 
+use crate::stage_name::StageName;
 use crate::supervisor::{
     extrinsic_se3, print_event, Deploy, PipelineSection, StageSection, Supervisor, SupervisorSection,
 };
@@ -94,20 +95,20 @@ pub fn embedded_deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
     if a.no_mi_translation {
         v.push("--no-mi-translation".into());
     }
-    stages.insert("average".to_string(), stage(v));
-    stages.insert("infer".to_string(), stage(vec![]));
-    stages.insert("refine".to_string(), stage(vec![]));
+    stages.insert(StageName::Average.to_string(), stage(v));
+    stages.insert(StageName::Infer.to_string(), stage(vec![]));
+    stages.insert(StageName::Refine.to_string(), stage(vec![]));
     let mut v = vec!["--seed".into(), a.seed.to_string()];
     match &a.depth_model {
         Some(m) => v.extend(["--depth-model".into(), m.display().to_string()]),
         None => v.extend(["--depth".into(), a.depth.clone()]),
     }
-    stages.insert("depth".to_string(), stage(v));
+    stages.insert(StageName::Depth.to_string(), stage(v));
     let mut v = vec!["--rate-hz".into(), a.rate_hz.to_string(), "--loop".into()];
     if a.depth_model.is_none() && a.depth.starts_with("simulated") {
         v.push("--truth".into());
     }
-    stages.insert("ingest".to_string(), stage(v));
+    stages.insert(StageName::Ingest.to_string(), stage(v));
     Deploy {
         pipeline: PipelineSection {
             rig: "run".into(),
@@ -261,7 +262,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         converged |= e.state == STATE_CONVERGED;
     }
     let stats = sup.stage_stats();
-    let frames = stats["ingest"]["stage"]["sent"].as_u64().unwrap_or(0);
+    let frames = stats[StageName::Ingest.as_str()]["stage"]["sent"].as_u64().unwrap_or(0);
     let last = sup.converged.or(sup.latest);
     let err = last.and_then(|e| sup.truth.map(|g| extrinsic_error(&extrinsic_se3(&e), &g)));
     let seconds = start.elapsed().as_secs_f64();

@@ -41,7 +41,7 @@ pub fn status(a: &StatusArgs) -> Result<()> {
     let now_ns = crate::sys::monotonic_ns();
     let mut stages = serde_json::Map::new();
     for name in STAGES.iter().rev() {
-        let Some(v) = read_json(&StatusFile::path(&status_dir, name)) else { continue };
+        let Some(v) = read_json(&StatusFile::path(&status_dir, *name)) else { continue };
         let st = &v["stage"];
         let up = v["uptime_s"].as_f64().unwrap_or(0.0).max(1e-9);
         let sent = st["sent"].as_u64().unwrap_or(0);

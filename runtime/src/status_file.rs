@@ -2,6 +2,7 @@
 //! second and what the supervisor, `status`, `run` and the soak read. A leaf of the runtime:
 //! it knows no stage and no supervisor.
 
+use crate::stage_name::StageName;
 use std::path::{Path, PathBuf};
 
 /// A stage's status file, `<status-dir>/<stage>.json`: its counters and its heartbeat, written
@@ -33,13 +34,13 @@ pub struct AgePercentiles {
 }
 
 impl StatusFile {
-    pub fn path(dir: &Path, stage: &str) -> PathBuf {
+    pub fn path(dir: &Path, stage: StageName) -> PathBuf {
         dir.join(format!("{stage}.json"))
     }
 
     /// The status file of `stage` in `dir`; None when there is none or it does not parse (a
     /// stage that has not beaten yet, another release's file).
-    pub fn read(dir: &Path, stage: &str) -> Option<Self> {
+    pub fn read(dir: &Path, stage: StageName) -> Option<Self> {
         serde_json::from_str(&std::fs::read_to_string(Self::path(dir, stage)).ok()?).ok()
     }
 
@@ -77,11 +78,11 @@ mod tests {
         assert_eq!(v["header_rejects"]["lidar/scan"], 3);
         assert_eq!(v["input_age_ms"]["camera/image"]["p99"], 40.0);
         assert!(v["heartbeat_ns"].is_i64() && v["rss_anon_kb"].is_null());
-        std::fs::write(StatusFile::path(dir.path(), "refine"), &text).unwrap();
-        assert_eq!(StatusFile::read(dir.path(), "refine"), Some(f));
+        std::fs::write(StatusFile::path(dir.path(), StageName::Refine), &text).unwrap();
+        assert_eq!(StatusFile::read(dir.path(), StageName::Refine), Some(f));
         let old = r#"{"stage": {"name": "depth"}, "pid": 1, "uptime_s": 0, "heartbeat_ns": 5, "rss_kb": null, "rss_anon_kb": null}"#;
-        std::fs::write(StatusFile::path(dir.path(), "depth"), old).unwrap();
-        assert_eq!(StatusFile::read(dir.path(), "depth").unwrap().stage.name, "depth");
-        assert!(StatusFile::read(dir.path(), "infer").is_none());
+        std::fs::write(StatusFile::path(dir.path(), StageName::Depth), old).unwrap();
+        assert_eq!(StatusFile::read(dir.path(), StageName::Depth).unwrap().stage.name, "depth");
+        assert!(StatusFile::read(dir.path(), StageName::Infer).is_none());
     }
 }

@@ -5,6 +5,7 @@
 //! whether the pipeline keeps up with the LiDAR.
 
 use crate::run::{embedded_deploy, RunArgs};
+use crate::stage_name::StageName;
 use crate::supervisor::{extrinsic_se3, Event, Supervisor};
 use dstcalib::metrics::extrinsic_error;
 use ipc_schemas::STATE_CONVERGED;
@@ -41,7 +42,7 @@ pub(super) fn run(seconds: f64) -> anyhow::Result<Map<String, Value>> {
         }
         bar.set_position(start.elapsed().as_secs());
         if after_start.is_none() && start.elapsed().as_secs_f64() >= (seconds / 4.0).min(10.0) {
-            let n = sup.stage_stats()["ingest"]["stage"]["sent"].as_u64().unwrap_or(0);
+            let n = sup.stage_stats()[StageName::Ingest.as_str()]["stage"]["sent"].as_u64().unwrap_or(0);
             after_start = Some((start.elapsed().as_secs_f64(), n));
         }
     }
@@ -54,15 +55,15 @@ pub(super) fn run(seconds: f64) -> anyhow::Result<Map<String, Value>> {
 
     let age = |stage: &str, stream: &str, q: &str| stats[stage]["input_age_ms"][stream][q].as_f64();
     let mut out = Map::new();
-    out.insert("end_to_end_ms".into(), json!(age("average", "depth/cloud", "p50")));
-    out.insert("end_to_end_p99_ms".into(), json!(age("average", "depth/cloud", "p99")));
+    out.insert("end_to_end_ms".into(), json!(age(StageName::Average.as_str(), "depth/cloud", "p50")));
+    out.insert("end_to_end_p99_ms".into(), json!(age(StageName::Average.as_str(), "depth/cloud", "p99")));
     out.insert(
         "e2e_hop_age_p50_ms".into(),
         json!({
-            "depth: camera/image": age("depth", "camera/image", "p50"),
-            "refine: depth/relative": age("refine", "depth/relative", "p50"),
-            "infer: depth/metric": age("infer", "depth/metric", "p50"),
-            "average: depth/cloud": age("average", "depth/cloud", "p50"),
+            "depth: camera/image": age(StageName::Depth.as_str(), "camera/image", "p50"),
+            "refine: depth/relative": age(StageName::Refine.as_str(), "depth/relative", "p50"),
+            "infer: depth/metric": age(StageName::Infer.as_str(), "depth/metric", "p50"),
+            "average: depth/cloud": age(StageName::Average.as_str(), "depth/cloud", "p50"),
         }),
     );
     let sent = |s: &str| stats[s]["stage"]["sent"].as_u64().unwrap_or(0);
@@ -70,11 +71,11 @@ pub(super) fn run(seconds: f64) -> anyhow::Result<Map<String, Value>> {
     // to its end.
     let hz = after_start
         .filter(|(t, _)| elapsed > *t + 1.0)
-        .map(|(t, n)| sent("ingest").saturating_sub(n) as f64 / (elapsed - t));
+        .map(|(t, n)| sent(StageName::Ingest.as_str()).saturating_sub(n) as f64 / (elapsed - t));
     out.insert("e2e_ingest_hz".into(), json!(hz));
     let mut lost = Map::new();
     let mut busy = Map::new();
-    for s in ["depth", "refine", "infer", "average"] {
+    for s in [StageName::Depth, StageName::Refine, StageName::Infer, StageName::Average].map(StageName::as_str) {
         lost.insert(s.into(), json!(stats[s]["stage"]["lost"].as_u64()));
         let b = stats[s]["stage"]["busy_s"].as_f64().unwrap_or(0.0);
         let n = sent(s).max(1);
@@ -83,7 +84,7 @@ pub(super) fn run(seconds: f64) -> anyhow::Result<Map<String, Value>> {
     out.insert("e2e_lost".into(), Value::Object(lost));
     out.insert("e2e_busy_ms_per_output".into(), Value::Object(busy));
     out.insert("e2e_seconds".into(), json!(elapsed));
-    out.insert("e2e_frames".into(), json!(sent("ingest")));
+    out.insert("e2e_frames".into(), json!(sent(StageName::Ingest.as_str())));
     out.insert("e2e_init".into(), json!(args.init));
     out.insert("e2e_initial_e_r_deg".into(), json!(e0.map(|e| e.e_r_deg)));
     out.insert("e2e_initial_e_t_m".into(), json!(e0.map(|e| e.e_t_m)));

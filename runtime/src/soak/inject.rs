@@ -1,6 +1,7 @@
 //! How the soak's faults are made: the read-only folder, the helper process that holds shared
 //! memory until it is killed (`dstcalib soak-inject`), the malformed bursts and their accounting.
 
+use crate::stage_name::StageName;
 use crate::supervisor::Supervisor;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -102,10 +103,10 @@ pub(super) fn header_rejects(v: &serde_json::Value, stream: Stream) -> u64 {
 }
 
 /// Which stages subscribe to a sensor stream.
-pub(super) fn subscribers(stream: Stream) -> &'static [&'static str] {
+pub(super) fn subscribers(stream: Stream) -> &'static [StageName] {
     match stream {
-        Stream::Scan => &["refine", "average"],
-        Stream::Image => &["depth", "average"],
+        Stream::Scan => &[StageName::Refine, StageName::Average],
+        Stream::Image => &[StageName::Depth, StageName::Average],
         _ => &[],
     }
 }

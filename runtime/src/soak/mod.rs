@@ -22,14 +22,17 @@
 //! After every fault the soak waits for a converged window that started after it, and
 //! measures the published extrinsic against the ground truth.
 
+mod fault;
 mod inject;
 
 use crate::run::Memory;
+use crate::stage_name::StageName;
 use crate::supervisor::{extrinsic_se3, Deploy, Event, Supervisor};
 use crate::sys::Signal;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::metrics::extrinsic_error;
+use fault::FaultKind;
 use inject::{header_rejects, send_malformed, set_read_only, spawn_injector, subscribers, Writable};
 pub use inject::{inject_process, InjectArgs};
 use ipc_schemas::{reason_text, Extrinsic, Stream, STATE_CONVERGED};
@@ -80,12 +83,10 @@ pub struct SoakArgs {
     pub warmup: f64,
 }
 
-const KINDS: [&str; 7] = ["kill", "stop", "loan", "stale", "readonly", "clock", "malformed"];
-
 /// One injected fault and what became of it.
 #[derive(Debug, Clone, serde::Serialize)]
 struct FaultRecord {
-    kind: &'static str,
+    kind: FaultKind,
     target: String,
     at_s: f64,
     recovered: bool,
@@ -102,7 +103,7 @@ struct Soak {
     deadline: Instant,
     truth: dstcalib::geometry::Se3,
     /// Failures of each stage the soak caused and has not yet seen reported.
-    planned: BTreeMap<&'static str, u32>,
+    planned: BTreeMap<StageName, u32>,
     unplanned: Vec<String>,
     reads: u64,
     torn: u64,
@@ -126,7 +127,7 @@ impl Soak {
         }
         for e in self.sup.poll()? {
             match e {
-                Event::Failed { stage, why } => match self.planned.get_mut(stage) {
+                Event::Failed { stage, why } => match self.planned.get_mut(&stage) {
                     Some(n) if *n > 0 => *n -= 1,
                     _ => {
                         println!("  [{:6.1} s] UNPLANNED: {stage} {why}", self.now_s());
@@ -191,43 +192,30 @@ impl Soak {
         Ok(done(self))
     }
 
-    fn status(&self, stage: &str) -> serde_json::Value {
-        self.sup.stage_stats()[stage].clone()
+    fn status(&self, stage: StageName) -> serde_json::Value {
+        self.sup.stage_stats()[stage.as_str()].clone()
     }
 
-    fn status_file(&self, stage: &str) -> Option<crate::status_file::StatusFile> {
+    fn status_file(&self, stage: StageName) -> Option<crate::status_file::StatusFile> {
         crate::status_file::StatusFile::read(&self.sup.status_dir, stage)
     }
 
-    fn pid(&self, stage: &str) -> Option<i32> {
+    fn pid(&self, stage: StageName) -> Option<i32> {
         self.status_file(stage).map(|f| f.pid as i32)
     }
 
     /// The counter that shows a stage takes input (the source: what it sends).
-    fn progress(&self, stage: &str) -> u64 {
-        self.status_file(stage).map_or(0, |f| if stage == "ingest" { f.stage.sent } else { f.stage.received })
+    fn progress(&self, stage: StageName) -> u64 {
+        self.status_file(stage).map_or(0, |f| if stage == StageName::Ingest { f.stage.sent } else { f.stage.received })
     }
 
-    fn stages(&self) -> Vec<&'static str> {
-        crate::supervisor::STAGES.iter().copied().filter(|s| self.sup.deploy.enabled(s)).collect()
+    fn stages(&self) -> Vec<StageName> {
+        crate::supervisor::STAGES.into_iter().filter(|s| self.sup.deploy.enabled(*s)).collect()
     }
 }
 
 pub fn soak(a: &SoakArgs) -> Result<()> {
-    let kinds: Vec<&'static str> = if a.faults == "all" {
-        KINDS.to_vec()
-    } else {
-        a.faults
-            .split(',')
-            .map(|k| {
-                KINDS
-                    .iter()
-                    .copied()
-                    .find(|x| *x == k.trim())
-                    .with_context(|| format!("--faults: unknown fault {k:?} (faults: all, {})", KINDS.join(", ")))
-            })
-            .collect::<Result<_>>()?
-    };
+    let kinds = FaultKind::parse_list(&a.faults)?;
     let mut deploy = match &a.deploy {
         Some(p) => Deploy::read(p)?,
         None => {
@@ -240,7 +228,7 @@ pub fn soak(a: &SoakArgs) -> Result<()> {
         }
     };
     let clock_file = deploy.pipeline.run_dir.join("clock-step");
-    if let Some(ingest) = deploy.stages.get_mut("ingest") {
+    if let Some(ingest) = deploy.stages.get_mut(StageName::Ingest.as_str()) {
         if !ingest.args.iter().any(|x| x == "--clock-step-file") {
             ingest.args.extend(["--clock-step-file".into(), clock_file.display().to_string()]);
         }
@@ -254,7 +242,7 @@ pub fn soak(a: &SoakArgs) -> Result<()> {
     println!(
         "dstcalib soak: {} s, faults {} (seed {}), prefix {}, run dir {}",
         a.duration,
-        kinds.join(","),
+        kinds.iter().map(|k| k.as_str()).collect::<Vec<_>>().join(","),
         a.seed,
         sup.prefix,
         sup.run_dir.display()
@@ -377,7 +365,7 @@ pub fn soak(a: &SoakArgs) -> Result<()> {
 #[allow(clippy::too_many_arguments)]
 fn run_faults(
     a: &SoakArgs,
-    kinds: &[&'static str],
+    kinds: &[FaultKind],
     s: &mut Soak,
     records: &mut Vec<FaultRecord>,
     skipped: &mut Vec<String>,
@@ -393,16 +381,18 @@ fn run_faults(
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(a.seed);
     let stages = s.stages();
-    let mut round: Vec<(&'static str, String)> = Vec::new();
+    let mut round: Vec<(FaultKind, String)> = Vec::new();
     loop {
         if round.is_empty() {
-            for k in kinds {
-                match *k {
-                    "kill" => round.extend(stages.iter().map(|st| ("kill", st.to_string()))),
-                    "stop" => round.push(("stop", stages.choose(&mut rng).unwrap_or(&"average").to_string())),
-                    "loan" | "stale" | "malformed" => round.push((k, "lidar/scan".into())),
-                    "readonly" => round.push((k, "run dir".into())),
-                    _ => round.push((k, "ingest".into())),
+            for &k in kinds {
+                match k {
+                    FaultKind::Kill => round.extend(stages.iter().map(|st| (k, st.to_string()))),
+                    FaultKind::Stop => {
+                        round.push((k, stages.choose(&mut rng).unwrap_or(&StageName::Average).to_string()))
+                    }
+                    FaultKind::Loan | FaultKind::Stale | FaultKind::Malformed => round.push((k, "lidar/scan".into())),
+                    FaultKind::ReadOnly => round.push((k, "run dir".into())),
+                    FaultKind::Clock => round.push((k, StageName::Ingest.to_string())),
                 }
             }
             if a.in_order {
@@ -482,7 +472,7 @@ fn run_faults(
 fn inject(
     a: &SoakArgs,
     s: &mut Soak,
-    kind: &'static str,
+    kind: FaultKind,
     target: &str,
     note: &mut String,
     bad_sent: &mut u64,
@@ -492,17 +482,17 @@ fn inject(
 ) -> Result<bool> {
     let timeout = a.recovery_timeout;
     match kind {
-        "kill" | "stop" => {
-            let stage: &'static str = s.stages().into_iter().find(|x| *x == target).context("no such stage")?;
+        FaultKind::Kill | FaultKind::Stop => {
+            let stage = s.stages().into_iter().find(|x| x.as_str() == target).context("no such stage")?;
             let pid = s.pid(stage).with_context(|| format!("{stage} has no status file"))?;
             let before = s.progress(stage);
-            if kind == "kill" {
+            if kind == FaultKind::Kill {
                 *s.planned.entry(stage).or_default() += 1;
                 // The pid the stage wrote itself (a child of ours).
                 crate::sys::send_signal(pid, Signal::Kill).with_context(|| format!("killing {stage}"))?;
-                let restarts = s.sup.restarts()[stage];
+                let restarts = s.sup.restarts()[stage.as_str()];
                 let ok = s.until(timeout, |s| {
-                    s.sup.restarts()[stage] > restarts
+                    s.sup.restarts()[stage.as_str()] > restarts
                         && s.pid(stage).is_some_and(|p| p != pid)
                         && s.progress(stage) > 0
                 })?;
@@ -518,20 +508,24 @@ fn inject(
                 Ok(ok && s.pid(stage) == Some(pid))
             }
         }
-        "loan" | "stale" => {
-            let mut child = spawn_injector(&s.sup, if kind == "loan" { "loan" } else { "hold" })?;
+        FaultKind::Loan | FaultKind::Stale => {
+            let mut child = spawn_injector(&s.sup, if kind == FaultKind::Loan { "loan" } else { "hold" })?;
             s.idle(0.5)?;
             let _ = child.kill();
             let _ = child.wait();
-            *note = format!("pid {} killed holding {}", child.id(), if kind == "loan" { "a loan" } else { "samples" });
-            let (ingest, average) = (s.progress("ingest"), s.progress("average"));
+            *note = format!(
+                "pid {} killed holding {}",
+                child.id(),
+                if kind == FaultKind::Loan { "a loan" } else { "samples" }
+            );
+            let (ingest, average) = (s.progress(StageName::Ingest), s.progress(StageName::Average));
             let prefix = s.sup.prefix.clone();
             Ok(s.until(timeout, |s| {
                 let clean = dstcalib_ipc::nodes(&prefix).is_ok_and(|n| n.iter().all(|n| n.alive));
-                clean && s.progress("ingest") > ingest + 5 && s.progress("average") > average + 5
+                clean && s.progress(StageName::Ingest) > ingest + 5 && s.progress(StageName::Average) > average + 5
             })?)
         }
-        "readonly" => {
+        FaultKind::ReadOnly => {
             let dir = s.sup.run_dir.clone();
             if let Err(e) = set_read_only(&dir, true) {
                 *note = "skipped".into();
@@ -558,23 +552,26 @@ fn inject(
                 after(result_mtime(s)) && after(std::fs::metadata(&checkpoint).and_then(|m| m.modified()).ok())
             })?)
         }
-        "clock" => {
+        FaultKind::Clock => {
             std::fs::write(clock_file, b"step back")?;
-            let before = s.progress("average");
+            let before = s.progress(StageName::Average);
             *note = "stamps -5 s, seq from 0".into();
-            Ok(s.until(timeout, |s| !clock_file.exists() && s.progress("average") > before + 5)?)
+            Ok(s.until(timeout, |s| !clock_file.exists() && s.progress(StageName::Average) > before + 5)?)
         }
-        "malformed" => {
-            let before: BTreeMap<&str, serde_json::Value> =
-                ["refine", "average", "depth"].iter().map(|st| (*st, s.status(st))).collect();
+        FaultKind::Malformed => {
+            let before: BTreeMap<StageName, serde_json::Value> =
+                [StageName::Refine, StageName::Average, StageName::Depth]
+                    .into_iter()
+                    .map(|st| (st, s.status(st)))
+                    .collect();
             let (n_scan, n_image) = send_malformed(&s.sup)?;
             *bad_sent += n_scan + n_image;
-            let delta = |s: &Soak, st: &str, stream| {
-                header_rejects(&s.status(st), stream) - header_rejects(&before[st], stream)
+            let delta = |s: &Soak, st: StageName, stream| {
+                header_rejects(&s.status(st), stream) - header_rejects(&before[&st], stream)
             };
             let counted = |s: &Soak| -> u64 {
                 let by = |stream, n: u64| {
-                    subscribers(stream).iter().map(|st| delta(s, st, stream)).min().unwrap_or(0).min(n)
+                    subscribers(stream).iter().map(|st| delta(s, *st, stream)).min().unwrap_or(0).min(n)
                 };
                 by(Stream::Scan, n_scan) + by(Stream::Image, n_image)
             };
@@ -589,6 +586,5 @@ fn inject(
             *note = format!("{n_scan} scans + {n_image} images; counted {}", per.join(", "));
             Ok(ok)
         }
-        other => bail!("unknown fault {other}"),
     }
 }

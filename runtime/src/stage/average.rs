@@ -110,8 +110,8 @@ pub fn average(a: &AverageArgs) -> Result<()> {
         }
     })?;
     let mut solving = false;
-    let node = IpcNode::for_process(&a.common.prefix, "average", &a.common.rig)?;
-    let mut status = Status::new(&a.common, "average")?;
+    let node = IpcNode::for_process(&a.common.prefix, StageName::Average.as_str(), &a.common.rig)?;
+    let mut status = Status::new(&a.common, StageName::Average)?;
     let clouds = node.subscriber::<CloudHeader, PointXYZI>(Stream::Cloud, 0)?;
     let scans = node.subscriber::<ScanHeader, PointXYZI>(Stream::Scan, 0)?;
     let images = node.subscriber::<ImageHeader, u8>(Stream::Image, 0)?;

@@ -17,8 +17,8 @@ pub fn depth(a: &DepthStageArgs) -> Result<()> {
     let source = a.depth.open(a.seed, "the depth stage's camera stream")?;
     let simulated = matches!(source, dstcalib::depth::DepthSource::Simulated { .. });
     let mut stage = DepthStage::new(source);
-    let node = IpcNode::for_process(&a.common.prefix, "depth", &a.common.rig)?;
-    let mut status = Status::new(&a.common, "depth")?;
+    let node = IpcNode::for_process(&a.common.prefix, StageName::Depth.as_str(), &a.common.rig)?;
+    let mut status = Status::new(&a.common, StageName::Depth)?;
     let images = node.subscriber::<ImageHeader, u8>(Stream::Image, 0)?;
     let truths = if simulated { Some(node.subscriber::<DepthHeader, f32>(Stream::TruthDepth, 0)?) } else { None };
     let mut out: Option<dstcalib_ipc::SlicePublisher<DepthHeader, f32>> = None;

@@ -10,8 +10,8 @@ pub struct InferArgs {
 
 pub fn infer(a: &InferArgs) -> Result<()> {
     let mut stage = InferStage::new(CalibrateOptions::default().infer_config());
-    let node = IpcNode::for_process(&a.common.prefix, "infer", &a.common.rig)?;
-    let mut status = Status::new(&a.common, "infer")?;
+    let node = IpcNode::for_process(&a.common.prefix, StageName::Infer.as_str(), &a.common.rig)?;
+    let mut status = Status::new(&a.common, StageName::Infer)?;
     let metrics = node.subscriber::<DepthHeader, f32>(Stream::MetricDepth, 0)?;
     let mut out: Option<dstcalib_ipc::SlicePublisher<CloudHeader, PointXYZI>> = None;
     let mut queue: heapless::Deque<Slice<DepthHeader, f32>, PENDING_FRAMES> = heapless::Deque::new();

@@ -124,8 +124,8 @@ pub fn ingest(a: &IngestArgs) -> Result<()> {
     if n == 0 {
         bail!("{} has no frames", source.describe());
     }
-    let node = IpcNode::for_process(&a.common.prefix, "ingest", &a.common.rig)?;
-    let mut status = Status::new(&a.common, "ingest")?;
+    let node = IpcNode::for_process(&a.common.prefix, StageName::Ingest.as_str(), &a.common.rig)?;
+    let mut status = Status::new(&a.common, StageName::Ingest)?;
     let first = SensorFrame::load(source.as_ref(), 0)?;
     let (w, h) = (first.camera.width as usize, first.camera.height as usize);
     let max_points = (first.points.len() * 2).clamp(1, ipc_schemas::MAX_SCAN_POINTS);

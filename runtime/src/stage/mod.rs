@@ -6,6 +6,7 @@
 //! file per stage; this one holds what they share and the stages' command lines.
 
 use crate::args::DepthArgs;
+use crate::stage_name::StageName;
 use crate::status_file::{AgePercentiles, StatusFile};
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -127,7 +128,7 @@ struct Status {
 }
 
 impl Status {
-    fn new(common: &Common, name: &str) -> Result<Self> {
+    fn new(common: &Common, name: StageName) -> Result<Self> {
         let path = match &common.status_dir {
             Some(d) => {
                 std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
@@ -137,7 +138,7 @@ impl Status {
         };
         let now = Instant::now();
         let mut s = Self {
-            stats: StageStats { name: name.into(), ..Default::default() },
+            stats: StageStats { name: name.to_string(), ..Default::default() },
             last_seq: std::collections::HashMap::new(),
             path,
             last: now - Duration::from_secs(10),

@@ -16,8 +16,8 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
     let mut current = read_init(&a.init)?;
     let mut extrinsic_seq = 0u64;
     let mut stage = RefineStage::default();
-    let node = IpcNode::for_process(&a.common.prefix, "refine", &a.common.rig)?;
-    let mut status = Status::new(&a.common, "refine")?;
+    let node = IpcNode::for_process(&a.common.prefix, StageName::Refine.as_str(), &a.common.rig)?;
+    let mut status = Status::new(&a.common, StageName::Refine)?;
     let rels = node.subscriber::<DepthHeader, f32>(Stream::RelativeDepth, 0)?;
     let scans = node.subscriber::<ScanHeader, PointXYZI>(Stream::Scan, 0)?;
     let estimates = node.value_subscriber::<Extrinsic>(Stream::Extrinsic)?;

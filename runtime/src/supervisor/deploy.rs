@@ -1,13 +1,14 @@
 //! Deploy files (`deploy/*.toml`, format in deploy/README.md): parsing, checking, and the
 //! command line of each stage.
 
+use crate::stage_name::StageName;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// The stages in start order: every subscriber exists before the stage that feeds it.
-pub const STAGES: [&str; 5] = ["average", "infer", "refine", "depth", "ingest"];
+pub const STAGES: [StageName; 5] = StageName::START_ORDER;
 
 /// Flags the supervisor sets itself; a deploy file that sets them in `args` is refused.
 const SUPERVISOR_FLAGS: [&str; 7] =
@@ -124,8 +125,8 @@ impl Deploy {
 
     pub fn check(&self) -> Result<()> {
         for (name, s) in &self.stages {
-            if !STAGES.contains(&name.as_str()) {
-                bail!("[stages.{name}]: no such stage (stages: {})", STAGES.join(", "));
+            if StageName::parse(name).is_none() {
+                bail!("[stages.{name}]: no such stage (stages: {})", StageName::list());
             }
             if let Some(f) = s.args.iter().find(|a| SUPERVISOR_FLAGS.contains(&a.split('=').next().unwrap_or(""))) {
                 bail!("[stages.{name}] args: {f} is set by the supervisor (from [pipeline]); remove it");
@@ -149,7 +150,7 @@ impl Deploy {
                 bail!("[supervisor] {what} = {v}: must be a positive number of seconds");
             }
         }
-        if self.enabled("ingest") && self.pipeline.source.is_none() {
+        if self.enabled(StageName::Ingest) && self.pipeline.source.is_none() {
             bail!("[stages.ingest] is enabled but [pipeline] has no source: give a source or set enabled = false");
         }
         if self.pipeline.init.starts_with("reference") && self.pipeline.source.is_none() {
@@ -157,7 +158,7 @@ impl Deploy {
         }
         // Each stage's flags as the stage will parse them: a typo fails here, not in a
         // restart loop.
-        for name in STAGES.iter().filter(|n| self.enabled(n)) {
+        for name in STAGES.into_iter().filter(|n| self.enabled(*n)) {
             let mut argv = vec!["dstcalib".to_string(), name.to_string()];
             argv.extend(self.stage_args(name, Path::new("run"), Path::new("init.txt")));
             if let Err(e) = <crate::stage::StageLine as clap::Parser>::try_parse_from(&argv) {
@@ -177,31 +178,31 @@ impl Deploy {
     /// The command line of `stage` (after `dstcalib <stage>`): the flags the supervisor sets
     /// (prefix, rig, status dir under `run_dir`; source for ingest; `init` for refine and
     /// average; the report file for average), then the deploy's own `args`.
-    pub fn stage_args(&self, stage: &str, run_dir: &Path, init: &Path) -> Vec<String> {
+    pub fn stage_args(&self, stage: StageName, run_dir: &Path, init: &Path) -> Vec<String> {
         let p = &self.pipeline;
         let mut args = vec!["--prefix".into(), self.prefix(), "--rig".into(), p.rig.clone()];
         args.extend(["--status-dir".into(), run_dir.join("status").display().to_string()]);
         match stage {
-            "ingest" => {
+            StageName::Ingest => {
                 args.extend(["--source".into(), p.source.clone().unwrap_or_default()]);
                 if let Some(c) = &p.camera {
                     args.extend(["--camera".into(), c.clone()]);
                 }
             }
-            "refine" => args.extend(["--init".into(), init.display().to_string()]),
-            "average" => {
+            StageName::Refine => args.extend(["--init".into(), init.display().to_string()]),
+            StageName::Average => {
                 args.extend(["--init".into(), init.display().to_string()]);
                 args.extend(["--out".into(), run_dir.join("average-report.json").display().to_string()]);
                 args.extend(["--checkpoint".into(), run_dir.join(CHECKPOINT_FILE).display().to_string()]);
             }
-            _ => {}
+            StageName::Depth | StageName::Infer => {}
         }
-        args.extend(self.stages.get(stage).map(|s| s.args.clone()).unwrap_or_default());
+        args.extend(self.stages.get(stage.as_str()).map(|s| s.args.clone()).unwrap_or_default());
         args
     }
 
-    pub fn enabled(&self, stage: &str) -> bool {
-        self.stages.get(stage).is_none_or(|s| s.enabled)
+    pub fn enabled(&self, stage: StageName) -> bool {
+        self.stages.get(stage.as_str()).is_none_or(|s| s.enabled)
     }
 
     pub fn prefix(&self) -> String {

@@ -7,6 +7,7 @@ pub use deploy::{deploy_toml, Deploy, PipelineSection, StageSection, SupervisorS
 
 pub use crate::stage::extrinsic_se3;
 use crate::stage::read_init;
+use crate::stage_name::StageName;
 use anyhow::{bail, Context, Result};
 use dstcalib::extrinsic_file::parse_init;
 use dstcalib::geometry::Se3;
@@ -24,7 +25,7 @@ const STARTUP_GRACE: Duration = Duration::from_secs(120);
 
 /// One supervised stage process.
 pub struct Supervised {
-    name: &'static str,
+    name: StageName,
     cpus: Vec<usize>,
     heartbeat_timeout: Duration,
     child: Option<Child>,
@@ -43,16 +44,16 @@ pub struct Supervised {
 pub enum Event {
     /// A stage died or hung and was (or will be) restarted.
     Failed {
-        stage: &'static str,
+        stage: StageName,
         why: String,
     },
     Restarted {
-        stage: &'static str,
+        stage: StageName,
         restarts: u32,
     },
     /// The source reached the end of its recording (exit 0; not restarted).
     Finished {
-        stage: &'static str,
+        stage: StageName,
     },
     /// Shared memory of dead nodes removed.
     CleanedUp {
@@ -146,7 +147,7 @@ impl Supervisor {
             if !deploy.enabled(name) {
                 continue;
             }
-            let section = deploy.stages.get(name);
+            let section = deploy.stages.get(name.as_str());
             stages.push(Supervised {
                 name,
                 cpus: section.map(|s| s.cpus.clone()).unwrap_or_default(),
@@ -185,7 +186,7 @@ impl Supervisor {
         };
         for i in 0..s.stages.len() {
             s.spawn(i)?;
-            if s.stages[i].name != "ingest" {
+            if s.stages[i].name != StageName::Ingest {
                 // Subscribers first, so the first frames are not lost.
                 std::thread::sleep(Duration::from_millis(100));
             }
@@ -206,14 +207,14 @@ impl Supervisor {
             .open(&log_path)
             .with_context(|| format!("opening {}", log_path.display()))?;
         let mut cmd = Command::new(&self.exe);
-        cmd.arg(st.name).args(&args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
+        cmd.arg(st.name.as_str()).args(&args).stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
         // The stage stops (SIGTERM) when the supervisor dies, even by SIGKILL.
         crate::sys::bind_child_to_parent(&mut cmd, std::process::id(), st.cpus.clone());
         // Its own process group: a Ctrl-C in the terminal reaches the supervisor only, which
         // then stops the stages in order instead of racing them.
         cmd.process_group(0);
         let child = cmd.spawn().with_context(|| format!("starting the {} stage", st.name))?;
-        tracing::info!(stage = st.name, pid = child.id(), "started");
+        tracing::info!(stage = %st.name, pid = child.id(), "started");
         st.child = Some(child);
         st.started = Instant::now();
         st.due = None;
@@ -239,7 +240,7 @@ impl Supervisor {
             let Some(child) = st.child.as_mut() else { continue };
             let why = match child.try_wait() {
                 // A replay without --loop that reached its end: done, not failed.
-                Ok(Some(status)) if status.success() && st.name == "ingest" => {
+                Ok(Some(status)) if status.success() && st.name == StageName::Ingest => {
                     st.child = None;
                     events.push(Event::Finished { stage: st.name });
                     continue;
@@ -277,7 +278,7 @@ impl Supervisor {
             st.failures += 1;
             let log = self.status_dir.join(format!("{}.log", st.name));
             tracing::info!(
-                stage = st.name,
+                stage = %st.name,
                 "{why}; restarting in {:.1} s (log: {})",
                 st.backoff.as_secs_f64(),
                 log.display()
@@ -499,7 +500,7 @@ pub fn init_text(t: &Se3) -> String {
 }
 
 /// Age of a stage's heartbeat, if its status file is from this process (`pid`).
-fn heartbeat_age(dir: &Path, stage: &str, pid: u32) -> Option<Duration> {
+fn heartbeat_age(dir: &Path, stage: StageName, pid: u32) -> Option<Duration> {
     let file = crate::status_file::StatusFile::read(dir, stage)?;
     (file.pid == pid).then(|| file.heartbeat_age())
 }
@@ -508,7 +509,7 @@ fn heartbeat_age(dir: &Path, stage: &str, pid: u32) -> Option<Duration> {
 pub fn stage_stats(dir: &Path) -> serde_json::Value {
     let mut m = serde_json::Map::new();
     for s in STAGES.iter().rev() {
-        let v = std::fs::read_to_string(crate::status_file::StatusFile::path(dir, s))
+        let v = std::fs::read_to_string(crate::status_file::StatusFile::path(dir, *s))
             .ok()
             .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
             .unwrap_or(serde_json::Value::Null);
