@@ -15,6 +15,18 @@ use std::path::{Path, PathBuf};
 /// The metadata schema this runtime reads (`dstcalib.sb.schema`).
 pub const SB_SCHEMA: &str = "1";
 
+/// The ONNX metadata keys of an exported evaluation module: what `models/trainer` writes and
+/// [`EvalModule`] reads, from this one place.
+pub mod meta {
+    pub const META_SCHEMA: &str = "dstcalib.sb.schema";
+    pub const META_VIRTUAL_CAMERA: &str = "dstcalib.sb.virtual_camera";
+    pub const META_DIFFMAP: &str = "dstcalib.sb.diffmap";
+    pub const META_OUTPUT: &str = "dstcalib.sb.output";
+    pub const META_TRAINING: &str = "dstcalib.sb.training";
+    pub const META_DATASETS: &str = "dstcalib.sb.datasets";
+    pub const META_CAMERA_CLOUD: &str = "dstcalib.sb.camera_cloud";
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum SbError {
     #[error(transparent)]
@@ -82,7 +94,7 @@ impl EvalModule {
                 why: format!("no {k} metadata: not an evaluation module exported by dstcalib_trainer"),
             })
         };
-        let schema = get("dstcalib.sb.schema")?;
+        let schema = get(meta::META_SCHEMA)?;
         if schema != SB_SCHEMA {
             return Err(SbError::Metadata {
                 path: path.to_path_buf(),
@@ -93,26 +105,28 @@ impl EvalModule {
             serde_json::from_str(get(k)?)
                 .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("{k}: {e}") })
         };
-        let virtual_camera: PinholeCamera = serde_json::from_value(parse("dstcalib.sb.virtual_camera")?)
+        let virtual_camera: PinholeCamera = serde_json::from_value(parse(meta::META_VIRTUAL_CAMERA)?)
             .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("virtual camera: {e}") })?;
         virtual_camera
             .validate()
             .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("virtual camera: {e}") })?;
-        let diffmap: DiffMapConfig = serde_json::from_value(parse("dstcalib.sb.diffmap")?)
+        let diffmap: DiffMapConfig = serde_json::from_value(parse(meta::META_DIFFMAP)?)
             .map_err(|e| SbError::Metadata { path: path.to_path_buf(), why: format!("difference map: {e}") })?;
-        let camera_cloud = match meta.iter().find(|(k, _)| k == "dstcalib.sb.camera_cloud") {
+        let camera_cloud = match meta.iter().find(|(k, _)| k == meta::META_CAMERA_CLOUD) {
             None => crate::dataset::camera_cloud_config(crate::dataset::LEGACY_Q_STRIDE),
             Some((_, v)) => {
                 let c: crate::stages::InferConfig = serde_json::from_str(v).map_err(|e| SbError::Metadata {
                     path: path.to_path_buf(),
-                    why: format!("dstcalib.sb.camera_cloud: {e}"),
+                    why: format!("{}: {e}", meta::META_CAMERA_CLOUD),
                 })?;
                 if c.q_stride == 0 || c.q_stride > 64 || c.max_depth_m.is_nan() || c.max_depth_m <= 0.0 {
                     return Err(SbError::Metadata {
                         path: path.to_path_buf(),
                         why: format!(
-                            "dstcalib.sb.camera_cloud: stride {} / depth {} m out of range",
-                            c.q_stride, c.max_depth_m
+                            "{}: stride {} / depth {} m out of range",
+                            meta::META_CAMERA_CLOUD,
+                            c.q_stride,
+                            c.max_depth_m
                         ),
                     });
                 }
@@ -257,6 +271,55 @@ pub struct SbReport {
     /// The depth-free check frames of the window ([`crate::calibrate::check_frame_indices`]),
     /// built while the frames were loaded, for [`crate::calibrate::edge_check`].
     pub checks: Vec<crate::pose::CheckFrame>,
+}
+
+/// How a window is calibrated: the pose estimator alone (`pe`), the learned module on one
+/// frame (`sb`), on every frame with the top by self-consistency averaged (`sb-star`), or SB*
+/// and the estimator together (`pe-sb-star`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pathway {
+    Pe,
+    Sb,
+    SbStar,
+    PeSbStar,
+}
+
+impl Pathway {
+    pub const ALL: [Pathway; 4] = [Pathway::Pe, Pathway::Sb, Pathway::SbStar, Pathway::PeSbStar];
+
+    /// The name on the command line and in reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Pathway::Pe => "pe",
+            Pathway::Sb => "sb",
+            Pathway::SbStar => "sb-star",
+            Pathway::PeSbStar => "pe-sb-star",
+        }
+    }
+
+    /// The pathway called `name` among those a command `accepts`; the error lists them.
+    pub fn parse(name: &str, accepts: &[Pathway]) -> Result<Pathway, String> {
+        match accepts.iter().copied().find(|p| p.as_str() == name) {
+            Some(p) => Ok(p),
+            None => {
+                let names: Vec<&str> = accepts.iter().map(|p| p.as_str()).collect();
+                let (last, rest) = names.split_last().expect("a command accepts a pathway");
+                Err(format!("--pathway {name:?}: expected {} or {last}", rest.join(", ")))
+            }
+        }
+    }
+
+    /// Whether the pathway runs the learned module.
+    pub fn is_learned(self) -> bool {
+        self != Pathway::Pe
+    }
+}
+
+impl std::fmt::Display for Pathway {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.pad(self.as_str())
+    }
 }
 
 /// Which of SB's rounds per frame may move the translation; the others correct the rotation

@@ -6,6 +6,7 @@ use clap::Args;
 use dstcalib::calibrate::calibrate;
 use dstcalib::geometry::{undistort_image, Se3};
 use dstcalib::overlay::{draw_points, stack_vertically};
+use dstcalib::sb::Pathway;
 use dstcalib::sources::open_source;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -102,8 +103,10 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
         first.reference.as_ref().map(|r| r.camera_from_lidar),
         args.seed,
     )?;
-    let mut module = args.sb.module_for(&args.pathway, &["pe", "sb-star", "pe-sb-star"])?;
-    let sb_opts = args.sb.options(&args.pathway);
+    let pathway = Pathway::parse(&args.pathway, &[Pathway::Pe, Pathway::SbStar, Pathway::PeSbStar])
+        .map_err(anyhow::Error::msg)?;
+    let mut module = args.sb.module_for(pathway)?;
+    let sb_opts = args.sb.options(pathway);
     let mut depth = args.depth.open(args.seed, &args.source)?;
     let frames: Vec<usize> = (args.start..source.len().min(args.start + args.frames)).collect();
     let bar = ProgressBar::new(frames.len() as u64);
@@ -112,12 +115,12 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
             .expect("valid template"),
     );
     let opts = args.solve.options();
-    let (report, sb_star) = match (module.as_mut(), args.pathway.as_str()) {
+    let (report, sb_star) = match (module.as_mut(), pathway) {
         (None, _) => {
             bar.set_message("(then the pose estimator runs)");
             (calibrate(source.as_ref(), &frames, &init, &mut depth, &opts, |_| bar.inc(1))?, None)
         }
-        (Some(m), "pe-sb-star") => {
+        (Some(m), Pathway::PeSbStar) => {
             bar.set_message("(SB* first, then the pose estimator)");
             let r = dstcalib::sb::calibrate_pe_sb_star(
                 source.as_ref(),
@@ -140,7 +143,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     };
     bar.finish_and_clear();
     let mut json = serde_json::to_value(&report)?;
-    json["pathway"] = serde_json::json!(args.pathway);
+    json["pathway"] = serde_json::json!(pathway);
     crate::merge_fields(&mut json, dstcalib_runtime::args::SbArgs::report_fields(module.as_ref(), &sb_opts));
     if let Some(sb) = &sb_star {
         json["sb_star"] = sb_star_json(sb, first.reference.as_ref().map(|r| &r.camera_from_lidar));

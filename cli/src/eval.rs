@@ -7,6 +7,7 @@ use dstcalib::calibrate::calibrate;
 use dstcalib::geometry::{sample_perturbation, PerturbRange, Perturbation, Se3};
 use dstcalib::metrics::ExtrinsicError;
 use dstcalib::pose::Verdict;
+use dstcalib::sb::Pathway;
 use dstcalib::sources::{open_source, Frame, Source, SourceError};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
@@ -186,8 +187,9 @@ impl Source for VisibleOnly {
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
-    let mut module = args.sb.module_for(&args.pathway, &["pe", "sb", "sb-star", "pe-sb-star"])?;
-    let sb_opts = args.sb.options(&args.pathway);
+    let pathway = Pathway::parse(&args.pathway, &Pathway::ALL).map_err(anyhow::Error::msg)?;
+    let mut module = args.sb.module_for(pathway)?;
+    let sb_opts = args.sb.options(pathway);
     let virtual_draw = args.second_draw == "virtual-camera";
     if virtual_draw && !args.double {
         bail!("--second-draw virtual-camera places the second of two draws: add --double");
@@ -276,7 +278,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             m.set_virtual_from_camera(virtual_from_camera);
         }
         let init = delta * reference;
-        if let (Some(m), "pe-sb-star") = (module.as_mut(), args.pathway.as_str()) {
+        if let (Some(m), Pathway::PeSbStar) = (module.as_mut(), pathway) {
             let both = dstcalib::sb::calibrate_pe_sb_star(
                 source.as_ref(),
                 &frames,
@@ -310,7 +312,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         if let Some(m) = module.as_mut() {
             // The learned pathways have no independent check of their own: every result counts
             // as converged here, and the table shows what they would publish.
-            let window: Vec<usize> = if args.pathway == "sb" { vec![frames[k % frames.len()]] } else { frames.clone() };
+            let window: Vec<usize> =
+                if pathway == Pathway::Sb { vec![frames[k % frames.len()]] } else { frames.clone() };
             let r = dstcalib::sb::calibrate_sb(source.as_ref(), &window, &init, &mut depth, m, &sb_opts)?;
             seconds += r.seconds * frames.len() as f64 / window.len() as f64;
             inits.push(dstcalib::metrics::extrinsic_error(&init, &reference));
@@ -358,7 +361,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         .count();
     let mut report = json!({
         "trials": args.trials,
-        "pathway": args.pathway,
+        "pathway": pathway,
         "source": source.describe(),
         "init_range": format!(
             "{}[±{}°, ±{} m]{}",

@@ -2,6 +2,8 @@
 //! relative depth comes from, and how the learned module runs. They are clap structs because a
 //! deploy file's `args` are checked by the stage's own parser before anything starts.
 
+use dstcalib::sb::Pathway;
+
 /// Where a command's relative depth comes from (shared by dar-eval, calibrate, eval).
 #[derive(Debug, clap::Args)]
 pub struct DepthArgs {
@@ -65,17 +67,12 @@ pub struct SbArgs {
 }
 
 impl SbArgs {
-    /// The module, loaded when `pathway` is a learned one; `accepted` lists the command's
-    /// pathways for the refusal of an unknown one.
-    pub fn module_for(&self, pathway: &str, accepted: &[&str]) -> anyhow::Result<Option<dstcalib::sb::EvalModule>> {
-        if !accepted.contains(&pathway) {
-            let (last, rest) = accepted.split_last().expect("pathways");
-            anyhow::bail!("--pathway {pathway:?}: expected {} or {last}", rest.join(", "));
-        }
+    /// The module, loaded when `pathway` is a learned one.
+    pub fn module_for(&self, pathway: Pathway) -> anyhow::Result<Option<dstcalib::sb::EvalModule>> {
         if !(self.sb_keep > 0.0 && self.sb_keep <= 1.0) {
             anyhow::bail!("--sb-keep {}: expected a fraction in (0, 1]", self.sb_keep);
         }
-        if pathway == "pe" {
+        if !pathway.is_learned() {
             return Ok(None);
         }
         let name = self.sb_model.as_deref().map_or(dstcalib::shipped::SB_NAME.into(), |p| p.display().to_string());
@@ -117,12 +114,12 @@ impl SbArgs {
 
     /// How `pathway` runs the module: `--sb-passes` x `--sb-iterations` default to 6 x 1 for
     /// SB* ([`dstcalib::sb::SbOptions::default`]), 1 x 1 for SB on one frame, 1 x 3 for PE+SB*.
-    pub fn options(&self, pathway: &str) -> dstcalib::sb::SbOptions {
+    pub fn options(&self, pathway: Pathway) -> dstcalib::sb::SbOptions {
         let d = dstcalib::sb::SbOptions::default();
         let (passes, iterations) = match pathway {
-            "sb" => (1, 1),
-            "pe-sb-star" => (1, 3),
-            _ => (d.passes, d.iterations),
+            Pathway::Sb => (1, 1),
+            Pathway::PeSbStar => (1, 3),
+            Pathway::Pe | Pathway::SbStar => (d.passes, d.iterations),
         };
         let passes = self.sb_passes.map_or(passes, |p| p as usize);
         dstcalib::sb::SbOptions {

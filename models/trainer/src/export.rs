@@ -6,14 +6,11 @@ use crate::train::CheckpointState;
 use anyhow::{Context, Result};
 use std::path::Path;
 
-/// Metadata keys (`dstcalib.sb.*`) of an exported evaluation module.
-pub const META_SCHEMA: &str = "dstcalib.sb.schema";
-pub const META_VIRTUAL_CAMERA: &str = "dstcalib.sb.virtual_camera";
-pub const META_DIFFMAP: &str = "dstcalib.sb.diffmap";
-pub const META_OUTPUT: &str = "dstcalib.sb.output";
-pub const META_TRAINING: &str = "dstcalib.sb.training";
-pub const META_DATASETS: &str = "dstcalib.sb.datasets";
-pub const META_CAMERA_CLOUD: &str = "dstcalib.sb.camera_cloud";
+/// Metadata keys (`dstcalib.sb.*`) of an exported evaluation module: the runtime's, so that the
+/// two cannot drift.
+pub use dstcalib::sb::meta::{
+    META_CAMERA_CLOUD, META_DATASETS, META_DIFFMAP, META_OUTPUT, META_SCHEMA, META_TRAINING, META_VIRTUAL_CAMERA,
+};
 
 /// The ONNX bytes of `net` for a batch of one, with `state`'s metadata.
 pub fn onnx_bytes(net: &SbNet, state: &CheckpointState) -> Result<Vec<u8>> {
@@ -21,7 +18,7 @@ pub fn onnx_bytes(net: &SbNet, state: &CheckpointState) -> Result<Vec<u8>> {
     net.export(&mut g)?;
     let c = &net.config;
     let meta = vec![
-        (META_SCHEMA.to_string(), "1".to_string()),
+        (META_SCHEMA.to_string(), dstcalib::sb::SB_SCHEMA.to_string()),
         (META_VIRTUAL_CAMERA.to_string(), serde_json::to_string(&state.virtual_camera)?),
         (META_DIFFMAP.to_string(), serde_json::to_string(&state.config.diffmap)?),
         (
