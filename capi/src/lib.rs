@@ -50,8 +50,9 @@ fn guard(f: impl FnOnce() -> Result<c_int, (c_int, String)>) -> c_int {
     }
 }
 
-fn ipc_err(e: impl std::fmt::Display) -> (c_int, String) {
-    (DSTCALIB_E_IPC, e.to_string())
+/// The error for the C side: the operation and iceoryx2's cause, in one string.
+fn ipc_err(e: dstcalib_ipc::IpcError) -> (c_int, String) {
+    (DSTCALIB_E_IPC, e.chain())
 }
 
 unsafe fn str_arg<'a>(p: *const c_char, what: &str) -> Result<&'a str, (c_int, String)> {

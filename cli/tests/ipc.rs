@@ -38,7 +38,7 @@ fn a_mismatched_type_fails_at_service_open() {
     let _publisher = a.publisher::<ScanHeader, PointXYZI>(Stream::Scan, 1000).unwrap();
     let b = IpcNode::new(&p, "b", "rig").unwrap();
     let wrong = b.subscriber::<ImageHeader, PointXYZI>(Stream::Scan, 1000);
-    let msg = wrong.err().expect("opening with another header type must fail").to_string();
+    let msg = wrong.err().expect("opening with another header type must fail").chain();
     assert!(msg.contains("IncompatibleTypes"), "{msg}");
     drop((_publisher, a, b));
     dstcalib_ipc::cleanup_prefix(&p).unwrap();

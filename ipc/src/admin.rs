@@ -2,7 +2,7 @@
 //! pipelines left, the node and service listings (`dstcalib status`, the supervisor), and the
 //! permissions of the prefix's global segment.
 
-use crate::{config, err, IpcError};
+use crate::{cause, config, IpcError};
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 
@@ -23,7 +23,7 @@ pub fn cleanup_prefix(prefix: &str) -> Result<usize, IpcError> {
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| err("listing the nodes", e))?;
+    .map_err(|e| IpcError::List { what: "nodes", source: cause(e) })?;
     if alive > 0 {
         return Ok(0);
     }
@@ -101,7 +101,7 @@ fn list_nodes(prefix: &str, remove_dead: bool) -> Result<Vec<NodeInfo>, IpcError
         out.push(info);
         CallbackProgression::Continue
     })
-    .map_err(|e| err("listing the nodes", e))?;
+    .map_err(|e| IpcError::List { what: "nodes", source: cause(e) })?;
     Ok(out)
 }
 
@@ -124,7 +124,7 @@ pub fn services(prefix: &str) -> Result<Vec<String>, IpcError> {
         out.push(d.static_details.name().as_str().to_string());
         CallbackProgression::Continue
     })
-    .map_err(|e| err("listing the services", e))?;
+    .map_err(|e| IpcError::List { what: "services", source: cause(e) })?;
     out.sort();
     Ok(out)
 }

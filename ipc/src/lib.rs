@@ -18,26 +18,75 @@ mod admin;
 use admin::restrict_global_segment;
 pub use admin::{cleanup_prefix, files_of_prefix, nodes, remove_dead_nodes, services, NodeInfo};
 
-/// Why the iceoryx2 side failed, in words a user can act on.
+/// iceoryx2's own error, kept as the source of an [`IpcError`] (its type is recoverable with
+/// `downcast_ref`, e.g. `PublishSubscribeOpenOrCreateError`).
+pub type Cause = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Why the iceoryx2 side failed, one variant per operation, each with iceoryx2's error as its
+/// source. `to_string()` names the operation; [`IpcError::chain`] adds the causes.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcError {
-    #[error("iceoryx2: {what} failed: {detail}")]
-    Iceoryx { what: String, detail: String },
+    /// The prefix, a node name or a service name is not a valid iceoryx2 name.
+    #[error("{what} {name:?} is not a valid iceoryx2 name (letters, digits, _ and -)")]
+    Name { what: &'static str, name: String, source: Cause },
+    #[error("creating the iceoryx2 node {name:?}")]
+    Node { name: String, source: Cause },
+    /// A different schema version or dstcalib release on the other side gives
+    /// `IncompatibleTypes` here.
+    #[error("opening the {stream} service (a different schema version or dstcalib release on the other side gives IncompatibleTypes)")]
+    OpenService { stream: &'static str, source: Cause },
+    #[error("opening the event service of {stream}")]
+    OpenEvent { stream: &'static str, source: Cause },
+    /// Creating a publisher, subscriber, notifier or listener (`port`).
+    #[error("creating the {stream} {port}")]
+    CreatePort { stream: &'static str, port: &'static str, source: Cause },
+    #[error("loaning a {stream} sample")]
+    Loan { stream: &'static str, source: Cause },
+    #[error("{stream}: a sample of {len} elements exceeds the service's capacity of {capacity}")]
+    TooLarge { stream: &'static str, len: usize, capacity: usize },
+    #[error("sending {stream}")]
+    Send { stream: &'static str, source: Cause },
+    #[error("notifying the subscribers of {stream}")]
+    Notify { stream: &'static str, source: Cause },
+    #[error("receiving {stream}")]
+    Receive { stream: &'static str, source: Cause },
+    /// Listing the pipeline's nodes or services (`what`).
+    #[error("listing the {what}")]
+    List { what: &'static str, source: Cause },
     /// A publish whose fill wrote fewer elements than it loaned: refused, nothing sent.
     #[error("{stream}: the sample was loaned for {len} elements but {written} were written; not sent")]
     ShortFill { stream: &'static str, written: usize, len: usize },
 }
 
-pub(crate) fn err(what: impl Into<String>, e: impl Debug) -> IpcError {
-    IpcError::Iceoryx { what: what.into(), detail: format!("{e:?}") }
+impl IpcError {
+    /// The error with its causes, `operation: cause: ...` (for callers that print one string:
+    /// the C ABI, log lines).
+    pub fn chain(&self) -> String {
+        let mut out = self.to_string();
+        let mut cause = std::error::Error::source(self);
+        while let Some(c) = cause {
+            out.push_str(": ");
+            out.push_str(&c.to_string());
+            cause = c.source();
+        }
+        out
+    }
+}
+
+/// iceoryx2's error as a [`Cause`].
+pub(crate) fn cause(e: impl std::error::Error + Send + Sync + 'static) -> Cause {
+    Box::new(e)
 }
 
 /// The iceoryx2 config of one pipeline: a prefix isolates a pipeline (and each test) from
 /// every other user of shared memory on the machine. Never read from config files.
 pub fn config(prefix: &str) -> Result<Config, IpcError> {
     let mut config = Config::default();
-    config.global.prefix = FileName::new(prefix.as_bytes())
-        .map_err(|e| err(format!("prefix {prefix:?} (letters, digits, _ and -)"), e))?;
+    config.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| IpcError::Name {
+        what: "prefix",
+        name: prefix.into(),
+        source: cause(e),
+    })?;
     Ok(config)
 }
 
@@ -81,32 +130,42 @@ impl IpcNode {
     fn with_signals(prefix: &str, name: &str, rig: &str, mode: SignalHandlingMode) -> Result<Self, IpcError> {
         let config = config(prefix)?;
         let node = NodeBuilder::new()
-            .name(&NodeName::new(name).map_err(|e| err(format!("node name {name:?}"), e))?)
+            .name(&NodeName::new(name).map_err(|e| IpcError::Name {
+                what: "node name",
+                name: name.into(),
+                source: cause(e),
+            })?)
             .config(&config)
             .signal_handling_mode(mode)
             .create::<ipc::Service>()
-            .map_err(|e| err("creating the iceoryx2 node", e))?;
+            .map_err(|e| IpcError::Node { name: name.into(), source: cause(e) })?;
         restrict_global_segment(prefix);
         Ok(Self { node, rig: rig.to_string() })
     }
 
     fn service_name(&self, stream: Stream, suffix: &str) -> Result<ServiceName, IpcError> {
         let name = format!("{}{suffix}", ipc_schemas::service_name(&self.rig, stream));
-        ServiceName::new(&name).map_err(|e| err(format!("service name {name:?}"), e))
+        ServiceName::new(&name).map_err(|e| IpcError::Name {
+            what: "service name",
+            name: name.clone(),
+            source: cause(e),
+        })
     }
 
     fn notifier(&self, stream: Stream) -> Result<Notifier<ipc::Service>, IpcError> {
-        self.event(stream)?
-            .notifier_builder()
-            .create()
-            .map_err(|e| err(format!("creating the {} notifier", stream.name()), e))
+        self.event(stream)?.notifier_builder().create().map_err(|e| IpcError::CreatePort {
+            stream: stream.name(),
+            port: "notifier",
+            source: cause(e),
+        })
     }
 
     fn listener(&self, stream: Stream) -> Result<Listener<ipc::Service>, IpcError> {
-        self.event(stream)?
-            .listener_builder()
-            .create()
-            .map_err(|e| err(format!("creating the {} listener", stream.name()), e))
+        self.event(stream)?.listener_builder().create().map_err(|e| IpcError::CreatePort {
+            stream: stream.name(),
+            port: "listener",
+            source: cause(e),
+        })
     }
 
     fn event(
@@ -120,7 +179,7 @@ impl IpcNode {
             .max_listeners(8)
             .max_nodes(16)
             .open_or_create()
-            .map_err(|e| err(format!("opening the event service of {}", stream.name()), e))
+            .map_err(|e| IpcError::OpenEvent { stream: stream.name(), source: cause(e) })
     }
 
     fn pubsub<H, T>(
@@ -133,17 +192,12 @@ impl IpcNode {
         T: Debug + ZeroCopySend + Copy + 'static,
     {
         let q = stream.qos(max_slice_len);
-        with_qos(self.node.service_builder(&self.service_name(stream, "")?).publish_subscribe::<[T]>().user_header::<H>(), &q)
-            .open_or_create()
-            .map_err(|e| {
-                err(
-                    format!(
-                        "opening {} (a different schema version or dstcalib release on the other side gives IncompatibleTypes)",
-                        stream.name()
-                    ),
-                    e,
-                )
-            })
+        with_qos(
+            self.node.service_builder(&self.service_name(stream, "")?).publish_subscribe::<[T]>().user_header::<H>(),
+            &q,
+        )
+        .open_or_create()
+        .map_err(|e| IpcError::OpenService { stream: stream.name(), source: cause(e) })
     }
 
     /// A publisher of `stream` with payloads of up to `max_slice_len` elements.
@@ -160,7 +214,7 @@ impl IpcNode {
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(q.max_loaned)
             .create()
-            .map_err(|e| err(format!("creating the {} publisher", stream.name()), e))?;
+            .map_err(|e| IpcError::CreatePort { stream: stream.name(), port: "publisher", source: cause(e) })?;
         let notifier = self.notifier(stream)?;
         Ok(SlicePublisher { publisher, notifier, stream, max_slice_len })
     }
@@ -190,10 +244,11 @@ impl IpcNode {
         T: Debug + ZeroCopySend + Copy + 'static,
     {
         let service = self.pubsub::<H, T>(stream, max_slice_len)?;
-        let subscriber = service
-            .subscriber_builder()
-            .create()
-            .map_err(|e| err(format!("creating the {} subscriber", stream.name()), e))?;
+        let subscriber = service.subscriber_builder().create().map_err(|e| IpcError::CreatePort {
+            stream: stream.name(),
+            port: "subscriber",
+            source: cause(e),
+        })?;
         let listener = self.listener(stream)?;
         Ok(SliceSubscriber { subscriber, listener, stream })
     }
@@ -239,12 +294,11 @@ where
     /// [`SlicePublisher::send`] sends it.
     pub fn loan(&self, len: usize) -> Result<Loan<H, T>, IpcError> {
         if len > self.max_slice_len {
-            return Err(IpcError::Iceoryx {
-                what: format!("loaning a {} sample", self.stream.name()),
-                detail: format!("{len} elements exceed the service's capacity of {}", self.max_slice_len),
-            });
+            return Err(IpcError::TooLarge { stream: self.stream.name(), len, capacity: self.max_slice_len });
         }
-        self.publisher.loan_slice_uninit(len).map_err(|e| err(format!("loaning a {} sample", self.stream.name()), e))
+        self.publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| IpcError::Loan { stream: self.stream.name(), source: cause(e) })
     }
 
     /// Sends a loan whose header and every element the caller has written, and wakes the
@@ -255,8 +309,8 @@ where
     pub unsafe fn send(&self, sample: Loan<H, T>) -> Result<usize, IpcError> {
         // SAFETY: the caller's contract.
         let sample = unsafe { sample.assume_init() };
-        let reached = sample.send().map_err(|e| err(format!("sending {}", self.stream.name()), e))?;
-        self.notifier.notify().map_err(|e| err(format!("notifying {}", self.stream.name()), e))?;
+        let reached = sample.send().map_err(|e| IpcError::Send { stream: self.stream.name(), source: cause(e) })?;
+        self.notifier.notify().map_err(|e| IpcError::Notify { stream: self.stream.name(), source: cause(e) })?;
         Ok(reached)
     }
 
@@ -334,7 +388,7 @@ where
 {
     /// The next queued sample, if any.
     pub fn receive(&self) -> Result<Option<Sample<ipc::Service, [T], H>>, IpcError> {
-        self.subscriber.receive().map_err(|e| err(format!("receiving {}", self.stream.name()), e))
+        self.subscriber.receive().map_err(|e| IpcError::Receive { stream: self.stream.name(), source: cause(e) })
     }
 
     /// Empties the listener's wake-ups (after a WaitSet woke on it).
@@ -364,7 +418,7 @@ impl IpcNode {
         let q = stream.qos(1);
         with_qos(self.node.service_builder(&self.service_name(stream, "")?).publish_subscribe::<T>(), &q)
             .open_or_create()
-            .map_err(|e| err(format!("opening {}", stream.name()), e))
+            .map_err(|e| IpcError::OpenService { stream: stream.name(), source: cause(e) })
     }
 
     pub fn value_publisher<T: Debug + ZeroCopySend + Copy + 'static>(
@@ -377,7 +431,7 @@ impl IpcNode {
             .publisher_builder()
             .max_loaned_samples(q.max_loaned)
             .create()
-            .map_err(|e| err(format!("creating the {} publisher", stream.name()), e))?;
+            .map_err(|e| IpcError::CreatePort { stream: stream.name(), port: "publisher", source: cause(e) })?;
         let notifier = self.notifier(stream)?;
         Ok(ValuePublisher { publisher, notifier, stream })
     }
@@ -390,7 +444,7 @@ impl IpcNode {
             .value_service::<T>(stream)?
             .subscriber_builder()
             .create()
-            .map_err(|e| err(format!("creating the {} subscriber", stream.name()), e))?;
+            .map_err(|e| IpcError::CreatePort { stream: stream.name(), port: "subscriber", source: cause(e) })?;
         let listener = self.listener(stream)?;
         Ok(ValueSubscriber { subscriber, listener, stream })
     }
@@ -398,11 +452,13 @@ impl IpcNode {
 
 impl<T: Debug + ZeroCopySend + Copy + 'static> ValuePublisher<T> {
     pub fn publish(&self, value: T) -> Result<usize, IpcError> {
-        let sample =
-            self.publisher.loan_uninit().map_err(|e| err(format!("loaning a {} sample", self.stream.name()), e))?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| IpcError::Loan { stream: self.stream.name(), source: cause(e) })?;
         let sample = sample.write_payload(value);
-        let reached = sample.send().map_err(|e| err(format!("sending {}", self.stream.name()), e))?;
-        self.notifier.notify().map_err(|e| err(format!("notifying {}", self.stream.name()), e))?;
+        let reached = sample.send().map_err(|e| IpcError::Send { stream: self.stream.name(), source: cause(e) })?;
+        self.notifier.notify().map_err(|e| IpcError::Notify { stream: self.stream.name(), source: cause(e) })?;
         Ok(reached)
     }
 }
@@ -413,7 +469,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> ValueSubscriber<T> {
         let _ = self.listener.try_wait(|_| {});
         let mut latest = None;
         while let Some(s) =
-            self.subscriber.receive().map_err(|e| err(format!("receiving {}", self.stream.name()), e))?
+            self.subscriber.receive().map_err(|e| IpcError::Receive { stream: self.stream.name(), source: cause(e) })?
         {
             latest = Some(*s.payload());
         }
@@ -443,6 +499,11 @@ mod tests {
                 Err(IpcError::ShortFill { written: 3, len: 8, .. }) => {}
                 other => panic!("expected a short-fill error, got {other:?}"),
             }
+            // Too large for the service: refused before anything is loaned.
+            match publisher.publish(9, |_, _| {}) {
+                Err(IpcError::TooLarge { len: 9, capacity: 8, .. }) => {}
+                other => panic!("expected a too-large error, got {other:?}"),
+            }
             assert!(subscriber.receive().unwrap().is_none(), "a refused sample was sent");
             publisher
                 .publish(4, |h, out| {
@@ -458,5 +519,20 @@ mod tests {
         }
         cleanup_prefix(&prefix).unwrap();
         assert!(files_of_prefix(&prefix).is_empty(), "the test left shared memory behind");
+    }
+
+    /// iceoryx2's error stays the typed source of ours (a caller can downcast it), and the
+    /// chain a C caller or a log line gets names both the operation and iceoryx2's cause.
+    #[test]
+    fn an_iceoryx2_error_is_kept_as_the_typed_source() {
+        let e = IpcNode::new("bad prefix/", "n", "ut").err().expect("a prefix with a slash is refused");
+        let source = std::error::Error::source(&e).expect("iceoryx2's error as the source");
+        assert!(source.downcast_ref::<iceoryx2::prelude::SemanticStringError>().is_some(), "{source:?}");
+        let chain = e.chain();
+        assert!(
+            chain.starts_with("prefix \"bad prefix/\" is not a valid iceoryx2 name")
+                && chain.len() > e.to_string().len(),
+            "{chain}"
+        );
     }
 }

@@ -305,7 +305,7 @@ impl Supervisor {
                     events.push(Event::CleanedUp { nodes: dead.into_iter().map(|n| n.name).collect() })
                 }
                 Ok(_) => {}
-                Err(e) => tracing::warn!("{e}; trying again in 5 s"),
+                Err(e) => tracing::warn!("{}; trying again in 5 s", e.chain()),
             }
         }
         for i in 0..self.stages.len() {
@@ -344,7 +344,7 @@ impl Supervisor {
             Some((estimates, _)) => match estimates.latest() {
                 Ok(l) => l,
                 Err(e) => {
-                    tracing::warn!("{e}");
+                    tracing::warn!("{}", e.chain());
                     None
                 }
             },
