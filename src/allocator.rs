@@ -29,6 +29,7 @@ pub const TRIM_THRESHOLD_BYTES: i32 = 512 << 20;
 /// (glibc's 64 MiB heaps) is still given back whole once entirely free, so a worker thread
 /// whose frame holds more than ~64 MiB at once can still fault; each arena keeps its own peak.
 /// Says on stderr when glibc refuses a value.
+#[allow(unsafe_code)]
 pub fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {

@@ -6,6 +6,10 @@
 //! readers and models are its edges. No process, signal or shared memory lives here: that is
 //! the runtime (`runtime/`). ARCHITECTURE.md at the repository root has the code map.
 
+// No unsafe code in the method, but for two named functions that tune the process for it:
+// `allocator::keep_freed_memory` (mallopt) and `nn::clear_upper_vector_state` (vzeroupper).
+#![deny(unsafe_code)]
+
 pub mod allocator;
 pub mod calibrate;
 pub mod checkpoint;

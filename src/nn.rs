@@ -191,6 +191,7 @@ pub fn deterministic_input(len: usize) -> Vec<f32> {
 /// ~4x slower until a `vzeroupper`: measured with `examples/dar_timing --with-model`, the
 /// map application went from 1.3 ms to 5.3 ms per KITTI frame and the least-squares fit
 /// from 0.04 to 0.14 ms. Clearing the state after each inference restores the speed.
+#[allow(unsafe_code)]
 pub fn clear_upper_vector_state() {
     #[cfg(target_arch = "x86_64")]
     {
