@@ -41,7 +41,7 @@ fn main() -> anyhow::Result<()> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let init = sample_perturbation(&mut rng, range).apply(&reference);
         let depth = DepthSource::simulated("simulated:good", depth_seed).map_err(anyhow::Error::msg)?;
-        let run = run_threads(source.as_ref(), &order, &init, depth, &opts, &cfg, |_| {})?;
+        let run = run_threads(source.as_ref(), &order, &init, depth, &opts, &cfg, None, |_| {})?;
         let e0 = dstcalib::metrics::extrinsic_error(&init, &reference);
         let first = run.reports.iter().position(|r| r.verdict == Verdict::Converged);
         let last = run.reports.iter().rev().find(|r| r.verdict == Verdict::Converged);

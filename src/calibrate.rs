@@ -90,6 +90,8 @@ impl CalibrateOptions {
             check_against: self.check_against,
             given_translation: self.given_translation,
             candidates: self.candidates,
+            pathway: crate::sb::Pathway::Pe,
+            sb: crate::sb::SbOptions::default(),
         }
     }
 }
@@ -175,7 +177,7 @@ pub fn refine_and_infer(
         .ok_or_else(none)?;
     times[0] = t.elapsed();
     let t = std::time::Instant::now();
-    let cloud = infer.process(InferInput::of(&metric, &f.camera))?.ok_or_else(none);
+    let cloud = infer.process(InferInput::of(&metric, &f.camera, &f.points, *current))?.ok_or_else(none);
     times[1] = t.elapsed();
     cloud
 }
@@ -196,6 +198,7 @@ impl SensorFrame {
             points: &self.points,
             image: rgb_view(&self.image),
             camera: &self.camera,
+            learned: c.learned.as_ref().map(|l| l.as_ref().copied().map_err(String::as_str)),
         }
     }
 }
@@ -368,85 +371,6 @@ fn coarse_search(
         search,
         seconds: t.elapsed().as_secs_f64(),
     }))
-}
-
-/// SB*'s spread below which `calibrate --pathway sb-star` publishes its result.
-pub const SB_STAR_MAX_SPREAD: (f64, f64) = (0.5, 0.05);
-
-/// The report of `--pathway sb-star`: SB*'s average, published when its kept estimates agree
-/// and it raises the depth-free edge-alignment score over the initial guess (`edges`: the
-/// score at the initial guess and at SB*'s result).
-pub fn sb_star_report(
-    source: &str,
-    depth: &crate::depth::DepthSource,
-    first: &crate::sources::Frame,
-    init: &Se3,
-    sb: &crate::sb::SbReport,
-    edges: (f64, f64),
-) -> crate::calibrate::CalibrationReport {
-    use crate::pose::Verdict;
-    let spread = sb.averaged.as_ref().map(|a| a.spread).unwrap_or_default();
-    let (max_r, max_t) = SB_STAR_MAX_SPREAD;
-    let (verdict, reason) = if sb.per_frame.len() < 2 {
-        (Verdict::NotEnoughFrames, "one frame: SB* needs several to average and to measure their agreement".to_string())
-    } else if spread.max_rotation_deg() > max_r || spread.max_translation_m() > max_t {
-        (
-            Verdict::SpreadTooLarge,
-            format!(
-                "the kept SB estimates disagree: spread {:.2}° / {:.3} m, above {max_r}° / {max_t} m",
-                spread.max_rotation_deg(),
-                spread.max_translation_m()
-            ),
-        )
-    } else if edges.1.partial_cmp(&edges.0) != Some(std::cmp::Ordering::Greater) {
-        (
-            Verdict::FailedIndependentCheck,
-            format!(
-                "SB*'s result does not raise the edge-alignment score over the initial guess ({:.4} -> {:.4})",
-                edges.0, edges.1
-            ),
-        )
-    } else {
-        (
-            Verdict::Converged,
-            format!(
-                "{} of {} SB estimates kept, spread {:.2}° / {:.3} m; edge score {:.4} -> {:.4}",
-                sb.averaged.as_ref().map_or(0, |a| a.kept.len()),
-                sb.per_frame.len(),
-                spread.max_rotation_deg(),
-                spread.max_translation_m(),
-                edges.0,
-                edges.1
-            ),
-        )
-    };
-    let reference = first.reference.as_ref().map(|r| r.camera_from_lidar);
-    crate::calibrate::CalibrationReport {
-        source: source.to_string(),
-        depth: depth.id(),
-        camera_from_lidar: (&sb.estimate).into(),
-        lidar_from_camera: (&sb.estimate.inverse()).into(),
-        initial_camera_from_lidar: init.into(),
-        verdict,
-        reason,
-        spread,
-        frames_used: sb.per_frame.len(),
-        frames_skipped: sb.skipped,
-        depth_quality_abs_rel: f64::NAN,
-        edge_score_initial: edges.0,
-        edge_score_final: edges.1,
-        check_gain: edges.1 - edges.0,
-        mi_initial: f64::NAN,
-        mi_final: f64::NAN,
-        pe_loss_initial: f64::NAN,
-        pe_loss_final: f64::NAN,
-        error_vs_reference: reference.map(|r| crate::metrics::extrinsic_error(&sb.estimate, &r)),
-        initial_error_vs_reference: reference.map(|r| crate::metrics::extrinsic_error(init, &r)),
-        seconds: sb.seconds,
-        translation_updated: true,
-        coarse_search: None,
-        final_se3: sb.estimate,
-    }
 }
 
 #[cfg(test)]

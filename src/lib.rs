@@ -20,6 +20,7 @@ pub mod depth;
 pub mod diffmap;
 pub mod extrinsic_file;
 pub mod geometry;
+pub mod learned;
 pub mod metrics;
 pub mod nn;
 pub mod overlay;

@@ -33,6 +33,14 @@ pub struct PipelineConfig {
     pub lockstep: bool,
 }
 
+/// The learned path of a threaded run: the module the infer stage runs on every frame at the
+/// current estimate, and how the average stage solves its windows with it.
+pub struct LearnedPath {
+    pub module: crate::sb::EvalModule,
+    pub pathway: crate::sb::Pathway,
+    pub sb: crate::sb::SbOptions,
+}
+
 /// How long a lockstep ingest waits for a frame to come through before it goes on.
 const LOCKSTEP_WAIT: std::time::Duration = std::time::Duration::from_secs(120);
 
@@ -46,8 +54,9 @@ pub struct PipelineRun {
     pub stages: Vec<StageStats>,
 }
 
-/// Runs the pipeline over `frames` of `source` from `init`; `on_report` sees each window's
-/// result as it is published.
+/// Runs the pipeline over `frames` of `source` from `init`, with the learned path when given;
+/// `on_report` sees each window's result as it is published.
+#[allow(clippy::too_many_arguments)]
 pub fn run_threads(
     source: &dyn Source,
     frames: &[usize],
@@ -55,6 +64,7 @@ pub fn run_threads(
     depth: DepthSource,
     opts: &CalibrateOptions,
     cfg: &PipelineConfig,
+    learned: Option<LearnedPath>,
     mut on_report: impl FnMut(&CalibrationReport) + Send,
 ) -> anyhow::Result<PipelineRun> {
     let reference = frames.iter().find_map(|&i| source.frame(i).ok().and_then(|f| f.reference));
@@ -70,12 +80,26 @@ pub fn run_threads(
     let depth_id = depth.id();
     let mut depth_stage = DepthStage::new(depth);
     let mut refine = RefineStage::new(DarConfig::default());
-    let mut infer = InferStage::new(opts.infer_config());
-    let window = opts.window_config(cfg.window_frames);
-    let window = if cfg.streaming { window.streaming() } else { window };
+    let mut window = opts.window_config(cfg.window_frames);
+    if cfg.streaming {
+        window = window.streaming();
+    }
+    let mut module_name = None;
+    let mut infer = match learned {
+        Some(l) => {
+            (window.pathway, window.sb) = (l.pathway, l.sb);
+            module_name = Some(l.module.path.display().to_string());
+            InferStage::with_module(opts.infer_config(), l.module, &l.sb)
+        }
+        None => InferStage::new(opts.infer_config()),
+    };
     let mut avg = AverageStage::new(window, *init, source.describe(), depth_id);
+    avg.module = module_name;
     avg.reference = reference.map(|r| r.camera_from_lidar);
     let feedback = current.clone();
+    // Where the learned module evaluates frames (`learned_evaluation_point`).
+    let evaluate_at = Arc::new(Mutex::new(*init));
+    let at_infer = evaluate_at.clone();
     // Lockstep: the average stage acknowledges every frame it has handled.
     let (ack_tx, ack_rx) = crossbeam_channel::bounded::<()>(frames.len().max(1));
     let lockstep = cfg.lockstep;
@@ -130,7 +154,7 @@ pub fn run_threads(
                 &mut infer,
                 &mut infer_in,
                 &mut to_average,
-                |(f, metric)| InferInput::of(metric, &f.camera),
+                |(f, metric)| InferInput::of(metric, &f.camera, &f.points, *at_infer.lock().expect("extrinsic lock")),
                 |(f, _), cloud| (f, cloud),
             )
         });
@@ -145,6 +169,8 @@ pub fn run_threads(
                     if published.has_estimate() {
                         *feedback.lock().expect("extrinsic lock") = published.estimate;
                     }
+                    *evaluate_at.lock().expect("extrinsic lock") =
+                        crate::stages::learned_evaluation_point(&report, &published);
                     (report, published)
                 },
                 || {

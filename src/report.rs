@@ -63,8 +63,45 @@ pub struct CalibrationReport {
     /// The coarse rotation search (`--coarse`), when it ran.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub coarse_search: Option<CoarseSearchReport>,
+    /// The learned path of a stream window (a learned module loaded in the infer stage).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub learned: Option<LearnedReport>,
     #[serde(skip)]
     pub final_se3: Se3,
+}
+
+/// A stream window's two paths: the learned module's (SB*, the average of its per-frame
+/// estimates) and the geometric one (the pose estimator, with L_eva' pulling towards SB* on
+/// `pe-sb-star`), how far apart they are, and which one the window published.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnedReport {
+    /// The window's pathway (`pe`, `sb-star` or `pe-sb-star`).
+    pub pathway: crate::sb::Pathway,
+    /// The learned module's file (or `shipped:...`).
+    pub module: String,
+    /// Frames of the window with a learned estimate, and frames the module refused (and the
+    /// last reason).
+    pub frames_estimated: usize,
+    pub frames_refused: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_refusal: Option<String>,
+    /// The module's median time per frame (rendering, network, self-consistency score), ms.
+    pub sb_ms_per_frame: f64,
+    /// SB*'s estimate and the spread of its kept estimates (None: fewer than two estimates).
+    pub sb_star: Option<TransformOut>,
+    pub sb_star_spread: Spread,
+    pub sb_star_kept: usize,
+    pub sb_star_error_vs_reference: Option<crate::metrics::ExtrinsicError>,
+    /// The geometric path's estimate (None on `sb-star`).
+    pub geometric: Option<TransformOut>,
+    /// |SB* - geometric| per axis, and what the window allowed (from the two spreads).
+    pub disagreement: Option<Spread>,
+    pub allowed: Option<Spread>,
+    /// Which path's estimate the window's result is (`pe-sb-star`, `pe`, `sb-star`), and why.
+    pub published: String,
+    pub why: String,
+    #[serde(skip)]
+    pub sb_star_se3: Option<Se3>,
 }
 
 /// What the report says of the coarse search.

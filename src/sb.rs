@@ -7,7 +7,7 @@
 use crate::diffmap::{difference_map, DiffMapConfig};
 use crate::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
 use crate::nn::{onnx_metadata, onnx_metadata_bytes, Network, NetworkError};
-use crate::pose::{average, supervised_score, Averaged, FrameEstimate, Weighting};
+use crate::pose::supervised_score;
 use ipc_schemas::PointXYZI;
 use nalgebra::Vector3;
 use std::path::{Path, PathBuf};
@@ -44,7 +44,7 @@ pub struct EvalModule {
     pub diffmap: DiffMapConfig,
     /// How Q is built for this module (`dstcalib.sb.camera_cloud`; models exported before the
     /// key existed were trained on a stride-2 Q).
-    pub camera_cloud: crate::stages::InferConfig,
+    pub camera_cloud: crate::geometry::CameraCloudConfig,
     /// Where the virtual camera sits relative to the real one (METHOD §4's T_cam; identity in
     /// deployment). Evaluations move it to test the paper's double-sided protocol, where the
     /// initial extrinsic and the virtual camera are both perturbed (`eval --second-draw`); set
@@ -115,7 +115,7 @@ impl EvalModule {
         let camera_cloud = match meta.iter().find(|(k, _)| k == meta::META_CAMERA_CLOUD) {
             None => crate::dataset::camera_cloud_config(crate::dataset::LEGACY_Q_STRIDE),
             Some((_, v)) => {
-                let c: crate::stages::InferConfig = serde_json::from_str(v).map_err(|e| SbError::Metadata {
+                let c: crate::geometry::CameraCloudConfig = serde_json::from_str(v).map_err(|e| SbError::Metadata {
                     path: path.to_path_buf(),
                     why: format!("{}: {e}", meta::META_CAMERA_CLOUD),
                 })?;
@@ -147,6 +147,36 @@ impl EvalModule {
             refiner: None,
             net,
         })
+    }
+
+    /// Whether this module can evaluate frames of the real camera `cam`: its virtual camera
+    /// (at the real one's pose) must see nothing the real camera does not, or part of its
+    /// camera depth projection is empty where training always had depth. Err says what to do.
+    pub fn fits_camera(&self, cam: &PinholeCamera) -> Result<(), String> {
+        // The normalised image-plane extent [x0, x1] x [y0, y1] of a camera.
+        let extent = |c: &PinholeCamera| {
+            let (w, h) = (f64::from(c.width), f64::from(c.height));
+            [-c.cx / c.fx, (w - c.cx) / c.fx, -c.cy / c.fy, (h - c.cy) / c.fy]
+        };
+        let (v, r) = (extent(&self.virtual_camera), extent(cam));
+        // 2 % of the virtual camera's extent: a rounding of the principal point is no reason.
+        let slack = 0.02 * (v[1] - v[0]).max(v[3] - v[2]);
+        let inside = v[0] >= r[0] - slack && v[1] <= r[1] + slack && v[2] >= r[2] - slack && v[3] <= r[3] + slack;
+        if inside {
+            return Ok(());
+        }
+        let deg = |a: f64, b: f64| (b.atan() - a.atan()).to_degrees();
+        Err(format!(
+            "the learned module {} renders a virtual camera of {:.1}° x {:.1}°, which sees beyond this camera's {:.1}° x {:.1}° ({}x{}, fx {:.1}): train or export a module for this camera (models/README.md), or run the pose estimator alone (--pathway pe)",
+            self.path.display(),
+            deg(v[0], v[1]),
+            deg(v[2], v[3]),
+            deg(r[0], r[1]),
+            deg(r[2], r[3]),
+            cam.width,
+            cam.height,
+            cam.fx
+        ))
     }
 
     /// This module for SB's first round and `fine` for the rounds after it (and for SB*'s
@@ -254,23 +284,6 @@ impl EvalModule {
         let again = self.for_round(1).correction(points, q, estimate)? * *estimate;
         Ok(supervised_score(estimate, &again))
     }
-}
-
-/// What SB or SB* found over a window.
-pub struct SbReport {
-    pub estimate: Se3,
-    /// Each frame's SB estimate and its self-consistency score.
-    pub per_frame: Vec<FrameEstimate>,
-    /// The averaged estimates' indices and per-axis spread (SB*), or None for one frame.
-    pub averaged: Option<Averaged>,
-    /// Frames the front stages could not prepare (no camera depth).
-    pub skipped: usize,
-    pub seconds: f64,
-    /// The recording's reference extrinsic, where it has one (from the first frame).
-    pub reference: Option<Se3>,
-    /// The depth-free check frames of the window ([`crate::calibrate::check_frame_indices`]),
-    /// built while the frames were loaded, for [`crate::calibrate::edge_check`].
-    pub checks: Vec<crate::pose::CheckFrame>,
 }
 
 /// How a window is calibrated: the pose estimator alone (`pe`), the learned module on one
@@ -393,159 +406,72 @@ impl Default for SbOptions {
     }
 }
 
-/// SB over `frames` of `source` from `init`: each frame's camera depth refined at `init` (the
-/// front stages, as in the pipeline), then the module per frame with `sb.iterations` rounds.
-/// With one frame the result is that frame's (SB); with more, the top `sb.keep_fraction` by
-/// self-consistency averaged (SB*). With `sb.passes` > 1 the window is run again from each
-/// pass's result (the report is the last pass's, its time all of them).
-pub fn calibrate_sb(
-    source: &dyn crate::sources::Source,
-    frames: &[usize],
-    init: &Se3,
-    depth: &mut crate::depth::DepthSource,
-    module: &mut EvalModule,
-    sb: &SbOptions,
-) -> anyhow::Result<SbReport> {
-    let mut report = sb_pass(source, frames, init, depth, module, sb, 0)?;
-    for pass in 1..sb.passes {
-        let next = sb_pass(source, frames, &report.estimate, depth, module, sb, pass)?;
-        report = SbReport { seconds: report.seconds + next.seconds, ..next };
-    }
-    Ok(report)
-}
+/// SB*'s spread below which its result is published (`calibrate --pathway sb-star`, the
+/// stream's `sb-star`).
+pub const SB_STAR_MAX_SPREAD: (f64, f64) = (0.5, 0.05);
 
-/// Pass `pass` (0-based) of [`calibrate_sb`], from `init`.
-fn sb_pass(
-    source: &dyn crate::sources::Source,
-    frames: &[usize],
-    init: &Se3,
-    depth: &mut crate::depth::DepthSource,
-    module: &mut EvalModule,
-    sb: &SbOptions,
-    pass: usize,
-) -> anyhow::Result<SbReport> {
-    use crate::calibrate::{check_frame_indices, front_stages, SensorFrame};
-    use crate::stages::{DepthStage, InferStage, RefineStage};
-    let (iterations, keep_fraction) = (sb.iterations, sb.keep_fraction);
-    let start = std::time::Instant::now();
-    let check_at = check_frame_indices(frames);
-    let (mut checks, mut reference) = (Vec::new(), None);
-    let mut depth = DepthStage::new(depth);
-    let mut refine = RefineStage::new(crate::dar::DarConfig::default());
-    let mut infer = InferStage::new(module.camera_cloud);
-    let (mut per_frame, mut skipped) = (Vec::new(), 0);
-    for &i in frames {
-        let f = SensorFrame::load(source, i)?;
-        reference = reference.or(f.reference);
-        if check_at.contains(&i) {
-            checks.push(crate::pose::CheckFrame::new(&f.points, &f.image, &f.camera));
-        }
-        let q = match front_stages(&f, init, &mut depth, &mut refine, &mut infer).map(|c| c.cloud) {
-            Ok(Ok(q)) if !q.is_empty() => q,
-            Ok(Ok(_)) => {
-                tracing::warn!(frame = i, "no camera depth cloud: frame left out");
-                skipped += 1;
-                continue;
-            }
-            Ok(Err(why)) => {
-                tracing::warn!(frame = i, "{why}: frame left out");
-                skipped += 1;
-                continue;
-            }
-            Err(e) => {
-                tracing::warn!(frame = i, "{e}: frame left out");
-                skipped += 1;
-                continue;
-            }
-        };
-        let t = module.estimate(&f.points, &q, init, iterations, sb.translation, pass)?;
-        let score = if frames.len() > 1 { module.self_consistency(&f.points, &q, &t)? } else { 1.0 };
-        per_frame.push(FrameEstimate { camera_from_lidar: t, score });
-    }
-    if per_frame.is_empty() {
-        anyhow::bail!("no frame of the window had camera depth: nothing to evaluate");
-    }
-    let averaged = (per_frame.len() > 1).then(|| average(&per_frame, keep_fraction, Weighting::Score)).flatten();
-    let estimate = averaged.as_ref().map_or(per_frame[0].camera_from_lidar, |a| a.camera_from_lidar);
-    Ok(SbReport { estimate, per_frame, averaged, skipped, seconds: start.elapsed().as_secs_f64(), reference, checks })
-}
-
-/// What PE+SB* found: SB* over the window, then the pose estimator started at SB*'s result
-/// with L_eva' pulling towards it (METHOD §7), with the estimator's checks and verdict.
-pub struct PeSbStarReport {
-    pub sb_star: SbReport,
-    pub calibration: crate::calibrate::CalibrationReport,
-}
-
-/// PE+SB* over `frames` from `init`. `opts` are the pose estimator's; its `eva_prior` is set
-/// here from SB*'s result and `sb.prior_weight`.
-#[allow(clippy::too_many_arguments)]
-pub fn calibrate_pe_sb_star(
-    source: &dyn crate::sources::Source,
-    frames: &[usize],
-    init: &Se3,
-    depth: &mut crate::depth::DepthSource,
-    module: &mut EvalModule,
-    sb: &SbOptions,
-    opts: &crate::calibrate::CalibrateOptions,
-    progress: impl FnMut(usize),
-) -> anyhow::Result<PeSbStarReport> {
-    // SB is trained within [±5°, ±0.5 m] of the truth. With `pe_first` the pose estimator runs
-    // first (after the coarse search, when asked) and SB* starts at its result; otherwise, for
-    // large errors, SB* starts at the coarse search's rotation.
-    let first_opts = crate::calibrate::CalibrateOptions {
-        candidates: crate::stages::TranslationCandidates { mi_rank: true, ..opts.candidates },
-        ..*opts
-    };
-    let first = if sb.pe_first {
-        Some(crate::calibrate::calibrate(source, frames, init, depth, &first_opts, |_| {})?)
+/// SB*'s verdict over a window of `estimates` per-frame SB estimates, `kept` of them averaged
+/// with `spread`: published when they agree and SB*'s result raises the depth-free
+/// edge-alignment score over the window's start (`edges`: the score there and at SB*'s result).
+pub fn sb_star_verdict(
+    estimates: usize,
+    kept: usize,
+    spread: &crate::pose::Spread,
+    edges: (f64, f64),
+) -> (crate::pose::Verdict, String) {
+    use crate::pose::Verdict;
+    let (max_r, max_t) = SB_STAR_MAX_SPREAD;
+    if estimates < 2 {
+        (Verdict::NotEnoughFrames, "one frame: SB* needs several to average and to measure their agreement".to_string())
+    } else if spread.max_rotation_deg() > max_r || spread.max_translation_m() > max_t {
+        (
+            Verdict::SpreadTooLarge,
+            format!(
+                "the kept SB estimates disagree: spread {:.2}° / {:.3} m, above {max_r}° / {max_t} m",
+                spread.max_rotation_deg(),
+                spread.max_translation_m()
+            ),
+        )
+    } else if edges.1.partial_cmp(&edges.0) != Some(std::cmp::Ordering::Greater) {
+        (
+            Verdict::FailedIndependentCheck,
+            format!(
+                "SB*'s result does not raise the edge-alignment score over the initial guess ({:.4} -> {:.4})",
+                edges.0, edges.1
+            ),
+        )
     } else {
-        None
-    };
-    let start = match &first {
-        Some(pe) => Some(pe.final_se3),
-        None if opts.coarse_search => crate::calibrate::coarse_rotation(source, frames, init)?,
-        None => None,
-    };
-    let sb_star = calibrate_sb(source, frames, start.as_ref().unwrap_or(init), depth, module, sb)?;
-    // The second estimator window starts at SB*'s estimate, and L_eva' pulls towards it (from
-    // the first window's translation instead, kitti-right came out 0.344° / 0.161 m against
-    // 0.281° / 0.139 m; models/EXPERIMENTS.md).
-    let anchor = sb_star.estimate;
-    let mut o = *opts;
-    // SB* replaced the coarse rotation search; its 6-DoF MI translation search stays (SB*'s
-    // translation is the start's, models/EXPERIMENTS.md "Session 22").
-    o.mi_translation = opts.coarse_search || opts.mi_translation;
-    o.coarse_search = false;
-    o.polish = sb.polish;
-    // With `pe_first` the window's check holds the result to where the first window started
-    // (the coarse search's rotation, or the user's guess), not to the anchor: that sits near
-    // the first window's polished result, an optimum of the edge score itself, which a better
-    // result cannot beat (`WindowConfig::check_against`).
-    o.check_against = first.as_ref().map(|pe| pe.coarse_search.as_ref().map_or(*init, |c| c.found_se3));
-    // The second window's vote holds its translations, SB*'s among them, to the first
-    // window's, which goes out when none wins: published unchecked, SB*'s made two real-KITTI
-    // results 0.6-5.7 cm worse than the user's.
-    o.given_translation = first.as_ref().map(|pe| pe.final_se3.translation());
-    if o.given_translation.is_some() {
-        o.candidates = crate::stages::TranslationCandidates::held_to_given();
+        (
+            Verdict::Converged,
+            format!(
+                "{kept} of {estimates} SB estimates kept, spread {:.2}° / {:.3} m; edge score {:.4} -> {:.4}",
+                spread.max_rotation_deg(),
+                spread.max_translation_m(),
+                edges.0,
+                edges.1
+            ),
+        )
     }
-    o.pe.eva_prior = Some(crate::pose::EvaPrior {
-        target: anchor,
-        weight: sb.prior_weight,
-        translation_weight: sb.prior_weight * sb.prior_translation,
-    });
-    let mut calibration = crate::calibrate::calibrate(source, frames, &anchor, depth, &o, progress)?;
-    if first.as_ref().is_some_and(|pe| pe.translation_updated) && !calibration.translation_updated {
-        // The camera centre did move from the user's: in the first window.
-        calibration.translation_updated = true;
-        calibration
-            .reason
-            .push_str("; the translation is the first pose-estimator window's, which its edge vote supported");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Catches a module run on a camera that cannot fill its virtual camera (its difference map
+    /// would be empty at the edges where training always had depth), and a check so strict that
+    /// the cameras it was trained for are refused.
+    #[test]
+    fn a_module_fits_only_cameras_that_see_all_of_its_virtual_camera() {
+        let m = EvalModule::shipped().unwrap();
+        // KITTI's rectified camera (81° x 29°) holds the 46° x 24° virtual camera.
+        assert_eq!(m.fits_camera(&PinholeCamera::new(1242, 375, 721.5, 721.5, 609.6, 172.9)), Ok(()));
+        // The virtual camera itself fits.
+        assert_eq!(m.fits_camera(&m.virtual_camera.clone()), Ok(()));
+        // A telephoto camera (30° across) does not, and the message says what to do.
+        let e = m.fits_camera(&PinholeCamera::new(1242, 375, 2300.0, 2300.0, 621.0, 187.5)).unwrap_err();
+        assert!(e.contains("sees beyond") && e.contains("--pathway pe") && e.contains("shipped:"), "{e}");
+        // So does one whose principal point puts the view off to one side.
+        assert!(m.fits_camera(&PinholeCamera::new(1242, 375, 721.5, 721.5, 100.0, 172.9)).is_err());
     }
-    // The window started at the anchor, which the coarse search or SB* may have sent the
-    // wrong way: the result must beat the user's guess (SB* is reported beside it).
-    let init_score = crate::pose::edge_score(&sb_star.checks, init).unwrap_or(f64::NAN);
-    crate::calibrate::hold_to_initial_guess(&mut calibration, &sb_star.checks, init, init_score, sb_star.reference);
-    Ok(PeSbStarReport { sb_star, calibration })
 }

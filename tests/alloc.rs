@@ -108,7 +108,8 @@ fn refine_and_infer(
 ) -> (FrameCloud, usize, usize) {
     let input = RefineInput { seq: f.seq, points: &f.points, camera: &f.camera, relative, camera_from_lidar: at };
     let (metric, n_refine) = allocations(|| refine.process(input).unwrap().unwrap());
-    let (cloud, n_infer) = allocations(|| infer.process(InferInput::of(&metric, &f.camera)).unwrap().unwrap());
+    let (cloud, n_infer) =
+        allocations(|| infer.process(InferInput::of(&metric, &f.camera, &f.points, at)).unwrap().unwrap());
     (cloud, n_refine, n_infer)
 }
 

@@ -34,7 +34,7 @@ fn threaded_pipeline_matches_sequential_calibrate_exactly() {
         lockstep: false,
     };
     let depth = DepthSource::simulated("simulated:good", 7).unwrap();
-    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| {}).unwrap();
+    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, None, |_| {}).unwrap();
     assert_eq!(run.reports.len(), 1);
     let thr = &run.reports[0];
     assert_eq!(
@@ -67,7 +67,7 @@ fn each_window_starts_from_the_fed_back_estimate() {
         PipelineConfig { window_frames: 4, policy: Policy::Lossless, capacity: 2, streaming: false, lockstep: false };
     let depth = DepthSource::simulated("simulated:ideal", 1).unwrap();
     let mut seen = 0;
-    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| seen += 1).unwrap();
+    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, None, |_| seen += 1).unwrap();
     assert_eq!((run.reports.len(), seen), (2, 2));
     let (a, b) = (&run.reports[0], &run.reports[1]);
     let a_init = a.initial_camera_from_lidar.matrix;
@@ -89,7 +89,7 @@ fn the_stream_calibrates_a_translation_20_cm_off() {
     let cfg =
         PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true, lockstep: false };
     let depth = DepthSource::simulated("simulated:good", 1).unwrap();
-    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, |_| {}).unwrap();
+    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, None, |_| {}).unwrap();
     let before = dstcalib::metrics::extrinsic_error(&init, &reference);
     let lines: Vec<String> = run
         .reports
@@ -365,4 +365,60 @@ fn a_blank_wall_is_refused() {
     assert_ne!(r.verdict, dstcalib::pose::Verdict::Converged, "a blank wall gave a 'converged' result: {}", r.reason);
     assert_eq!(r.verdict, dstcalib::pose::Verdict::DegenerateScene, "{}", r.reason);
     assert!(r.reason.contains("nothing to verify"), "{}", r.reason);
+}
+
+/// The learned path on threads (`pe-sb-star`): the module's estimate reaches every frame's
+/// window, each window reports both paths and publishes PE+SB*'s, and no window is published
+/// as converged while worse than the start. Bugs caught: a learned estimate lost between infer
+/// and average (frames_estimated short of the window), a window solved by the estimator alone
+/// while saying pe-sb-star, a converged window worse than where the stream began.
+#[test]
+fn the_learned_stream_holds_both_paths_and_never_publishes_worse() {
+    let source = open_source("synth:kitti-left,seed=2", None).unwrap();
+    let (reference, init) = perturbed_reference(source.as_ref());
+    let frames: Vec<usize> = (0..60).collect();
+    let opts = CalibrateOptions::default();
+    let cfg =
+        PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true, lockstep: false };
+    let depth = DepthSource::simulated("simulated:good", 1).unwrap();
+    let sb = dstcalib::sb::SbOptions {
+        iterations: std::env::var("IT").map_or(1, |v| v.parse().unwrap()),
+        ..Default::default()
+    };
+    let learned = dstcalib::pipeline::LearnedPath {
+        module: dstcalib::sb::EvalModule::shipped().unwrap(),
+        pathway: dstcalib::sb::Pathway::PeSbStar,
+        sb,
+    };
+    let run = run_threads(source.as_ref(), &frames, &init, depth, &opts, &cfg, Some(learned), |_| {}).unwrap();
+    let before = dstcalib::metrics::extrinsic_error(&init, &reference);
+    assert_eq!(run.reports.len(), 6);
+    for (k, r) in run.reports.iter().enumerate() {
+        let l = r.learned.as_ref().unwrap_or_else(|| panic!("window {k} has no learned report"));
+        assert_eq!((l.frames_estimated, l.frames_refused), (10, 0), "window {k}: {l:?}");
+        assert!(["pe", "pe-sb-star"].contains(&l.published.as_str()), "window {k}: {}", l.why);
+        assert!(l.sb_star.is_some() && l.disagreement.is_some() && l.allowed.is_some(), "window {k}: {l:?}");
+        assert!(l.sb_ms_per_frame > 0.0, "window {k}: {l:?}");
+        let e = r.error_vs_reference.unwrap();
+        let sbe = l.sb_star_error_vs_reference.unwrap();
+        eprintln!(
+            "window {k}: {:?} {:.3}° {:.3} m (SB* {:.3}° {:.3} m) {}; {}",
+            r.verdict, e.e_r_deg, e.e_t_m, sbe.e_r_deg, sbe.e_t_m, l.published, l.why
+        );
+        if r.verdict == dstcalib::pose::Verdict::Converged {
+            assert!(
+                e.e_r_deg <= before.e_r_deg && e.e_t_m <= before.e_t_m,
+                "window {k} converged but worse than the start ({:.3}° / {:.3} m): {:.3}° / {:.3} m",
+                before.e_r_deg,
+                before.e_t_m,
+                e.e_r_deg,
+                e.e_t_m
+            );
+        }
+    }
+    let last = run.published.last().unwrap();
+    let e = dstcalib::metrics::extrinsic_error(&last.estimate, &reference);
+    assert!(e.e_r_deg < 0.5, "published {:.3}° from {:.3}°", e.e_r_deg, before.e_r_deg);
+    let infer = &run.stages[3];
+    assert_eq!((infer.received, infer.failed), (60, 0), "{infer:?}");
 }

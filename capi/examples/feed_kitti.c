@@ -55,6 +55,8 @@ int main(int argc, char **argv) {
     if (dstcalib_scan_publisher_create(node, 200000, &scans) != DSTCALIB_OK) return fail("scan publisher");
     if (dstcalib_image_publisher_create(node, 3 * 1242 * 375, &images) != DSTCALIB_OK) return fail("image publisher");
     if (dstcalib_extrinsic_subscriber_create(node, &estimates) != DSTCALIB_OK) return fail("extrinsic subscriber");
+    dstcalib_paths_subscriber *paths;
+    if (dstcalib_paths_subscriber_create(node, &paths) != DSTCALIB_OK) return fail("paths subscriber");
 
     char path[4096];
     int sent = 0;
@@ -123,6 +125,31 @@ int main(int argc, char **argv) {
     printf("translation_m %.6f %.6f %.6f\n", e.translation_m[0], e.translation_m[1], e.translation_m[2]);
     printf("spread_rotation_deg %.4f %.4f %.4f\n", e.spread_rotation_deg[0], e.spread_rotation_deg[1], e.spread_rotation_deg[2]);
     printf("reason %s\n", reason);
+
+    /* The learned path of the same window, when the pipeline runs a module (calib/paths). */
+    dstcalib_path_estimates pe;
+    int have_paths = 0;
+    for (int k = 0; k < 20 && !have_paths; k++) {
+        int r = dstcalib_paths_latest(paths, &pe);
+        if (r < 0) return fail("paths");
+        have_paths = r == DSTCALIB_OK && pe.schema_version == DSTCALIB_SCHEMA_VERSION && pe.seq >= e.seq;
+        if (!have_paths && dstcalib_wait_ms(node, 100) == DSTCALIB_TERMINATE) break;
+    }
+    if (have_paths && pe.sb_star_valid) {
+        memcpy(reason, pe.reason, DSTCALIB_REASON_BYTES);
+        printf("learned window %llu frames %u refused %u sb_ms %.2f published %s agreement %u\n",
+               (unsigned long long)pe.seq, pe.frames_estimated, pe.frames_refused, pe.sb_ms_per_frame,
+               pe.published == DSTCALIB_PATH_PE_SB_STAR ? "pe-sb-star" : pe.published == DSTCALIB_PATH_SB_STAR ? "sb-star" : "pe",
+               pe.agreement);
+        printf("learned_quaternion_wxyz %.9f %.9f %.9f %.9f\n", pe.sb_star_quaternion_wxyz[0], pe.sb_star_quaternion_wxyz[1],
+               pe.sb_star_quaternion_wxyz[2], pe.sb_star_quaternion_wxyz[3]);
+        printf("learned_translation_m %.6f %.6f %.6f\n", pe.sb_star_translation_m[0], pe.sb_star_translation_m[1],
+               pe.sb_star_translation_m[2]);
+        printf("learned_reason %s\n", reason);
+    } else {
+        printf("learned none\n");
+    }
+    dstcalib_paths_subscriber_destroy(paths);
 
     dstcalib_extrinsic_subscriber_destroy(estimates);
     dstcalib_image_publisher_destroy(images);

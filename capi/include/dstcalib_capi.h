@@ -39,6 +39,7 @@ typedef struct DstcalibNode dstcalib_node;
 typedef struct DstcalibScanPublisher dstcalib_scan_publisher;
 typedef struct DstcalibImagePublisher dstcalib_image_publisher;
 typedef struct DstcalibExtrinsicSubscriber dstcalib_extrinsic_subscriber;
+typedef struct DstcalibPathsSubscriber dstcalib_paths_subscriber;
 
 const char *dstcalib_last_error(void);
 uint32_t dstcalib_schema_version(void);
@@ -62,6 +63,12 @@ void dstcalib_image_publisher_destroy(dstcalib_image_publisher *p);
 int dstcalib_extrinsic_subscriber_create(const dstcalib_node *node, dstcalib_extrinsic_subscriber **out);
 int dstcalib_extrinsic_latest(const dstcalib_extrinsic_subscriber *s, dstcalib_extrinsic *out);
 void dstcalib_extrinsic_subscriber_destroy(dstcalib_extrinsic_subscriber *s);
+
+/* calib/paths (with a learned module in the pipeline): each window's SB* and geometric
+ * estimates, their disagreement and which one was published. DSTCALIB_NO_DATA: none newer. */
+int dstcalib_paths_subscriber_create(const dstcalib_node *node, dstcalib_paths_subscriber **out);
+int dstcalib_paths_latest(const dstcalib_paths_subscriber *s, dstcalib_path_estimates *out);
+void dstcalib_paths_subscriber_destroy(dstcalib_paths_subscriber *s);
 
 #ifdef __cplusplus
 }

@@ -317,6 +317,68 @@ pub unsafe extern "C" fn dstcalib_extrinsic_subscriber_destroy(sub: *mut Dstcali
     }
 }
 
+pub struct DstcalibPathsSubscriber(ValueSubscriber<ipc_schemas::PathEstimates>);
+
+/// Subscribes to `calib/paths`: per window, the learned path's (SB*) and the geometric path's
+/// estimates, their disagreement and which one was published (only when the pipeline runs a
+/// learned module; the latest is delivered on connect).
+///
+/// # Safety
+/// `node` is a live node; `out` points to writable storage.
+#[no_mangle]
+pub unsafe extern "C" fn dstcalib_paths_subscriber_create(
+    node: *const DstcalibNode,
+    out: *mut *mut DstcalibPathsSubscriber,
+) -> c_int {
+    guard(|| {
+        out_arg(out, "out")?;
+        // SAFETY: the caller's contract.
+        let node = unsafe { node.as_ref() }.ok_or((DSTCALIB_E_ARG, "node is NULL".to_string()))?;
+        let sub = node.0.value_subscriber::<ipc_schemas::PathEstimates>(Stream::Paths).map_err(ipc_err)?;
+        // SAFETY: `out` is non-NULL and writable.
+        unsafe { *out = Box::into_raw(Box::new(DstcalibPathsSubscriber(sub))) };
+        Ok(DSTCALIB_OK)
+    })
+}
+
+/// Copies the newest window's path estimates into `*out`: `DSTCALIB_OK` when there is one
+/// newer than the last call, `DSTCALIB_NO_DATA` when not. Check `out->sb_star_valid` before
+/// using the SB* fields.
+///
+/// # Safety
+/// `sub` is live; `out` points to writable storage for one `dstcalib_path_estimates`.
+#[no_mangle]
+pub unsafe extern "C" fn dstcalib_paths_latest(
+    sub: *const DstcalibPathsSubscriber,
+    out: *mut ipc_schemas::PathEstimates,
+) -> c_int {
+    guard(|| {
+        out_arg(out, "out")?;
+        // SAFETY: the caller's contract.
+        let sub = unsafe { sub.as_ref() }.ok_or((DSTCALIB_E_ARG, "subscriber is NULL".to_string()))?;
+        match sub.0.latest().map_err(ipc_err)? {
+            Some(e) => {
+                // SAFETY: `out` is non-NULL and writable.
+                unsafe { out.write(e) };
+                Ok(DSTCALIB_OK)
+            }
+            None => Ok(DSTCALIB_NO_DATA),
+        }
+    })
+}
+
+/// Closes the subscriber (NULL is ignored).
+///
+/// # Safety
+/// `sub` came from the create call and is not used afterwards.
+#[no_mangle]
+pub unsafe extern "C" fn dstcalib_paths_subscriber_destroy(sub: *mut DstcalibPathsSubscriber) {
+    if !sub.is_null() {
+        // SAFETY: a pointer from Box::into_raw, destroyed once.
+        drop(unsafe { Box::from_raw(sub) });
+    }
+}
+
 /// The schema version this library speaks (compare with DSTCALIB_SCHEMA_VERSION of the
 /// header you compiled against).
 #[no_mangle]

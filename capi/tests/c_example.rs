@@ -155,7 +155,10 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
     }
     std::thread::sleep(Duration::from_millis(500));
 
+    // The library it was linked with (its rpath), not whatever an older build left in the
+    // directories cargo puts on LD_LIBRARY_PATH, which outranks the rpath.
     let o = Command::new(&exe)
+        .env_remove("LD_LIBRARY_PATH")
         .arg(&prefix)
         .arg("c-front")
         .arg(&frames)
@@ -181,10 +184,15 @@ fn c_example_feeds_kitti_into_the_pipeline_and_reads_the_calibration_back() {
     assert_eq!(o.status.code(), Some(0), "{log}");
     assert!(stdout.contains(&format!("sent {n} frames")), "{log}");
     assert!(stdout.contains("window 1 "), "{log}");
+    // The deploy's default pathway runs the learned module: the C side reads its window
+    // estimate from calib/paths (a unit quaternion, every frame of the window estimated).
+    assert!(stdout.contains("learned window 1 frames 10 "), "{log}");
     let line = |key: &str| -> Vec<f64> {
         let l = stdout.lines().find(|l| l.starts_with(key)).unwrap_or_else(|| panic!("{key}: {log}"));
         l.split_whitespace().skip(1).map(|v| v.parse().unwrap()).collect()
     };
+    let lq = line("learned_quaternion_wxyz");
+    assert!((lq.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-6, "{log}");
     let q = line("quaternion_wxyz");
     let t = line("translation_m");
     assert!((q.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-6, "{log}");

@@ -51,7 +51,7 @@ pub struct CalibrateArgs {
 }
 
 /// SB*'s block of result.json: the average, its spread, and each frame's estimate and score.
-fn sb_star_json(sb: &dstcalib::sb::SbReport, reference: Option<&Se3>) -> serde_json::Value {
+fn sb_star_json(sb: &dstcalib::learned::SbReport, reference: Option<&Se3>) -> serde_json::Value {
     let err = |t: &Se3| reference.map(|r| dstcalib::metrics::extrinsic_error(t, r));
     serde_json::json!({
         "camera_from_lidar": dstcalib::calibrate::TransformOut::from(&sb.estimate),
@@ -122,7 +122,7 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
         }
         (Some(m), Pathway::PeSbStar) => {
             bar.set_message("(SB* first, then the pose estimator)");
-            let r = dstcalib::sb::calibrate_pe_sb_star(
+            let r = dstcalib::learned::calibrate_pe_sb_star(
                 source.as_ref(),
                 &frames,
                 &init,
@@ -136,9 +136,9 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
         }
         (Some(m), _) => {
             bar.set_message("(SB on each frame)");
-            let sb = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &init, &mut depth, m, &sb_opts)?;
+            let sb = dstcalib::learned::calibrate_sb(source.as_ref(), &frames, &init, &mut depth, m, &sb_opts)?;
             let edges = dstcalib::calibrate::edge_check(&sb.checks, &init, &sb.estimate);
-            (dstcalib::calibrate::sb_star_report(&args.source, &depth, &first, &init, &sb, edges), Some(sb))
+            (dstcalib::learned::sb_star_report(&args.source, &depth, &first, &init, &sb, edges), Some(sb))
         }
     };
     bar.finish_and_clear();

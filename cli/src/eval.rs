@@ -279,7 +279,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         }
         let init = delta * reference;
         if let (Some(m), Pathway::PeSbStar) = (module.as_mut(), pathway) {
-            let both = dstcalib::sb::calibrate_pe_sb_star(
+            let both = dstcalib::learned::calibrate_pe_sb_star(
                 source.as_ref(),
                 &frames,
                 &init,
@@ -314,7 +314,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             // as converged here, and the table shows what they would publish.
             let window: Vec<usize> =
                 if pathway == Pathway::Sb { vec![frames[k % frames.len()]] } else { frames.clone() };
-            let r = dstcalib::sb::calibrate_sb(source.as_ref(), &window, &init, &mut depth, m, &sb_opts)?;
+            let r = dstcalib::learned::calibrate_sb(source.as_ref(), &window, &init, &mut depth, m, &sb_opts)?;
             seconds += r.seconds * frames.len() as f64 / window.len() as f64;
             inits.push(dstcalib::metrics::extrinsic_error(&init, &reference));
             finals.push(dstcalib::metrics::extrinsic_error(&r.estimate, &reference));

@@ -62,7 +62,7 @@ fn threads_and_processes_publish_the_same_windows_in_lockstep() {
         streaming: true,
         lockstep: true,
     };
-    let threads = run_threads(source.as_ref(), &frames, &init, depth, &CalibrateOptions::default(), &cfg, |_| {})
+    let threads = run_threads(source.as_ref(), &frames, &init, depth, &CalibrateOptions::default(), &cfg, None, |_| {})
         .unwrap()
         .published;
     assert_eq!(threads.len(), frames.len() / WINDOW, "the threads solved {} windows", threads.len());
@@ -86,6 +86,8 @@ fn threads_and_processes_publish_the_same_windows_in_lockstep() {
             camera: None,
             init: INIT.into(),
             seed: SEED,
+            pathway: "pe".into(),
+            sb_model: "shipped".into(),
         },
         supervisor: SupervisorSection { resume: false, ..Default::default() },
         stages,

@@ -131,6 +131,62 @@ typedef struct dstcalib_extrinsic {
     uint8_t reason[DSTCALIB_REASON_BYTES];
 } dstcalib_extrinsic;
 
+/* "learned/frame": "dstcalib/LearnedHeader/v1", empty payload; published by the infer stage
+ * when a learned module is loaded: the module's estimate for frame `seq` (camera_from_lidar). */
+typedef struct dstcalib_learned_header {
+    uint32_t schema_version;
+    uint32_t status; /* DSTCALIB_STATUS_OK, or UNUSABLE with the reason */
+    uint64_t seq;
+    int64_t stamp_ns;
+    uint64_t extrinsic_seq; /* the calib/extrinsic seq it was evaluated at (0: initial guess) */
+    double at_quaternion_wxyz[4]; /* where the module rendered the LiDAR */
+    double at_translation_m[3];
+    double quaternion_wxyz[4]; /* the module's estimate T* = dT * T_at */
+    double translation_m[3];
+    double score; /* self-consistency in (0, 1] */
+    double inference_ms;
+    uint8_t reason[DSTCALIB_REASON_BYTES];
+} dstcalib_learned_header;
+
+/* dstcalib_path_estimates.pathway / .published */
+#define DSTCALIB_PATH_PE 0u
+#define DSTCALIB_PATH_SB_STAR 1u
+#define DSTCALIB_PATH_PE_SB_STAR 2u
+/* dstcalib_path_estimates.agreement */
+#define DSTCALIB_PATHS_NOT_COMPARED 0u
+#define DSTCALIB_PATHS_AGREE 1u
+#define DSTCALIB_PATHS_DISAGREE 2u
+
+/* "calib/paths": payload "dstcalib/PathEstimates/v1" (fixed size, no slice), one per window
+ * beside calib/extrinsic (same seq) when a learned module runs: each path's estimate, their
+ * disagreement, and which one the window's result is. */
+typedef struct dstcalib_path_estimates {
+    uint32_t schema_version;
+    uint32_t pathway;
+    uint64_t seq;
+    int64_t stamp_ns;
+    uint32_t published;
+    uint32_t agreement;
+    uint32_t sb_star_valid;
+    uint32_t geometric_valid;
+    double sb_star_quaternion_wxyz[4];
+    double sb_star_translation_m[3];
+    double sb_star_spread_rotation_deg[3];
+    double sb_star_spread_translation_m[3];
+    double geometric_quaternion_wxyz[4];
+    double geometric_translation_m[3];
+    double geometric_spread_rotation_deg[3];
+    double geometric_spread_translation_m[3];
+    double disagreement_rotation_deg[3];
+    double disagreement_translation_m[3];
+    double evaluate_at_quaternion_wxyz[4]; /* where infer evaluates the next frames */
+    double evaluate_at_translation_m[3];
+    uint32_t frames_estimated;
+    uint32_t frames_refused;
+    double sb_ms_per_frame;
+    uint8_t reason[DSTCALIB_REASON_BYTES];
+} dstcalib_path_estimates;
+
 #ifdef __cplusplus
 }
 #endif

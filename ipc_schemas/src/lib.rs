@@ -264,6 +264,151 @@ impl Default for Extrinsic {
     }
 }
 
+/// `learned/frame` (the header of a sample with an empty payload): the learned evaluation
+/// module's estimate for one frame, made by the infer stage beside the frame's camera depth
+/// cloud (same `seq`) for the average stage's SB* and PE+SB*. Published only when a module is
+/// loaded.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("dstcalib/LearnedHeader/v1")]
+pub struct LearnedHeader {
+    pub schema_version: u32,
+    /// [`STATUS_OK`], or [`STATUS_UNUSABLE`] with the reason (the module refused the frame).
+    pub status: u32,
+    pub seq: u64,
+    pub stamp_ns: i64,
+    /// The `calib/extrinsic` seq the frame was evaluated at (0: the initial guess).
+    pub extrinsic_seq: u64,
+    /// camera_from_lidar the module rendered the LiDAR at (w, x, y, z; metres).
+    pub at_quaternion_wxyz: [f64; 4],
+    pub at_translation_m: [f64; 3],
+    /// The module's estimate T* = ΔT * T_at (camera_from_lidar).
+    pub quaternion_wxyz: [f64; 4],
+    pub translation_m: [f64; 3],
+    /// Self-consistency score in (0, 1]: 1 when the module asks for no further correction at T*.
+    pub score: f64,
+    /// The module's time on the frame (rendering, network, score), milliseconds.
+    pub inference_ms: f64,
+    pub reason: [u8; REASON_BYTES],
+}
+
+impl Default for LearnedHeader {
+    fn default() -> Self {
+        Self {
+            schema_version: SCHEMA_VERSION,
+            status: STATUS_OK,
+            seq: 0,
+            stamp_ns: 0,
+            extrinsic_seq: 0,
+            at_quaternion_wxyz: [1.0, 0.0, 0.0, 0.0],
+            at_translation_m: [0.0; 3],
+            quaternion_wxyz: [1.0, 0.0, 0.0, 0.0],
+            translation_m: [0.0; 3],
+            score: 0.0,
+            inference_ms: 0.0,
+            reason: [0; REASON_BYTES],
+        }
+    }
+}
+
+/// [`PathEstimates::pathway`] and [`PathEstimates::published`]: the pose estimator alone ...
+pub const PATH_PE: u32 = 0;
+/// ... SB*, the average of the learned module's per-frame estimates ...
+pub const PATH_SB_STAR: u32 = 1;
+/// ... the pose estimator with L_eva' pulling towards SB*.
+pub const PATH_PE_SB_STAR: u32 = 2;
+/// [`PathEstimates::agreement`]: the paths were not compared (no SB* in the window) ...
+pub const PATHS_NOT_COMPARED: u32 = 0;
+/// ... their rotations agree within their spreads ...
+pub const PATHS_AGREE: u32 = 1;
+/// ... they do not (the window is not published as converged).
+pub const PATHS_DISAGREE: u32 = 2;
+
+/// The name of a path code, as dstcalib's JSON spells it.
+pub fn path_text(path: u32) -> &'static str {
+    match path {
+        PATH_PE => "pe",
+        PATH_SB_STAR => "sb-star",
+        PATH_PE_SB_STAR => "pe-sb-star",
+        _ => "unknown path",
+    }
+}
+
+/// `calib/paths` (fixed size, no slice): one per window, beside `calib/extrinsic` (same `seq`):
+/// what each path of the window found, how far apart they are, and which one the window's
+/// result is. Published only when a learned module runs upstream.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("dstcalib/PathEstimates/v1")]
+pub struct PathEstimates {
+    pub schema_version: u32,
+    /// The deploy's pathway ([`PATH_PE`], [`PATH_SB_STAR`], [`PATH_PE_SB_STAR`]).
+    pub pathway: u32,
+    /// The window (`calib/extrinsic`'s seq).
+    pub seq: u64,
+    pub stamp_ns: i64,
+    /// Which path the window's result is.
+    pub published: u32,
+    /// [`PATHS_NOT_COMPARED`], [`PATHS_AGREE`] or [`PATHS_DISAGREE`].
+    pub agreement: u32,
+    /// 1 when the SB* fields hold an estimate (two or more learned frames), else 0.
+    pub sb_star_valid: u32,
+    /// 1 when the geometric fields hold an estimate, else 0.
+    pub geometric_valid: u32,
+    pub sb_star_quaternion_wxyz: [f64; 4],
+    pub sb_star_translation_m: [f64; 3],
+    /// Spread of SB*'s kept estimates: rotation about x, y, z (degrees), translation (m).
+    pub sb_star_spread_rotation_deg: [f64; 3],
+    pub sb_star_spread_translation_m: [f64; 3],
+    pub geometric_quaternion_wxyz: [f64; 4],
+    pub geometric_translation_m: [f64; 3],
+    pub geometric_spread_rotation_deg: [f64; 3],
+    pub geometric_spread_translation_m: [f64; 3],
+    /// |SB* - geometric|: rotation about x, y, z (degrees), translation (m).
+    pub disagreement_rotation_deg: [f64; 3],
+    pub disagreement_translation_m: [f64; 3],
+    /// Where the infer stage's module evaluates the next frames (camera_from_lidar): the
+    /// published estimate after a converged window, else this window's SB* (SB*'s next pass).
+    pub evaluate_at_quaternion_wxyz: [f64; 4],
+    pub evaluate_at_translation_m: [f64; 3],
+    pub frames_estimated: u32,
+    pub frames_refused: u32,
+    /// The module's median time per frame, milliseconds.
+    pub sb_ms_per_frame: f64,
+    pub reason: [u8; REASON_BYTES],
+}
+
+impl Default for PathEstimates {
+    fn default() -> Self {
+        Self {
+            schema_version: SCHEMA_VERSION,
+            pathway: PATH_PE,
+            seq: 0,
+            stamp_ns: 0,
+            published: PATH_PE,
+            agreement: PATHS_NOT_COMPARED,
+            sb_star_valid: 0,
+            geometric_valid: 0,
+            sb_star_quaternion_wxyz: [1.0, 0.0, 0.0, 0.0],
+            sb_star_translation_m: [0.0; 3],
+            sb_star_spread_rotation_deg: [0.0; 3],
+            sb_star_spread_translation_m: [0.0; 3],
+            geometric_quaternion_wxyz: [1.0, 0.0, 0.0, 0.0],
+            geometric_translation_m: [0.0; 3],
+            geometric_spread_rotation_deg: [0.0; 3],
+            geometric_spread_translation_m: [0.0; 3],
+            disagreement_rotation_deg: [0.0; 3],
+            disagreement_translation_m: [0.0; 3],
+            evaluate_at_quaternion_wxyz: [1.0, 0.0, 0.0, 0.0],
+            evaluate_at_translation_m: [0.0; 3],
+            frames_estimated: 0,
+            frames_refused: 0,
+            sb_ms_per_frame: 0.0,
+            reason: [0; REASON_BYTES],
+        }
+    }
+}
+
 /// Writes `text` into a NUL-padded reason field, cut at a character boundary.
 pub fn set_reason(field: &mut [u8; REASON_BYTES], text: &str) {
     *field = [0; REASON_BYTES];
@@ -298,6 +443,14 @@ const _: () = assert!(size_of::<Extrinsic>() == 296);
 const _: () = assert!(offset_of!(Extrinsic, quaternion_wxyz) == 24);
 const _: () = assert!(offset_of!(Extrinsic, frames_used) == 128);
 const _: () = assert!(offset_of!(Extrinsic, reason) == 136);
+const _: () = assert!(size_of::<LearnedHeader>() == 320);
+const _: () = assert!(offset_of!(LearnedHeader, quaternion_wxyz) == 88);
+const _: () = assert!(offset_of!(LearnedHeader, reason) == 160);
+const _: () = assert!(size_of::<PathEstimates>() == 528);
+const _: () = assert!(offset_of!(PathEstimates, sb_star_quaternion_wxyz) == 40);
+const _: () = assert!(offset_of!(PathEstimates, evaluate_at_quaternion_wxyz) == 296);
+const _: () = assert!(offset_of!(PathEstimates, frames_estimated) == 352);
+const _: () = assert!(offset_of!(PathEstimates, reason) == 368);
 
 /// Every type's size and field offsets, by the C names of `include/dstcalib.h` (the layout
 /// test compares these with what gcc computes).
@@ -370,6 +523,56 @@ pub fn layout_table() -> Vec<(&'static str, usize)> {
             spread_translation_m,
             frames_used,
             frames_skipped,
+            reason
+        ]
+    );
+    t!(
+        v,
+        LearnedHeader,
+        "dstcalib_learned_header",
+        [
+            schema_version,
+            status,
+            seq,
+            stamp_ns,
+            extrinsic_seq,
+            at_quaternion_wxyz,
+            at_translation_m,
+            quaternion_wxyz,
+            translation_m,
+            score,
+            inference_ms,
+            reason
+        ]
+    );
+    t!(
+        v,
+        PathEstimates,
+        "dstcalib_path_estimates",
+        [
+            schema_version,
+            pathway,
+            seq,
+            stamp_ns,
+            published,
+            agreement,
+            sb_star_valid,
+            geometric_valid,
+            sb_star_quaternion_wxyz,
+            sb_star_translation_m,
+            sb_star_spread_rotation_deg,
+            sb_star_spread_translation_m,
+            geometric_quaternion_wxyz,
+            geometric_translation_m,
+            geometric_spread_rotation_deg,
+            geometric_spread_translation_m,
+            disagreement_rotation_deg,
+            disagreement_translation_m,
+            evaluate_at_quaternion_wxyz,
+            evaluate_at_translation_m,
+            frames_estimated,
+            frames_refused,
+            sb_ms_per_frame,
             reason
         ]
     );

@@ -18,9 +18,13 @@ pub enum Stream {
     Cloud,
     /// `calib/extrinsic`: [`crate::Extrinsic`].
     Extrinsic,
+    /// `learned/frame`: [`crate::LearnedHeader`] + an empty payload (with a module loaded).
+    Learned,
+    /// `calib/paths`: [`crate::PathEstimates`] (with a module loaded).
+    Paths,
 }
 
-pub const STREAMS: [Stream; 7] = [
+pub const STREAMS: [Stream; 9] = [
     Stream::Scan,
     Stream::Image,
     Stream::TruthDepth,
@@ -28,6 +32,8 @@ pub const STREAMS: [Stream; 7] = [
     Stream::MetricDepth,
     Stream::Cloud,
     Stream::Extrinsic,
+    Stream::Learned,
+    Stream::Paths,
 ];
 
 /// A stream's QoS. Every sample a publisher may ever need is preallocated in shared memory:
@@ -65,6 +71,8 @@ impl Stream {
             Stream::MetricDepth => "depth/metric",
             Stream::Cloud => "depth/cloud",
             Stream::Extrinsic => "calib/extrinsic",
+            Stream::Learned => "learned/frame",
+            Stream::Paths => "calib/paths",
         }
     }
 
@@ -84,9 +92,11 @@ impl Stream {
         };
         match self {
             // The estimate: a late subscriber gets the current one at once.
-            Stream::Extrinsic => {
+            Stream::Extrinsic | Stream::Paths => {
                 Qos { buffer: 2, max_borrowed: 2, history: 1, max_subscribers: 8, max_slice_len: 1, ..frames }
             }
+            // Payload-free samples (the header is the message).
+            Stream::Learned => Qos { max_slice_len: 1, ..frames },
             _ => frames,
         }
     }

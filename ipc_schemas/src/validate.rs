@@ -2,9 +2,9 @@
 //! sample from another stack (or a broken one) is rejected with a reason, never trusted.
 
 use crate::{
-    CloudHeader, DepthHeader, Extrinsic, ImageHeader, ScanHeader, DEPTH_METRIC, DEPTH_RELATIVE, DEPTH_TRUTH,
-    ENCODING_RGB8, MAX_DEPTH_PIXELS, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, MAX_SCAN_POINTS, SCHEMA_VERSION, STATE_CONVERGED,
-    STATE_DEGRADED, STATE_REFUSED, STATE_WARMING_UP, STATUS_OK, STATUS_UNUSABLE,
+    CloudHeader, DepthHeader, Extrinsic, ImageHeader, LearnedHeader, ScanHeader, DEPTH_METRIC, DEPTH_RELATIVE,
+    DEPTH_TRUTH, ENCODING_RGB8, MAX_DEPTH_PIXELS, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, MAX_SCAN_POINTS, SCHEMA_VERSION,
+    STATE_CONVERGED, STATE_DEGRADED, STATE_REFUSED, STATE_WARMING_UP, STATUS_OK, STATUS_UNUSABLE,
 };
 
 /// Why a sample was rejected.
@@ -219,6 +219,49 @@ impl Extrinsic {
     }
 }
 
+/// A finite unit quaternion (|q| within 1e-3 of 1) and a finite translation within
+/// [`MAX_EXTRINSIC_TRANSLATION_M`].
+fn pose(what: &'static str, q: [f64; 4], t: [f64; 3]) -> Result<(), HeaderError> {
+    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !(norm.is_finite() && (norm - 1.0).abs() <= 1e-3) {
+        return Err(HeaderError::BadField {
+            what,
+            detail: format!("quaternion {q:?} has norm {norm}: need a finite unit quaternion (w, x, y, z)"),
+        });
+    }
+    if t.iter().any(|v| !v.is_finite() || v.abs() > MAX_EXTRINSIC_TRANSLATION_M) {
+        return Err(HeaderError::BadField {
+            what,
+            detail: format!("translation {t:?} m: need finite values within {MAX_EXTRINSIC_TRANSLATION_M} m"),
+        });
+    }
+    Ok(())
+}
+
+impl LearnedHeader {
+    /// Checks a learned estimate before the average stage takes it: version, status, an empty
+    /// payload, two valid poses and a score in [0, 1] on a usable frame.
+    pub fn validate(&self, payload_len: usize) -> Result<(), HeaderError> {
+        version(self.schema_version)?;
+        status(self.status)?;
+        if payload_len != 0 {
+            return Err(HeaderError::LengthMismatch { what: "learned payload", header: 0, payload: payload_len });
+        }
+        if self.status != STATUS_OK {
+            return Ok(());
+        }
+        pose("learned evaluation pose", self.at_quaternion_wxyz, self.at_translation_m)?;
+        pose("learned estimate", self.quaternion_wxyz, self.translation_m)?;
+        if !(0.0..=1.0).contains(&self.score) {
+            return Err(HeaderError::BadField {
+                what: "learned score",
+                detail: format!("{}: a self-consistency score lies in [0, 1]", self.score),
+            });
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -281,5 +324,23 @@ mod tests {
         assert!(state.validate().unwrap_err().to_string().contains("unknown state 9"));
         let old = Extrinsic { schema_version: 7, ..good };
         assert!(matches!(old.validate(), Err(HeaderError::SchemaVersion { found: 7 })));
+    }
+
+    /// Catches a learned estimate that would poison the average (a NaN pose, a non-unit
+    /// quaternion, a score outside [0, 1], a payload where there is none) and an unusable frame
+    /// refused for the poses it does not carry.
+    #[test]
+    fn learned_headers_are_checked() {
+        let ok = LearnedHeader { score: 0.8, ..Default::default() };
+        assert_eq!(ok.validate(0), Ok(()));
+        assert!(matches!(ok.validate(3), Err(HeaderError::LengthMismatch { .. })));
+        let nan = LearnedHeader { translation_m: [f64::NAN, 0.0, 0.0], ..ok };
+        assert!(matches!(nan.validate(0), Err(HeaderError::BadField { what: "learned estimate", .. })));
+        let q = LearnedHeader { at_quaternion_wxyz: [2.0, 0.0, 0.0, 0.0], ..ok };
+        assert!(matches!(q.validate(0), Err(HeaderError::BadField { what: "learned evaluation pose", .. })));
+        assert!(LearnedHeader { score: 1.5, ..ok }.validate(0).is_err());
+        let refused = LearnedHeader { status: STATUS_UNUSABLE, quaternion_wxyz: [0.0; 4], ..ok };
+        assert_eq!(refused.validate(0), Ok(()));
+        assert!(LearnedHeader { schema_version: 99, ..ok }.validate(0).is_err());
     }
 }

@@ -4,6 +4,13 @@
 
 use dstcalib::sb::Pathway;
 
+/// The deploy's and the stages' name for the learned module inside the binary (`--sb-model
+/// shipped`).
+pub const SHIPPED_MODULE: &str = "shipped";
+
+/// The pathways a stream runs (`run --pathway`, a deploy's `pathway`, `average --pathway`).
+pub const STREAM_PATHWAYS: [Pathway; 3] = [Pathway::Pe, Pathway::SbStar, Pathway::PeSbStar];
+
 /// Where a command's relative depth comes from (shared by dar-eval, calibrate, eval).
 #[derive(Debug, clap::Args)]
 pub struct DepthArgs {

@@ -68,6 +68,19 @@ pub struct RunArgs {
     /// Print the deploy file this run is equivalent to and exit.
     #[arg(long)]
     pub print_deploy: bool,
+    /// How each window is solved: `pe-sb-star` (the learned module in the infer stage, the
+    /// pose estimator from its SB* estimate, the two held to each other), `sb-star` (the
+    /// module's averaged estimates alone) or `pe` (the pose estimator alone).
+    #[arg(long, default_value = "pe-sb-star", value_parser = parse_pathway)]
+    pub pathway: dstcalib::sb::Pathway,
+    /// The learned module: `shipped` (inside the binary) or an ONNX file exported by
+    /// models/trainer.
+    #[arg(long, default_value = crate::args::SHIPPED_MODULE, value_name = "PATH|shipped")]
+    pub sb_model: String,
+}
+
+fn parse_pathway(s: &str) -> Result<dstcalib::sb::Pathway, String> {
+    dstcalib::sb::Pathway::parse(s, &crate::args::STREAM_PATHWAYS)
 }
 
 impl RunArgs {
@@ -118,6 +131,8 @@ pub fn embedded_deploy(a: &RunArgs, dir: PathBuf) -> Deploy {
             camera: None,
             init: a.init.clone(),
             seed: a.seed,
+            pathway: a.pathway.as_str().into(),
+            sb_model: a.sb_model.clone(),
         },
         // `run` always starts from its perturbed init (a reused --out folder is not resumed).
         supervisor: SupervisorSection { resume: false, ..Default::default() },
@@ -215,13 +230,15 @@ pub fn run(a: &RunArgs) -> Result<()> {
     }
     let mut sup = Supervisor::start(deploy)?;
     println!(
-        "dstcalib run: {} -> depth ({}) -> refine -> infer -> average, 5 processes over iceoryx2 (prefix {})",
+        "dstcalib run: {} -> depth ({}) -> refine -> infer{} -> average ({}), 5 processes over iceoryx2 (prefix {})",
         a.source,
         match &a.depth_model {
             Some(m) => m.display().to_string(),
             None if a.depth == "shipped" => dstcalib::shipped::DEPTH_NAME.to_string(),
             None => a.depth.clone(),
         },
+        if a.pathway.is_learned() { format!(" (learned module {})", a.sb_model) } else { String::new() },
+        a.pathway,
         sup.prefix
     );
     let e0 = sup.truth.map(|t| extrinsic_error(&sup.init, &t));
@@ -263,6 +280,12 @@ pub fn run(a: &RunArgs) -> Result<()> {
     }
     let stats = sup.stage_stats();
     let frames = stats[StageName::Ingest.as_str()]["stage"]["sent"].as_u64().unwrap_or(0);
+    let sb_ms = stats[StageName::Infer.as_str()]["learned"]["ms_p50"].as_f64();
+    // The last window's two paths (the average stage's report file).
+    let last_window: Option<serde_json::Value> = std::fs::read_to_string(sup.run_dir.join("average-report.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    let paths = last_window.as_ref().map(|w| w["report"]["learned"].clone()).unwrap_or_default();
     let last = sup.converged.or(sup.latest);
     let err = last.and_then(|e| sup.truth.map(|g| extrinsic_error(&extrinsic_se3(&e), &g)));
     let seconds = start.elapsed().as_secs_f64();
@@ -270,6 +293,10 @@ pub fn run(a: &RunArgs) -> Result<()> {
         let v = serde_json::json!({
             "converged": converged,
             "frames": frames,
+            "pathway": a.pathway.as_str(),
+            "sb_model": a.pathway.is_learned().then_some(&a.sb_model),
+            "sb_ms_per_frame": sb_ms,
+            "paths": paths,
             "e_r_deg": err.map(|e| e.e_r_deg),
             "e_t_m": err.map(|e| e.e_t_m),
             "initial_e_r_deg": e0.map(|e| e.e_r_deg),

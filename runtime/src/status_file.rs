@@ -24,6 +24,22 @@ pub struct StatusFile {
     pub rss_kb: Option<u64>,
     /// The private part of the resident set (what a leak grows).
     pub rss_anon_kb: Option<u64>,
+    /// The learned module of the infer stage, when one is loaded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learned: Option<LearnedStatus>,
+}
+
+/// What the infer stage's learned module did: frames corrected (an estimate published) and
+/// refused (with the last reason), and its time per frame.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LearnedStatus {
+    pub module: String,
+    pub frames_corrected: u64,
+    pub frames_refused: u64,
+    pub last_refusal: Option<String>,
+    /// The module's time per frame over the last 256 frames (rendering, network, score), ms.
+    pub ms_p50: f32,
+    pub ms_p99: f32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -69,6 +85,7 @@ mod tests {
             header_rejects: [("lidar/scan".to_string(), 3)].into(),
             rss_kb: Some(1000),
             rss_anon_kb: None,
+            learned: Some(LearnedStatus { module: "shipped".into(), frames_corrected: 5, ..Default::default() }),
         };
         f.input_age_ms.insert("camera/image".into(), AgePercentiles { p50: 20.0, p99: 40.0, n: 9 });
         let text = serde_json::to_string(&f).unwrap();
@@ -77,6 +94,7 @@ mod tests {
         assert_eq!(v["stage"]["received"], 7);
         assert_eq!(v["header_rejects"]["lidar/scan"], 3);
         assert_eq!(v["input_age_ms"]["camera/image"]["p99"], 40.0);
+        assert_eq!(v["learned"]["frames_corrected"], 5);
         assert!(v["heartbeat_ns"].is_i64() && v["rss_anon_kb"].is_null());
         std::fs::write(StatusFile::path(dir.path(), StageName::Refine), &text).unwrap();
         assert_eq!(StatusFile::read(dir.path(), StageName::Refine), Some(f));

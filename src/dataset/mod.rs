@@ -38,8 +38,8 @@ pub const LEGACY_Q_STRIDE: usize = 2;
 fn legacy_q_stride() -> usize {
     LEGACY_Q_STRIDE
 }
-pub fn camera_cloud_config(q_stride: usize) -> crate::stages::InferConfig {
-    crate::stages::InferConfig { q_stride, max_depth_m: 80.0 }
+pub fn camera_cloud_config(q_stride: usize) -> crate::geometry::CameraCloudConfig {
+    crate::geometry::CameraCloudConfig { q_stride, max_depth_m: 80.0 }
 }
 pub const SHARD_VERSION: u32 = 1;
 pub const MANIFEST_SCHEMA: u32 = 1;

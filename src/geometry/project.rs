@@ -204,6 +204,24 @@ pub fn project_zbuffer_reference(points: &[PointXYZI], camera_from_b: &Se3, came
     out
 }
 
+/// How a camera depth cloud Q is sampled from a metric depth image: the stages' and the
+/// learned module's (`dstcalib.sb.camera_cloud`) contract.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CameraCloudConfig {
+    /// The camera depth cloud takes every `q_stride`-th pixel in both directions.
+    pub q_stride: usize,
+    /// Camera depth farther than this is left out of Q, metres.
+    pub max_depth_m: f32,
+}
+
+/// The camera depth cloud of `depth_m` sampled by `config` into `out` (cleared first):
+/// [`backproject_depth`] without the points beyond `config.max_depth_m`.
+pub fn camera_cloud(depth_m: &[f32], camera: &PinholeCamera, config: &CameraCloudConfig, out: &mut Vec<PointXYZI>) {
+    backproject_depth(depth_m, camera, config.q_stride, out);
+    let max = config.max_depth_m;
+    out.retain(|p| p.z < max);
+}
+
 /// Back-projects a metric depth image (z in metres, 0 = none) seen through an undistorted
 /// `camera` into a camera-frame cloud, taking every `stride`-th pixel in both directions.
 /// Clears `out` first; intensity is 0.

@@ -162,6 +162,9 @@ pub enum Verdict {
     DepthTooPoor,
     DegenerateScene,
     FailedIndependentCheck,
+    /// The learned path (SB*) and the geometric one (the pose estimator) found rotations
+    /// farther apart than their spreads allow (`pe-sb-star` in the stream).
+    PathsDisagree,
 }
 
 /// Thresholds of the verdict.

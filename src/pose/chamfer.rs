@@ -17,6 +17,13 @@ pub struct CameraCloud {
     tree: PointTree,
 }
 
+impl Clone for CameraCloud {
+    /// The points copied and the tree built again (kiddo's flat leaves are not `Clone`).
+    fn clone(&self) -> Self {
+        Self::new(self.points.clone()).expect("a CameraCloud holds at least one point")
+    }
+}
+
 impl CameraCloud {
     /// None when Q is empty.
     pub fn new(points: Vec<[f32; 3]>) -> Option<Self> {

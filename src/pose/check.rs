@@ -7,6 +7,7 @@ use ipc_schemas::PointXYZI;
 
 /// Per-frame data of the checks: the image's smoothed edge map and grey levels, and the
 /// LiDAR points with their discontinuity weights.
+#[derive(Clone)]
 pub struct CheckFrame {
     pub camera: PinholeCamera,
     edges: Vec<f32>,

@@ -1,21 +1,38 @@
 //! The infer stage: the frame's camera depth cloud Q, the metric depth back-projected and
-//! subsampled (METHOD §7). The learned evaluation module is meant to plug in here, adding a
-//! supervised per-frame estimate to [`FrameCloud`]; today it runs only in `calibrate` and `eval`.
+//! subsampled (METHOD §7), and, with a learned evaluation module loaded, the module's
+//! per-frame estimate at the current extrinsic and its self-consistency score (METHOD §6, §8),
+//! which the average stage's SB* and PE+SB* take.
 
-use super::{Reject, Seq, Stage};
-use crate::geometry::{backproject_depth, PinholeCamera};
+use super::{InferConfig, Reject, Seq, Stage};
+use crate::geometry::{backproject_depth, camera_cloud, PinholeCamera, Se3};
+use crate::sb::{EvalModule, SbOptions, SbTranslation};
 use ipc_schemas::PointXYZI;
-
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct InferConfig {
-    /// The camera depth cloud takes every `q_stride`-th pixel in both directions.
-    pub q_stride: usize,
-    /// Camera depth farther than this is left out of Q, metres.
-    pub max_depth_m: f32,
-}
 
 pub struct InferStage {
     pub config: InferConfig,
+    learned: Option<Learned>,
+}
+
+/// The learned module as the infer stage runs it, with its own camera depth cloud buffer (the
+/// module reads Q as it was trained on: `EvalModule::camera_cloud`).
+struct Learned {
+    module: EvalModule,
+    iterations: usize,
+    translation: SbTranslation,
+    q: Vec<PointXYZI>,
+    /// The last camera the module was checked against, and the answer.
+    fits: Option<(PinholeCamera, Result<(), String>)>,
+}
+
+/// One frame's learned estimate: SB's T* = ΔT * T_at from the extrinsic `at` it was rendered
+/// at, its self-consistency score (1: the module asks for no further correction at T*), and
+/// the module's time on the frame (rendering, network, score).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LearnedEstimate {
+    pub at: Se3,
+    pub estimate: Se3,
+    pub score: f64,
+    pub seconds: f64,
 }
 
 pub struct InferInput<'a> {
@@ -25,17 +42,23 @@ pub struct InferInput<'a> {
     pub metres: Result<&'a [f32], &'a str>,
     pub points_in_view: usize,
     pub heldout_abs_rel: f64,
+    /// The frame's scan (LiDAR frame), for the learned module's LiDAR depth projection.
+    pub scan: &'a [PointXYZI],
+    /// The extrinsic the learned module evaluates the frame at (the currently published one).
+    pub at: Se3,
 }
 
 impl<'a> InferInput<'a> {
-    /// The infer input of a refine output.
-    pub fn of(m: &'a super::MetricDepth, camera: &'a PinholeCamera) -> Self {
+    /// The infer input of a refine output, for the frame's `scan` at extrinsic `at`.
+    pub fn of(m: &'a super::MetricDepth, camera: &'a PinholeCamera, scan: &'a [PointXYZI], at: Se3) -> Self {
         Self {
             seq: m.seq,
             camera,
             metres: m.metres.as_deref().map_err(String::as_str),
             points_in_view: m.points_in_view,
             heldout_abs_rel: m.heldout_abs_rel,
+            scan,
+            at,
         }
     }
 }
@@ -47,11 +70,63 @@ pub struct FrameCloud {
     pub points_in_view: usize,
     pub heldout_abs_rel: f64,
     pub cloud: Result<Vec<PointXYZI>, String>,
+    /// The learned module's estimate, or why the frame has none; None without a module.
+    pub learned: Option<Result<LearnedEstimate, String>>,
 }
 
 impl InferStage {
     pub fn new(config: InferConfig) -> Self {
-        Self { config }
+        Self { config, learned: None }
+    }
+
+    /// The stage with the learned module: each frame also gets SB's estimate (`sb.iterations`
+    /// rounds, `sb.translation`'s rule) and its self-consistency score.
+    pub fn with_module(config: InferConfig, module: EvalModule, sb: &SbOptions) -> Self {
+        let learned = Learned {
+            module,
+            iterations: sb.iterations.max(1),
+            translation: sb.translation,
+            q: Vec::new(),
+            fits: None,
+        };
+        Self { config, learned: Some(learned) }
+    }
+
+    /// The loaded module, if any.
+    pub fn module(&self) -> Option<&EvalModule> {
+        self.learned.as_ref().map(|l| &l.module)
+    }
+}
+
+impl Learned {
+    /// SB on one frame with metric depth `metres` (the real camera `cam`'s) at `at`.
+    fn estimate(
+        &mut self,
+        metres: &[f32],
+        cam: &PinholeCamera,
+        scan: &[PointXYZI],
+        at: &Se3,
+    ) -> Result<LearnedEstimate, String> {
+        let t = std::time::Instant::now();
+        let fits = match &self.fits {
+            Some((c, fits)) if c == cam => fits.clone(),
+            _ => {
+                let fits = self.module.fits_camera(cam);
+                self.fits = Some((*cam, fits.clone()));
+                fits
+            }
+        };
+        fits?;
+        camera_cloud(metres, cam, &self.module.camera_cloud, &mut self.q);
+        if self.q.is_empty() {
+            return Err("no camera depth for the learned module".into());
+        }
+        let m = &mut self.module;
+        let estimate = m
+            .estimate(scan, &self.q, at, self.iterations, self.translation, 0)
+            .map_err(|e| format!("learned module: {e}"))?;
+        let score = m.self_consistency(scan, &self.q, &estimate).map_err(|e| format!("learned module: {e}"))?;
+        Ok(LearnedEstimate { at: *at, estimate, score, seconds: t.elapsed().as_secs_f64() })
     }
 }
 
@@ -93,11 +168,16 @@ impl Stage for InferStage {
                 }
             }
         };
+        let learned = self.learned.as_mut().map(|l| match input.metres {
+            Err(why) => Err(why.to_string()),
+            Ok(metres) => l.estimate(metres, cam, input.scan, &input.at),
+        });
         Ok(Some(FrameCloud {
             seq: input.seq,
             points_in_view: input.points_in_view,
             heldout_abs_rel: input.heldout_abs_rel,
             cloud,
+            learned,
         }))
     }
 }

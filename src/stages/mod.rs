@@ -14,13 +14,15 @@ mod depth;
 mod infer;
 mod refine;
 
+pub use crate::geometry::CameraCloudConfig as InferConfig;
 pub use average::{
-    state_name, translation_consensus, window_state, AverageInput, AverageStage, Consensus, ConvergedWindows,
-    MiHistory, Published, TranslationCandidates, Window, WindowConfig, WindowPublisher, WindowState, CHECK_NOISE,
-    MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M, MI_SEARCH_POINTS,
+    learned_evaluation_point, state_name, translation_consensus, window_state, AverageInput, AverageStage, Consensus,
+    ConvergedWindows, MiHistory, Published, TranslationCandidates, Window, WindowConfig, WindowPublisher, WindowState,
+    CHECK_NOISE, LEARNED_CHAIN_MAX, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M, MI_SEARCH_POINTS,
+    PATHS_AGREE_FLOOR_DEG, PATHS_AGREE_SIGMAS,
 };
 pub use depth::{DepthInput, DepthStage};
-pub use infer::{FrameCloud, InferConfig, InferInput, InferStage};
+pub use infer::{FrameCloud, InferInput, InferStage, LearnedEstimate};
 pub use refine::{MetricDepth, RefineInput, RefineStage};
 
 /// Why a stage produced nothing for an input: counted and reported, never a crash.

@@ -191,7 +191,8 @@ fn a_committed_module_corrects_an_unseen_window(file: &str) {
         Se3::from_rotation_vector(nalgebra::Vector3::new(0.02, -0.03, 0.01), nalgebra::Vector3::zeros()) * reference;
     let mut depth = dstcalib::depth::DepthSource::simulated("simulated:good", 0).unwrap();
     let sb = dstcalib::sb::SbOptions::default();
-    let r = dstcalib::sb::calibrate_sb(source.as_ref(), &[0, 1, 2, 3, 4, 5], &at, &mut depth, &mut m, &sb).unwrap();
+    let r =
+        dstcalib::learned::calibrate_sb(source.as_ref(), &[0, 1, 2, 3, 4, 5], &at, &mut depth, &mut m, &sb).unwrap();
     let before = at.compose(&reference.inverse()).angle_deg();
     let after = r.estimate.compose(&reference.inverse()).angle_deg();
     assert!(after < 0.7 * before, "{file}: {before:.3}° -> {after:.3}°");
@@ -269,7 +270,7 @@ fn the_committed_cascade_loads_and_corrects_translation() {
     let sb = dstcalib::sb::SbOptions::default();
     let run = |m: &mut EvalModule| {
         let mut depth = dstcalib::depth::DepthSource::simulated("simulated:good", 0).unwrap();
-        let r = dstcalib::sb::calibrate_sb(source.as_ref(), &[0, 1, 2, 3, 4, 5], &at, &mut depth, m, &sb).unwrap();
+        let r = dstcalib::learned::calibrate_sb(source.as_ref(), &[0, 1, 2, 3, 4, 5], &at, &mut depth, m, &sb).unwrap();
         dstcalib::metrics::extrinsic_error(&r.estimate, &reference)
     };
     let (c, a) = (run(&mut cascade), run(&mut alone));
@@ -298,10 +299,11 @@ fn a_second_pass_starts_from_the_first_passs_result() {
     let depth = || dstcalib::depth::DepthSource::simulated("simulated:good", 0).unwrap();
     let one = dstcalib::sb::SbOptions { passes: 1, ..Default::default() };
     let mut d = depth();
-    let first = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &at, &mut d, &mut m, &one).unwrap();
-    let chained = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &first.estimate, &mut d, &mut m, &one).unwrap();
+    let first = dstcalib::learned::calibrate_sb(source.as_ref(), &frames, &at, &mut d, &mut m, &one).unwrap();
+    let chained =
+        dstcalib::learned::calibrate_sb(source.as_ref(), &frames, &first.estimate, &mut d, &mut m, &one).unwrap();
     let two = dstcalib::sb::SbOptions { passes: 2, ..one };
-    let r = dstcalib::sb::calibrate_sb(source.as_ref(), &frames, &at, &mut depth(), &mut m, &two).unwrap();
+    let r = dstcalib::learned::calibrate_sb(source.as_ref(), &frames, &at, &mut depth(), &mut m, &two).unwrap();
     let gap = (r.estimate.to_matrix4() - chained.estimate.to_matrix4()).abs().max();
     assert!(gap < 1e-9, "two passes differ from two chained calls by {gap}");
     assert!(

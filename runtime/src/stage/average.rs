@@ -2,7 +2,9 @@
 
 use super::*;
 use dstcalib::checkpoint::{AverageCheckpoint, StoredPose};
-use dstcalib::stages::{state_name, Published, WindowPublisher, WindowState};
+use dstcalib::sb::Pathway;
+use dstcalib::stages::{state_name, LearnedEstimate, Published, WindowPublisher, WindowState};
+use ipc_schemas::{LearnedHeader, PathEstimates};
 
 #[derive(Debug, Args)]
 pub struct AverageArgs {
@@ -41,6 +43,31 @@ pub struct AverageArgs {
     /// is corrupt, from another rig or another release is set aside and reported.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
+    /// How a window is solved: `pe` (the pose estimator alone), `sb-star` (the average of the
+    /// learned module's per-frame estimates, from the infer stage's `learned/frame`) or
+    /// `pe-sb-star` (the pose estimator from SB*'s estimate with L_eva' pulling towards it, the
+    /// two paths held to each other). A learned window with fewer than two learned estimates
+    /// is solved by the pose estimator alone.
+    #[arg(long, default_value = "pe", value_parser = parse_stream_pathway)]
+    pub pathway: Pathway,
+    /// The learned module the infer stage runs (its name, for the reports); setting it with
+    /// `--pathway pe` reports SB* beside the estimator's result without publishing it.
+    #[arg(long, value_name = "PATH|shipped")]
+    pub sb_model: Option<String>,
+    /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().keep_fraction)]
+    pub sb_keep: f64,
+    /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_weight)]
+    pub sb_prior: f64,
+    /// PE+SB*: the share of that weight on SB*'s translation (0: the prior pulls on the
+    /// rotation only).
+    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
+    pub sb_prior_translation: f64,
+}
+
+fn parse_stream_pathway(s: &str) -> Result<Pathway, String> {
+    Pathway::parse(s, &crate::args::STREAM_PATHWAYS)
 }
 
 /// How much nicer than its process the window solver runs: the solve is background work, the
@@ -74,12 +101,26 @@ pub fn average(a: &AverageArgs) -> Result<()> {
         resumed.as_ref().map_or(Vec::new(), |c| c.mi_translations.iter().map(|&t| t.into()).collect());
     let mut opts = CalibrateOptions::default();
     opts.pe.threads = a.pe_threads.max(1);
+    if !(a.sb_keep > 0.0 && a.sb_keep <= 1.0) {
+        bail!("--sb-keep {}: expected a fraction in (0, 1]", a.sb_keep);
+    }
+    if a.pathway.is_learned() && a.sb_model.is_none() {
+        bail!("--pathway {} needs --sb-model (the module the infer stage runs)", a.pathway);
+    }
     let config = WindowConfig {
         chamfer_grid: a.coarse_search,
         confirm_translation: !a.single_window_translation,
         mi_translation: !a.no_mi_translation,
+        pathway: a.pathway,
+        sb: dstcalib::sb::SbOptions {
+            keep_fraction: a.sb_keep,
+            prior_weight: a.sb_prior,
+            prior_translation: a.sb_prior_translation,
+            ..Default::default()
+        },
         ..opts.window_config(a.window)
     };
+    let module = a.sb_model.clone();
     // Frames are collected here (the stage's `push`: the zero-copy samples are read in place
     // and only the estimator's subsample and the check data are kept); a full window is
     // solved on its own thread, so this loop keeps beating, counting and answering SIGTERM
@@ -91,6 +132,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let solver = std::thread::Builder::new().name("solve".into()).spawn(move || {
         lower_this_threads_priority(SOLVER_NICER_BY);
         let mut stage = AverageStage::new(config, current, format!("ipc:{rig}"), "ipc".into());
+        stage.module = module;
         stage.set_translation_candidate(candidate);
         stage.set_mi_history(mi_history);
         for w in job_rx {
@@ -116,11 +158,16 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     let scans = node.subscriber::<ScanHeader, PointXYZI>(Stream::Scan, 0)?;
     let images = node.subscriber::<ImageHeader, u8>(Stream::Image, 0)?;
     let publisher = node.value_publisher::<Extrinsic>(Stream::Extrinsic)?;
+    let learned_on = a.sb_model.is_some();
+    let learned = learned_on.then(|| node.subscriber::<LearnedHeader, u8>(Stream::Learned, 1)).transpose()?;
+    let paths = learned_on.then(|| node.value_publisher::<PathEstimates>(Stream::Paths)).transpose()?;
+    let mut pending_learned = Pending::<LearnedHeader, u8>::new();
     let mut pending_scans = Pending::<ScanHeader, PointXYZI>::new();
     let mut pending_images = Pending::<ImageHeader, u8>::new();
     let mut queue: heapless::Deque<Slice<CloudHeader, PointXYZI>, PENDING_FRAMES> = heapless::Deque::new();
     let mut results = Results {
         publisher: &publisher,
+        paths: paths.as_ref(),
         out: a.out.as_deref(),
         checkpoint: a.checkpoint.as_deref(),
         rig: &a.common.rig,
@@ -129,8 +176,12 @@ pub fn average(a: &AverageArgs) -> Result<()> {
     if let Some(c) = &resumed {
         results.resume(c, &mut status)?;
     }
-    let wakeups = Wakeups::on([&clouds.listener, &scans.listener, &images.listener]);
-    run_stage(&mut status, wakeups, |status| {
+    let mut listeners = vec![&clouds.listener, &scans.listener, &images.listener];
+    listeners.extend(learned.as_ref().map(|l| &l.listener));
+    run_stage(&mut status, Wakeups::on(listeners), |status| {
+        if let Some(l) = &learned {
+            receive_pending(l, status, |h, n| h.validate(n), &mut pending_learned)?;
+        }
         receive_pending(&scans, status, |h, n| h.validate(n), &mut pending_scans)?;
         receive_pending(&images, status, |h, n| h.validate(n), &mut pending_images)?;
         receive_all(&clouds, status, |h, n| h.validate(n), |s| push_newest(&mut queue, s))?;
@@ -150,6 +201,24 @@ pub fn average(a: &AverageArgs) -> Result<()> {
                 }
             };
             let why = reason_text(&h.reason);
+            // The module's estimate for this frame (published by infer just before its cloud).
+            let learned_why;
+            let learned_frame = match (learned_on, pending_learned.find(|s| s.seq, h.seq)) {
+                (false, _) => None,
+                (true, None) => {
+                    learned_why = format!("no learned estimate for frame {}", h.seq);
+                    Some(Err(learned_why.as_str()))
+                }
+                (true, Some(l)) => {
+                    let lh = *l.user_header();
+                    if lh.status == STATUS_OK {
+                        Some(Ok(learned_estimate(&lh)))
+                    } else {
+                        learned_why = reason_text(&lh.reason);
+                        Some(Err(learned_why.as_str()))
+                    }
+                }
+            };
             let input = AverageInput {
                 seq: h.seq,
                 points_in_view: h.points_in_view as usize,
@@ -158,6 +227,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
                 points: scan.payload(),
                 image: image_view(&ih, img.payload()),
                 camera: &cam,
+                learned: learned_frame,
             };
             let done = if solving {
                 // The previous window is still being solved: this frame would join a window
@@ -169,6 +239,7 @@ pub fn average(a: &AverageArgs) -> Result<()> {
             };
             pending_scans.drop_older(|s| s.seq, h.seq);
             pending_images.drop_older(|s| s.seq, h.seq);
+            pending_learned.drop_older(|s| s.seq, h.seq);
             if done.is_some() {
                 jobs.send(collector.take_window()).map_err(|_| anyhow::anyhow!("the solver thread died"))?;
                 solving = true;
@@ -210,6 +281,8 @@ pub fn average(a: &AverageArgs) -> Result<()> {
 /// not converge) and the report file.
 struct Results<'a> {
     publisher: &'a dstcalib_ipc::ValuePublisher<Extrinsic>,
+    /// `calib/paths`, with a learned module upstream.
+    paths: Option<&'a dstcalib_ipc::ValuePublisher<PathEstimates>>,
     out: Option<&'a std::path::Path>,
     checkpoint: Option<&'a std::path::Path>,
     rig: &'a str,
@@ -248,7 +321,8 @@ impl Results<'_> {
     fn publish(&mut self, solved: Solved, status: &mut Status) -> Result<()> {
         let Solved { report, secs, current, candidate, mi_history } = solved;
         status.stats.busy_s += secs;
-        let Published { window, state, estimate: published, reason } = self.policy.publish(&report);
+        let published_window = self.policy.publish(&report);
+        let Published { window, state, estimate: published, ref reason } = published_window;
         let v = published.translation();
         let s = &report.spread;
         let mut e = Extrinsic {
@@ -267,9 +341,17 @@ impl Results<'_> {
             frames_skipped: report.frames_skipped as u32,
             ..Default::default()
         };
-        set_reason(&mut e.reason, &reason);
+        set_reason(&mut e.reason, reason);
         self.publisher.publish(e)?;
         status.stats.sent += 1;
+        if let (Some(p), Some(l)) = (self.paths, &report.learned) {
+            let mut m = path_estimates(window, e.stamp_ns, &report, l);
+            let at = dstcalib::stages::learned_evaluation_point(&report, &published_window);
+            let t = at.translation();
+            m.evaluate_at_quaternion_wxyz = at.quaternion_wxyz();
+            m.evaluate_at_translation_m = [t.x, t.y, t.z];
+            p.publish(m)?;
+        }
         if let Some(path) = self.checkpoint {
             let mut c =
                 AverageCheckpoint::new(self.rig, window, &current, self.policy.last_converged().as_ref(), e.stamp_ns);
@@ -299,6 +381,72 @@ impl Results<'_> {
         status.beat(true);
         Ok(())
     }
+}
+
+/// The learned estimate a `learned/frame` header carries (validated).
+fn learned_estimate(h: &LearnedHeader) -> LearnedEstimate {
+    let pose = |q: [f64; 4], t: [f64; 3]| {
+        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+        Se3::from_parts(q, nalgebra::Vector3::from(t))
+    };
+    LearnedEstimate {
+        at: pose(h.at_quaternion_wxyz, h.at_translation_m),
+        estimate: pose(h.quaternion_wxyz, h.translation_m),
+        score: h.score,
+        seconds: h.inference_ms * 1e-3,
+    }
+}
+
+/// The `calib/paths` message of window `window`.
+fn path_estimates(
+    window: u64,
+    stamp_ns: i64,
+    report: &dstcalib::calibrate::CalibrationReport,
+    l: &dstcalib::report::LearnedReport,
+) -> PathEstimates {
+    use ipc_schemas::{PATHS_AGREE, PATHS_DISAGREE, PATHS_NOT_COMPARED, PATH_PE, PATH_PE_SB_STAR, PATH_SB_STAR};
+    let code = |p: &str| match p {
+        "sb-star" => PATH_SB_STAR,
+        "pe-sb-star" => PATH_PE_SB_STAR,
+        _ => PATH_PE,
+    };
+    let mut m = PathEstimates {
+        pathway: code(l.pathway.as_str()),
+        seq: window,
+        stamp_ns,
+        published: code(&l.published),
+        frames_estimated: l.frames_estimated as u32,
+        frames_refused: l.frames_refused as u32,
+        sb_ms_per_frame: if l.sb_ms_per_frame.is_finite() { l.sb_ms_per_frame } else { 0.0 },
+        ..Default::default()
+    };
+    if let Some(sb) = &l.sb_star {
+        m.sb_star_valid = 1;
+        m.sb_star_quaternion_wxyz = sb.quaternion_wxyz;
+        m.sb_star_translation_m = sb.translation_m;
+        let s = &l.sb_star_spread;
+        m.sb_star_spread_rotation_deg = [s.roll_deg, s.pitch_deg, s.yaw_deg];
+        m.sb_star_spread_translation_m = [s.x_m, s.y_m, s.z_m];
+    }
+    if let Some(g) = &l.geometric {
+        m.geometric_valid = 1;
+        m.geometric_quaternion_wxyz = g.quaternion_wxyz;
+        m.geometric_translation_m = g.translation_m;
+        let s = &report.spread;
+        m.geometric_spread_rotation_deg = [s.roll_deg, s.pitch_deg, s.yaw_deg];
+        m.geometric_spread_translation_m = [s.x_m, s.y_m, s.z_m];
+    }
+    if let Some(d) = &l.disagreement {
+        m.disagreement_rotation_deg = [d.roll_deg, d.pitch_deg, d.yaw_deg];
+        m.disagreement_translation_m = [d.x_m, d.y_m, d.z_m];
+    }
+    m.agreement = match (&l.allowed, report.verdict) {
+        (None, _) => PATHS_NOT_COMPARED,
+        (Some(_), dstcalib::pose::Verdict::PathsDisagree) => PATHS_DISAGREE,
+        (Some(_), _) => PATHS_AGREE,
+    };
+    set_reason(&mut m.reason, &l.why);
+    m
 }
 
 /// A solved window: the report, its solve time in seconds, and the solver's state after it.

@@ -39,7 +39,7 @@ mod refine;
 pub use average::{average, AverageArgs};
 pub use depth::{depth, DepthStageArgs};
 use driver::{run_stage, Flow, Wakeups};
-pub use infer::{infer, InferArgs};
+pub use infer::{infer, load_module, InferArgs};
 pub use ingest::{ingest, IngestArgs};
 pub use refine::{refine, RefineArgs};
 
@@ -108,7 +108,7 @@ macro_rules! has_seq {
         fn stamp_ns(&self) -> i64 { self.stamp_ns }
     })* };
 }
-has_seq!(ScanHeader, ImageHeader, DepthHeader, CloudHeader);
+has_seq!(ScanHeader, ImageHeader, DepthHeader, CloudHeader, ipc_schemas::LearnedHeader);
 
 /// Counters and the heartbeat file.
 struct Status {
@@ -125,6 +125,8 @@ struct Status {
     /// Samples whose header failed validation, per input stream (a soak's accounting of the
     /// bad samples it sent).
     header_rejects: std::collections::BTreeMap<&'static str, u64>,
+    /// The infer stage's learned module, and its last 256 times per frame (ms).
+    learned: Option<(crate::status_file::LearnedStatus, heapless::HistoryBuffer<f32, 256>)>,
 }
 
 impl Status {
@@ -145,6 +147,7 @@ impl Status {
             started: now,
             ages_ms: Vec::new(),
             header_rejects: std::collections::BTreeMap::new(),
+            learned: None,
         };
         s.beat(true);
         Ok(s)
@@ -208,6 +211,13 @@ impl Status {
                 header_rejects: self.header_rejects.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
                 rss_kb: rss_kb(),
                 rss_anon_kb: rss_anon_kb(),
+                learned: self.learned.as_ref().map(|(l, ms)| {
+                    let mut v: Vec<f32> = ms.as_slice().to_vec();
+                    v.sort_by(f32::total_cmp);
+                    let at =
+                        |q: f64| v.get(((v.len().max(1) - 1) as f64 * q).round() as usize).copied().unwrap_or(f32::NAN);
+                    crate::status_file::LearnedStatus { ms_p50: at(0.5), ms_p99: at(0.99), ..l.clone() }
+                }),
             };
             let text = serde_json::to_string(&file).expect("a status file serialises");
             if let Err(e) = crate::write_atomic(p, text.as_bytes()) {

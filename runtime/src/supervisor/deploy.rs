@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 pub const STAGES: [StageName; 5] = StageName::START_ORDER;
 
 /// Flags the supervisor sets itself; a deploy file that sets them in `args` is refused.
-const SUPERVISOR_FLAGS: [&str; 7] =
-    ["--prefix", "--rig", "--status-dir", "--init", "--out", "--source", "--checkpoint"];
+const SUPERVISOR_FLAGS: [&str; 9] =
+    ["--prefix", "--rig", "--status-dir", "--init", "--out", "--source", "--checkpoint", "--pathway", "--sb-model"];
 
 /// The average stage's checkpoint, in the run folder.
 pub const CHECKPOINT_FILE: &str = "average.checkpoint.json";
@@ -47,7 +47,27 @@ pub struct PipelineSection {
     pub init: String,
     #[serde(default)]
     pub seed: u64,
+    /// How the average stage solves a window: `pe` (the pose estimator alone), `sb-star` or
+    /// `pe-sb-star` (the learned module in the infer stage; the default).
+    #[serde(default = "default_pathway")]
+    pub pathway: String,
+    /// The learned module of `sb-star` and `pe-sb-star`: an ONNX file exported by
+    /// models/trainer, or `shipped` (the default: the module inside the binary).
+    #[serde(default = "default_sb_model")]
+    pub sb_model: String,
 }
+
+fn default_pathway() -> String {
+    dstcalib::sb::Pathway::PeSbStar.as_str().into()
+}
+
+fn default_sb_model() -> String {
+    SHIPPED_MODULE.into()
+}
+
+pub use crate::args::SHIPPED_MODULE;
+
+pub use crate::args::STREAM_PATHWAYS;
 
 fn default_rig() -> String {
     "default".into()
@@ -123,7 +143,14 @@ impl Deploy {
         Ok(d)
     }
 
+    /// The deploy's pathway.
+    pub fn pathway(&self) -> Result<dstcalib::sb::Pathway> {
+        dstcalib::sb::Pathway::parse(&self.pipeline.pathway, &STREAM_PATHWAYS)
+            .map_err(|e| anyhow::anyhow!("[pipeline] pathway: {}", e.trim_start_matches("--pathway ")))
+    }
+
     pub fn check(&self) -> Result<()> {
+        self.pathway()?;
         for (name, s) in &self.stages {
             if StageName::parse(name).is_none() {
                 bail!("[stages.{name}]: no such stage (stages: {})", StageName::list());
@@ -190,12 +217,22 @@ impl Deploy {
                 }
             }
             StageName::Refine => args.extend(["--init".into(), init.display().to_string()]),
+            StageName::Infer => {
+                if self.pathway().is_ok_and(|p| p.is_learned()) {
+                    args.extend(["--init".into(), init.display().to_string()]);
+                    args.extend(["--sb-model".into(), p.sb_model.clone()]);
+                }
+            }
             StageName::Average => {
                 args.extend(["--init".into(), init.display().to_string()]);
                 args.extend(["--out".into(), run_dir.join("average-report.json").display().to_string()]);
                 args.extend(["--checkpoint".into(), run_dir.join(CHECKPOINT_FILE).display().to_string()]);
+                args.extend(["--pathway".into(), p.pathway.clone()]);
+                if self.pathway().is_ok_and(|p| p.is_learned()) {
+                    args.extend(["--sb-model".into(), p.sb_model.clone()]);
+                }
             }
-            StageName::Depth | StageName::Infer => {}
+            StageName::Depth => {}
         }
         args.extend(self.stages.get(stage.as_str()).map(|s| s.args.clone()).unwrap_or_default());
         args

@@ -102,10 +102,24 @@ impl Supervisor {
     pub fn start_with(deploy: Deploy, exe: PathBuf) -> Result<Self> {
         deploy.check()?;
         let p = &deploy.pipeline;
+        let learned = deploy.pathway()?.is_learned();
+        // The learned module is refused here, not in a restart loop: a file that is not a
+        // module, another schema, a virtual camera this camera cannot fill.
+        let module = if learned {
+            eprintln!("loading the learned module {} to check it ...", p.sb_model);
+            Some(crate::stage::load_module(&p.sb_model).context("[pipeline] sb_model")?)
+        } else {
+            None
+        };
         let truth = match &p.source {
             Some(src) => {
                 let source = dstcalib::sources::open_source(src, p.camera.as_deref())?;
-                source.frame(0)?.reference.map(|r| r.camera_from_lidar)
+                let first = source.frame(0)?;
+                if let Some(m) = &module {
+                    let (camera, _, _) = first.undistorted().map_err(anyhow::Error::msg)?;
+                    m.fits_camera(&camera).map_err(|e| anyhow::anyhow!("[pipeline] pathway {}: {e}", p.pathway))?;
+                }
+                first.reference.map(|r| r.camera_from_lidar)
             }
             None => None,
         };

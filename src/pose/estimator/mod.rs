@@ -16,6 +16,7 @@ use sums::{NormalSums, PlaneSums};
 mod sums;
 
 /// One frame of the window: LiDAR points (LiDAR frame) and the camera depth cloud Q.
+#[derive(Clone)]
 pub struct PeFrame {
     pub lidar: Vec<PointXYZI>,
     pub cloud: CameraCloud,

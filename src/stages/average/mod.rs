@@ -11,7 +11,8 @@ use crate::pose::{
     average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information, refine_rotation_bounded,
     CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
 };
-use crate::report::CalibrationReport;
+use crate::report::{CalibrationReport, LearnedReport};
+use crate::sb::{Pathway, SbOptions};
 use ipc_schemas::PointXYZI;
 
 mod consensus;
@@ -22,7 +23,7 @@ mod translation;
 use consensus::consensus_step;
 pub use consensus::{translation_consensus, Consensus, MiHistory, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M};
 pub use converged::{window_state, ConvergedWindows, WindowState, CHECK_NOISE};
-pub use publish::{state_name, Published, WindowPublisher};
+pub use publish::{learned_evaluation_point, state_name, Published, WindowPublisher, LEARNED_CHAIN_MAX};
 pub use translation::TranslationCandidates;
 use translation::{MiSearch, Vote};
 
@@ -36,6 +37,8 @@ pub struct AverageInput<'a> {
     pub points: &'a [PointXYZI],
     pub image: RgbView<'a>,
     pub camera: &'a PinholeCamera,
+    /// The learned module's estimate for the frame, or why it has none; None without a module.
+    pub learned: Option<Result<super::LearnedEstimate, &'a str>>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -78,6 +81,13 @@ pub struct WindowConfig {
     pub given_translation: Option<nalgebra::Vector3<f64>>,
     /// What competes in the vote besides the Chamfer estimate and the MI searches' results.
     pub candidates: TranslationCandidates,
+    /// How the window is solved ([`AverageStage::solve`]): the pose estimator alone, SB* over
+    /// the frames' learned estimates, or PE+SB*. The learned pathways fall back to the
+    /// estimator alone in a window with fewer than two learned estimates.
+    pub pathway: Pathway,
+    /// The learned pathways' SB* and L_eva' options (`keep_fraction`, `prior_weight`,
+    /// `prior_translation`, `polish`).
+    pub sb: SbOptions,
 }
 
 impl WindowConfig {
@@ -97,6 +107,14 @@ pub const MI_SEARCH_POINTS: usize = 40_000;
 /// Two windows' translations confirm each other when they are this close, metres.
 pub const TRANSLATION_CONFIRM_M: f64 = 0.02;
 
+/// A window's learned path and its geometric one agree when, on every rotation axis, they are
+/// within this many times their combined spread (the root sum of squares) ...
+pub const PATHS_AGREE_SIGMAS: f64 = 3.0;
+/// ... plus this floor, degrees. Their translations are compared and reported, not held to a
+/// limit: the shipped module does not learn translation (models/EXPERIMENTS.md), and the
+/// stream's translation comes from the MI consensus and the edge checks.
+pub const PATHS_AGREE_FLOOR_DEG: f64 = 0.3;
+
 /// Trust regions of the rotation polish: MI at most this far from the estimate, degrees ...
 pub const POLISH_MI_DEG: f64 = 2.0;
 /// ... then the edge score at most this far from MI's result.
@@ -104,6 +122,7 @@ pub const POLISH_EDGE_DEG: f64 = 1.0;
 
 /// One window's collected frames: the stage's own window, and what moves from a collecting
 /// to a solving thread ([`AverageStage::take_window`]).
+#[derive(Clone)]
 pub struct Window {
     frames: Vec<(PeFrame, CheckFrame)>,
     qualities: Vec<f64>,
@@ -111,17 +130,28 @@ pub struct Window {
     skipped: usize,
     seen: usize,
     started: std::time::Instant,
+    /// The learned module's per-frame estimates (SB, scored by self-consistency), their times,
+    /// and the frames it refused.
+    learned: Vec<crate::pose::FrameEstimate>,
+    learned_seconds: Vec<f64>,
+    learned_refused: usize,
+    learned_refusal: Option<String>,
 }
 
 pub struct AverageStage {
     pub config: WindowConfig,
     /// The estimate the window starts from: the initial guess, then each window's result.
     pub current: Se3,
+    /// The stream's initial guess (what `pe-sb-star`'s second window must beat on the edge
+    /// score, as `calibrate`'s must beat the user's guess); [`AverageStage::new`]'s `init`.
+    pub start: Se3,
     /// The recording's reference extrinsic, if any (for the report's errors only).
     pub reference: Option<Se3>,
     /// For the report: the source and the depth model.
     pub source: String,
     pub depth: String,
+    /// For the report: the learned module's name, when one runs upstream.
+    pub module: Option<String>,
     window: Window,
     /// A translation one window voted for, awaiting the next window's confirmation.
     translation_candidate: Option<nalgebra::Vector3<f64>>,
@@ -146,6 +176,10 @@ impl Window {
             skipped: 0,
             seen: 0,
             started: std::time::Instant::now(),
+            learned: Vec::new(),
+            learned_seconds: Vec::new(),
+            learned_refused: 0,
+            learned_refusal: None,
         }
     }
 }
@@ -155,9 +189,11 @@ impl AverageStage {
         Self {
             config,
             current: init,
+            start: init,
             reference: None,
             source,
             depth,
+            module: None,
             window: Window::new(),
             translation_candidate: None,
             mi_history: MiHistory::default(),
@@ -222,6 +258,17 @@ impl AverageStage {
         }
         self.window.seen += 1;
         self.window.in_view.push(f.points_in_view as f64);
+        match f.learned {
+            Some(Ok(l)) => {
+                self.window.learned.push(crate::pose::FrameEstimate { camera_from_lidar: l.estimate, score: l.score });
+                self.window.learned_seconds.push(l.seconds);
+            }
+            Some(Err(why)) => {
+                self.window.learned_refused += 1;
+                self.window.learned_refusal = Some(why.to_string());
+            }
+            None => {}
+        }
         let frame = f.cloud.map_err(str::to_string).and_then(|q| {
             PeFrame::new(f.points, q, *f.camera, self.config.lidar_stride)
                 .ok_or_else(|| "empty camera depth cloud".to_string())
@@ -250,10 +297,208 @@ impl AverageStage {
     /// checks alone; the spread is the disagreement of the polish on the even and on the odd
     /// frames, and of the polish from the initial guess turned ±0.75°. Either way a translation the edge check does not support is returned as
     /// given, and the verdict's check is computed on frames the polish did not see.
+    ///
+    /// The learned pathways take the window's learned estimates: `sb-star` publishes SB*'s
+    /// average on its own verdict ([`crate::sb::sb_star_verdict`]); `pe-sb-star` runs the
+    /// window from SB*'s estimate with L_eva' pulling towards it (METHOD §7), the check held to
+    /// the window's start, then holds the two paths to each other: a window whose SB* and
+    /// pose-estimator rotations differ beyond their spreads ([`PATHS_AGREE_SIGMAS`]) is not
+    /// published as converged. The report's `learned` says what each path found.
     pub fn solve(&mut self) -> CalibrationReport {
         let init = self.current;
-        let opts = self.config;
         let mut collected = self.take_window();
+        let learned = std::mem::take(&mut collected.learned);
+        let sb_star =
+            if learned.len() >= 2 { average(&learned, self.config.sb.keep_fraction, Weighting::Score) } else { None };
+        let mut seconds = std::mem::take(&mut collected.learned_seconds);
+        let sb_ms = median(std::mem::take(&mut seconds)) * 1e3;
+        let mut info = LearnedReport {
+            pathway: self.config.pathway,
+            module: self.module.clone().unwrap_or_default(),
+            frames_estimated: learned.len(),
+            frames_refused: collected.learned_refused,
+            last_refusal: collected.learned_refusal.take(),
+            sb_ms_per_frame: sb_ms,
+            sb_star: sb_star.as_ref().map(|a| (&a.camera_from_lidar).into()),
+            sb_star_spread: sb_star.as_ref().map(|a| a.spread).unwrap_or_default(),
+            sb_star_kept: sb_star.as_ref().map_or(0, |a| a.kept.len()),
+            sb_star_error_vs_reference: sb_star
+                .as_ref()
+                .and_then(|a| self.reference.map(|r| crate::metrics::extrinsic_error(&a.camera_from_lidar, &r))),
+            geometric: None,
+            disagreement: None,
+            allowed: None,
+            published: "pe".into(),
+            why: String::new(),
+            sb_star_se3: sb_star.as_ref().map(|a| a.camera_from_lidar),
+        };
+        let mut report = match (self.config.pathway, &sb_star) {
+            (Pathway::SbStar | Pathway::Sb, Some(a)) => {
+                info.published = "sb-star".into();
+                info.why = "the pathway is sb-star".into();
+                self.solve_sb_star(collected, init, a, learned.len())
+            }
+            (Pathway::PeSbStar, Some(a)) => self.solve_pe_sb_star(collected, init, a, &mut info),
+            (Pathway::Pe, _) => {
+                let r = self.solve_window(collected, init, self.config);
+                info.why = "the pathway is pe".into();
+                if let Some(a) = &sb_star {
+                    // Reported beside the estimator's result, never published.
+                    info.geometric = Some((&r.final_se3).into());
+                    info.disagreement = Some(Spread::between(&a.camera_from_lidar, &r.final_se3));
+                }
+                r
+            }
+            (_, None) => {
+                let mut r = self.solve_window(collected, init, self.config);
+                info.why = format!(
+                    "{} learned estimates in the window (SB* needs 2): the pose estimator alone",
+                    info.frames_estimated
+                );
+                if r.verdict == Verdict::Converged {
+                    r.reason = format!("{}; {}", r.reason, info.why);
+                }
+                r
+            }
+        };
+        if report.verdict != Verdict::Converged {
+            self.translation_candidate = None;
+        } else {
+            self.current = report.final_se3;
+        }
+        if self.module.is_some() || self.config.pathway.is_learned() {
+            report.learned = Some(info);
+        }
+        report
+    }
+
+    /// `pe-sb-star`: the geometric path first (the pose estimator from the window's start, as
+    /// `pe`), held to SB*'s estimate `sb` ([`paths_agreement`]); when both agree and the
+    /// estimator converged, the window again from SB*'s estimate with L_eva' pulling towards it
+    /// (METHOD §7; `calibrate --pathway pe-sb-star`'s second window), published when it
+    /// converges and still agrees with SB*, else the estimator's result. The stage's translation
+    /// state (the MI history, a candidate awaiting confirmation) is the published solve's.
+    fn solve_pe_sb_star(
+        &mut self,
+        collected: Window,
+        init: Se3,
+        sb: &crate::pose::Averaged,
+        info: &mut LearnedReport,
+    ) -> CalibrationReport {
+        let before = (self.mi_history.clone(), self.translation_candidate);
+        let mut pe = self.solve_window(collected.clone(), init, self.config);
+        let (d, allowed, agree) = paths_agreement(&sb.camera_from_lidar, &sb.spread, &pe.final_se3, &pe.spread);
+        info.geometric = Some((&pe.final_se3).into());
+        info.disagreement = Some(d);
+        info.allowed = Some(allowed);
+        info.published = "pe".into();
+        if pe.verdict != Verdict::Converged {
+            info.why = format!("the pose estimator's window did not converge ({:?}): nothing to refine", pe.verdict);
+            return pe;
+        }
+        if !agree {
+            info.why = format!(
+                "SB* and the pose estimator disagree: yaw/pitch/roll {:.2}/{:.2}/{:.2}°, allowed {:.2}/{:.2}/{:.2}°",
+                d.yaw_deg, d.pitch_deg, d.roll_deg, allowed.yaw_deg, allowed.pitch_deg, allowed.roll_deg
+            );
+            pe.verdict = Verdict::PathsDisagree;
+            pe.reason = info.why.clone();
+            self.translation_candidate = None;
+            return pe;
+        }
+        let after_pe = (self.mi_history.clone(), self.translation_candidate);
+        (self.mi_history, self.translation_candidate) = before;
+        let anchor = sb.camera_from_lidar;
+        let mut o = self.config;
+        o.polish = self.config.sb.polish;
+        // Held to the stream's initial guess, as `calibrate` holds its second window to the
+        // user's: the window's start is a converged, polished estimate, an optimum of the edge
+        // score itself that an unpolished better result cannot beat.
+        o.check_against = Some(self.start);
+        o.given_translation = Some(init.translation());
+        o.pe.eva_prior = Some(crate::pose::EvaPrior {
+            target: anchor,
+            weight: self.config.sb.prior_weight,
+            translation_weight: self.config.sb.prior_weight * self.config.sb.prior_translation,
+        });
+        let mut both = self.solve_window(collected, anchor, o);
+        both.initial_camera_from_lidar = (&init).into();
+        both.initial_error_vs_reference = self.reference.map(|t| crate::metrics::extrinsic_error(&init, &t));
+        let (d2, allowed2, agree2) = paths_agreement(&anchor, &sb.spread, &both.final_se3, &both.spread);
+        // And to the estimator alone: the prior must not drag the result off what the
+        // geometry supports.
+        let (d3, _, agree3) = paths_agreement(&pe.final_se3, &pe.spread, &both.final_se3, &both.spread);
+        if both.verdict == Verdict::Converged && agree2 && agree3 {
+            info.published = "pe-sb-star".into();
+            info.why = format!(
+                "PE+SB*: the estimator from SB*'s estimate with L_eva'; SB* agrees with it within {:.2}° (off by {:.2}°) and with the estimator alone (off by {:.2}°)",
+                allowed2.max_rotation_deg(),
+                d2.max_rotation_deg(),
+                d.max_rotation_deg()
+            );
+            both.reason = format!("{}; {}", both.reason, info.why);
+            return both;
+        }
+        (self.mi_history, self.translation_candidate) = after_pe;
+        info.why = if both.verdict == Verdict::Converged {
+            format!(
+                "PE+SB* ended {:.2}° from SB* and {:.2}° from the estimator alone: the estimator's result, which SB* supports",
+                d2.max_rotation_deg(),
+                d3.max_rotation_deg()
+            )
+        } else {
+            format!("PE+SB* did not converge ({:?}): the estimator's result, which SB* supports", both.verdict)
+        };
+        pe.reason = format!("{}; {}", pe.reason, info.why);
+        pe
+    }
+
+    /// `sb-star`: SB*'s average `sb` published on its own verdict, the edge score over all the
+    /// window's frames held to the window's start `init`.
+    fn solve_sb_star(
+        &mut self,
+        mut collected: Window,
+        init: Se3,
+        sb: &crate::pose::Averaged,
+        estimates: usize,
+    ) -> CalibrationReport {
+        let frames = std::mem::take(&mut collected.frames);
+        let checks: Vec<CheckFrame> = frames.into_iter().map(|(_, c)| c).collect();
+        let est = sb.camera_from_lidar;
+        let edges = (edge_score(&checks, &init).unwrap_or(f64::NAN), edge_score(&checks, &est).unwrap_or(f64::NAN));
+        let (verdict, reason) = crate::sb::sb_star_verdict(estimates, sb.kept.len(), &sb.spread, edges);
+        CalibrationReport {
+            source: self.source.clone(),
+            depth: self.depth.clone(),
+            camera_from_lidar: (&est).into(),
+            lidar_from_camera: (&est.inverse()).into(),
+            initial_camera_from_lidar: (&init).into(),
+            verdict,
+            reason,
+            spread: sb.spread,
+            frames_used: sb.kept.len(),
+            frames_skipped: collected.skipped,
+            depth_quality_abs_rel: median(std::mem::take(&mut collected.qualities)),
+            edge_score_initial: edges.0,
+            edge_score_final: edges.1,
+            check_gain: edges.1 - edges.0,
+            mi_initial: mutual_information(&checks, &init).unwrap_or(f64::NAN),
+            mi_final: mutual_information(&checks, &est).unwrap_or(f64::NAN),
+            pe_loss_initial: f64::NAN,
+            pe_loss_final: f64::NAN,
+            error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&est, &r)),
+            initial_error_vs_reference: self.reference.map(|r| crate::metrics::extrinsic_error(&init, &r)),
+            seconds: collected.started.elapsed().as_secs_f64(),
+            translation_updated: true,
+            coarse_search: None,
+            learned: None,
+            final_se3: est,
+        }
+    }
+
+    /// The pose estimator's window (`solve`'s body) from `init` under `opts`; does not move
+    /// `self.current`.
+    fn solve_window(&mut self, mut collected: Window, init: Se3, opts: WindowConfig) -> CalibrationReport {
         let frames = std::mem::take(&mut collected.frames);
         let (pe_frames, checks): (Vec<PeFrame>, Vec<CheckFrame>) = frames.into_iter().unzip();
         let depth_abs_rel = median(std::mem::take(&mut collected.qualities));
@@ -511,9 +756,6 @@ impl AverageStage {
             (verdict, reason) = (Verdict::DegenerateScene, "no frame gave a usable camera depth cloud".into());
         }
         let skipped = collected.skipped;
-        if verdict == Verdict::Converged {
-            self.current = final_se3;
-        }
         CalibrationReport {
             source: self.source.clone(),
             depth: self.depth.clone(),
@@ -538,9 +780,29 @@ impl AverageStage {
             seconds: collected.started.elapsed().as_secs_f64(),
             translation_updated,
             coarse_search: None,
+            learned: None,
             final_se3,
         }
     }
+}
+
+/// How far the learned path's estimate `sb` (spread `sb_spread`) is from the geometric one
+/// `geo` (`geo_spread`), per axis; what is allowed (rotation: [`PATHS_AGREE_SIGMAS`] times the
+/// root sum of squares of the spreads plus [`PATHS_AGREE_FLOOR_DEG`]; translation: no limit,
+/// infinite); and whether the rotations agree.
+pub fn paths_agreement(sb: &Se3, sb_spread: &Spread, geo: &Se3, geo_spread: &Spread) -> (Spread, Spread, bool) {
+    let d = Spread::between(sb, geo);
+    let allow = |x: f64, y: f64| PATHS_AGREE_SIGMAS * x.hypot(y) + PATHS_AGREE_FLOOR_DEG;
+    let allowed = Spread {
+        yaw_deg: allow(sb_spread.yaw_deg, geo_spread.yaw_deg),
+        pitch_deg: allow(sb_spread.pitch_deg, geo_spread.pitch_deg),
+        roll_deg: allow(sb_spread.roll_deg, geo_spread.roll_deg),
+        x_m: f64::INFINITY,
+        y_m: f64::INFINITY,
+        z_m: f64::INFINITY,
+    };
+    let agree = d.yaw_deg <= allowed.yaw_deg && d.pitch_deg <= allowed.pitch_deg && d.roll_deg <= allowed.roll_deg;
+    (d, allowed, agree)
 }
 
 impl Stage for AverageStage {
@@ -555,5 +817,31 @@ impl Stage for AverageStage {
     fn process(&mut self, input: AverageInput<'_>) -> Result<Option<CalibrationReport>, Reject> {
         self.push(input)?;
         Ok((self.window.seen >= self.config.frames.max(1)).then(|| self.solve()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn turned(yaw_deg: f64, x_m: f64) -> Se3 {
+        Se3::from_euler_zyx_deg([yaw_deg, 0.0, 0.0], nalgebra::Vector3::new(x_m, 0.0, 0.0))
+    }
+
+    /// Catches a cross-check that lets two paths 1° apart through with tight spreads, one that
+    /// refuses paths within the floor, one that ignores the spreads, and one that refuses for a
+    /// translation the module does not learn.
+    #[test]
+    fn the_paths_are_held_to_each_other_by_rotation_within_their_spreads() {
+        let tight = Spread { yaw_deg: 0.02, pitch_deg: 0.02, roll_deg: 0.02, ..Default::default() };
+        let (d, allowed, agree) = paths_agreement(&turned(1.0, 0.0), &tight, &turned(0.0, 0.0), &tight);
+        assert!(!agree && (d.max_rotation_deg() - 1.0).abs() < 1e-6, "{d:?} {allowed:?}");
+        assert!(paths_agreement(&turned(0.2, 0.0), &tight, &turned(0.0, 0.0), &tight).2, "within the floor");
+        let wide = Spread { yaw_deg: 0.3, pitch_deg: 0.3, roll_deg: 0.3, ..Default::default() };
+        // 3 * hypot(0.3, 0.3) + 0.3 = 1.57°.
+        assert!(paths_agreement(&turned(1.0, 0.0), &wide, &turned(0.0, 0.0), &wide).2, "within the spreads");
+        assert!(!paths_agreement(&turned(1.7, 0.0), &wide, &turned(0.0, 0.0), &wide).2);
+        let (d, _, agree) = paths_agreement(&turned(0.0, 0.4), &tight, &turned(0.0, 0.0), &tight);
+        assert!(agree && (d.max_translation_m() - 0.4).abs() < 1e-9, "translation is reported, not held: {d:?}");
     }
 }

@@ -97,6 +97,31 @@ impl WindowPublisher {
     }
 }
 
+/// The learned chain goes back to the published estimate when SB*'s is farther than this from
+/// it (degrees, metres): twice the module's training range, beyond which its answers mean
+/// nothing.
+pub const LEARNED_CHAIN_MAX: (f64, f64) = (10.0, 1.0);
+
+/// Where the learned module evaluates the frames after a window: the published estimate after
+/// a converged window (SB starts again from it, as `calibrate`'s SB* starts from the pose
+/// estimator's result), else the window's SB* estimate (SB*'s next pass, one per window, as
+/// `calibrate` runs passes), unless that is beyond [`LEARNED_CHAIN_MAX`] of the published
+/// estimate or there is none. The same rule in every runtime.
+pub fn learned_evaluation_point(report: &CalibrationReport, published: &Published) -> Se3 {
+    let sb = report.learned.as_ref().and_then(|l| l.sb_star_se3);
+    match sb {
+        Some(s) if published.state != WindowState::Converged => {
+            let e = crate::metrics::extrinsic_error(&s, &published.estimate);
+            if e.e_r_deg <= LEARNED_CHAIN_MAX.0 && e.e_t_m <= LEARNED_CHAIN_MAX.1 {
+                s
+            } else {
+                published.estimate
+            }
+        }
+        _ => published.estimate,
+    }
+}
+
 /// The wire's and the report file's name of a window's state.
 pub fn state_name(state: WindowState) -> &'static str {
     match state {
@@ -149,6 +174,7 @@ mod tests {
             seconds: 0.0,
             translation_updated: false,
             coarse_search: None,
+            learned: None,
             final_se3: result,
         }
     }
