@@ -134,7 +134,15 @@ impl EvalModule {
             }
         };
         let (w, h) = (virtual_camera.width as usize, virtual_camera.height as usize);
-        let net = load(&[1, 3, h, w])?;
+        let net = load(&[1, 3, h, w]).map_err(|e| match e {
+            NetworkError::Load { detail, .. } => SbError::Metadata {
+                path: path.to_path_buf(),
+                why: format!(
+                    "its network does not take the 1x3x{h}x{w} input its virtual camera names ({detail}): export the model again with models/trainer"
+                ),
+            },
+            other => SbError::Network(other),
+        })?;
         Ok(Self {
             path: path.to_path_buf(),
             ldp: ZBuffer::for_camera(&virtual_camera),

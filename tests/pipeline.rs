@@ -381,10 +381,7 @@ fn the_learned_stream_holds_both_paths_and_never_publishes_worse() {
     let cfg =
         PipelineConfig { window_frames: 10, policy: Policy::Lossless, capacity: 2, streaming: true, lockstep: false };
     let depth = DepthSource::simulated("simulated:good", 1).unwrap();
-    let sb = dstcalib::sb::SbOptions {
-        iterations: std::env::var("IT").map_or(1, |v| v.parse().unwrap()),
-        ..Default::default()
-    };
+    let sb = dstcalib::sb::SbOptions { iterations: 1, ..Default::default() };
     let learned = dstcalib::pipeline::LearnedPath {
         module: dstcalib::sb::EvalModule::shipped().unwrap(),
         pathway: dstcalib::sb::Pathway::PeSbStar,
@@ -397,7 +394,7 @@ fn the_learned_stream_holds_both_paths_and_never_publishes_worse() {
         let l = r.learned.as_ref().unwrap_or_else(|| panic!("window {k} has no learned report"));
         assert_eq!((l.frames_estimated, l.frames_refused), (10, 0), "window {k}: {l:?}");
         assert!(["pe", "pe-sb-star"].contains(&l.published.as_str()), "window {k}: {}", l.why);
-        assert!(l.sb_star.is_some() && l.disagreement.is_some() && l.allowed.is_some(), "window {k}: {l:?}");
+        assert!(l.sb_star.is_some() && l.disagreement.is_some(), "window {k}: {l:?}");
         assert!(l.sb_ms_per_frame > 0.0, "window {k}: {l:?}");
         let e = r.error_vs_reference.unwrap();
         let sbe = l.sb_star_error_vs_reference.unwrap();

@@ -22,18 +22,22 @@ import re
 import subprocess
 import sys
 
-WINDOW = re.compile(r"window +(\d+) \[ *([\d.]+) s\] (\w+) +frames +\d+ +e_r ([\d.]+)° +e_t ([\d.]+) m")
+WINDOW = re.compile(r"window +(\d+) \[ *([\d.]+) s\] ([\w ()]+?) +frames +\d+ +e_r ([\d.]+)° +e_t ([\d.]+) m")
 INITIAL = re.compile(r"initial error: e_r ([\d.]+)° +e_t ([\d.]+) m")
 RUN_DIR = re.compile(r"run dir: (\S+) ")
 
 
-def summarise(text):
+def summarise(text, within=(0.5, 0.05)):
     text = re.sub(r"\x1b\[[0-9;]*m", "", text)
-    windows = [(float(t), float(er), float(et)) for _, t, _, er, et in WINDOW.findall(text)]
+    found = WINDOW.findall(text)
+    windows = [(float(t), float(er), float(et)) for _, t, _, er, et in found]
     start = INITIAL.search(text)
     if not windows or not start:
         return None
-    first = next(((t, er, et) for t, er, et in windows if er < 0.5 and et < 0.05), None)
+    r0, t0 = float(start.group(1)), float(start.group(2))
+    # Published as converged while worse than the start, in rotation or in translation.
+    worse = sum(1 for _, _, state, er, et in found if state.startswith("converged") and (float(er) > r0 or float(et) > t0))
+    first = next(((t, er, et) for t, er, et in windows if er <= within[0] and et <= within[1]), None)
     gaps = [b[0] - a[0] for a, b in zip(windows, windows[1:])]
     lost = None
     run_dir = RUN_DIR.search(text)
@@ -50,6 +54,8 @@ def summarise(text):
         "first": first,
         "last": windows[-1][1:],
         "windows": len(windows),
+        "worse_converged": worse,
+        "ends_within": windows[-1][1] <= within[0] and windows[-1][2] <= within[1],
         "interval_s": sum(gaps) / len(gaps) if gaps else float("nan"),
         "lost_or_dropped": lost,
     }
@@ -62,12 +68,18 @@ def main():
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--logs", default=None, help="keep (or, with --parse-only, read) each run's output here")
     p.add_argument("--parse-only", action="store_true")
+    p.add_argument("--source", default=None, help="the stream (default: run's, synth:kitti-left,frames=60)")
+    p.add_argument("--within", default="0.5,0.05", help="the target, DEG,M (default 0.5,0.05)")
     p.add_argument("extra", nargs="*", help="more arguments for `dstcalib run` (after --)")
     a = p.parse_args()
     if a.logs:
         os.makedirs(a.logs, exist_ok=True)
-    print("| seed | start | first within 0.5° / 0.05 m | at the end | windows | interval | lost+dropped |")
-    print("|---|---|---|---|---|---|---|")
+    within = tuple(float(v) for v in a.within.split(","))
+    print(
+        f"| seed | start | first within {within[0]}° / {within[1]} m | at the end | ends within | windows | interval "
+        "| converged worse than start | lost+dropped |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for seed in a.seeds:
         log = os.path.join(a.logs, f"seed{seed}.txt") if a.logs else None
         if a.parse_only:
@@ -77,19 +89,22 @@ def main():
             print(f"running seed {seed} ({a.duration:.0f} s of stream) ...", file=sys.stderr)
             cmd = [a.bin, "run", "--init", "reference+perturb2:5,0.5", "--seed", str(seed)]
             cmd += ["--duration", str(a.duration), "--no-exit-on-converge", *a.extra]
+            if a.source:
+                cmd += ["--source", a.source]
             text = subprocess.run(cmd, capture_output=True, text=True).stdout
             if log:
                 with open(log, "w") as f:
                     f.write(text)
-        s = summarise(text)
+        s = summarise(text, within)
         if s is None:
             print(f"| {seed} | no window lines in the output of run |")
             continue
         first = "never" if s["first"] is None else "{:.1f} s: {:.3f}° / {:.3f} m".format(*s["first"])
         print(
             f"| {seed} | {s['start'][0]:.3f}° / {s['start'][1]:.3f} m | {first} | "
-            f"{s['last'][0]:.3f}° / {s['last'][1]:.3f} m | {s['windows']} | {s['interval_s']:.2f} s | "
-            f"{s['lost_or_dropped']} |"
+            f"{s['last'][0]:.3f}° / {s['last'][1]:.3f} m | {'yes' if s['ends_within'] else 'no'} | {s['windows']} | "
+            f"{s['interval_s']:.2f} s | {s['worse_converged']} | {s['lost_or_dropped']} |",
+            flush=True,
         )
 
 

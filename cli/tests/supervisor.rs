@@ -82,6 +82,12 @@ fn kill_and_recover(stage: &str, field: &str, after: u64) {
     let new_pid = v["stages"][stage]["pid"].as_u64().unwrap();
     assert_ne!(new_pid, killed.load(Ordering::Relaxed), "the status is still the dead process's");
     assert!(v["converged"].as_bool().unwrap(), "{v}");
+    // The default pathway runs the learned module in infer: the stage (restarted or not) ran
+    // it on the frames it took, and the run says so.
+    assert_eq!(v["pathway"], "pe-sb-star", "{v}");
+    let learned = &v["stages"]["infer"]["learned"];
+    assert!(learned["frames_corrected"].as_u64().unwrap_or(0) > 0, "the infer stage ran no module: {v}");
+    assert!(v["sb_ms_per_frame"].as_f64().is_some_and(|ms| ms > 0.0), "{v}");
     let (e_r, e_r0) = (v["e_r_deg"].as_f64().unwrap(), v["initial_e_r_deg"].as_f64().unwrap());
     // The restarted stage sees other frames of the looped stream than an undisturbed run
     // (0.239°); windows of those frames have converged between 0.2° and 0.6° here.

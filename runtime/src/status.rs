@@ -61,6 +61,7 @@ pub fn status(a: &StatusArgs) -> Result<()> {
                 "busy_ms_per_output": if sent > 0 { st["busy_s"].as_f64().unwrap_or(0.0) * 1e3 / sent as f64 } else { 0.0 },
                 "input_age_ms": v["input_age_ms"],
                 "last_rejects": st["last_rejects"],
+                "learned": v["learned"],
             }),
         );
     }
@@ -71,10 +72,15 @@ pub fn status(a: &StatusArgs) -> Result<()> {
         ),
         None => (Vec::new(), Vec::new()),
     };
+    // The last window's two paths, when a learned module runs (the average stage's report).
+    let paths = read_json(&a.run_dir.join("average-report.json"))
+        .map(|w| serde_json::json!({"window": w["window"], "learned": w["report"]["learned"]}))
+        .filter(|p| !p["learned"].is_null());
     let out = serde_json::json!({
         "run_dir": a.run_dir,
         "prefix": prefix,
         "result": result,
+        "paths": paths,
         "stages": stages,
         "nodes": nodes,
         "services": services,
@@ -112,6 +118,26 @@ pub fn status(a: &StatusArgs) -> Result<()> {
         }
         println!("  restarts: {}", r["restarts"]);
     }
+    if let Some(p) = &paths {
+        let l = &p["learned"];
+        let sb = &l["sb_star_error_vs_reference"];
+        println!(
+            "  paths, window {}: pathway {}, published {}{} — {}",
+            p["window"],
+            l["pathway"].as_str().unwrap_or("?"),
+            l["published"].as_str().unwrap_or("?"),
+            if sb.is_null() {
+                String::new()
+            } else {
+                format!(
+                    "; SB* vs reference e_r {:.3}°  e_t {:.3} m",
+                    sb["e_r_deg"].as_f64().unwrap_or(f64::NAN),
+                    sb["e_t_m"].as_f64().unwrap_or(f64::NAN)
+                )
+            },
+            l["why"].as_str().unwrap_or("")
+        );
+    }
     println!(
         "{:<8} {:>7} {:>5} {:>6} {:>8} {:>7} {:>6} {:>5} {:>5} {:>5} {:>9}  input age at arrival p50/p99 ms",
         "stage", "pid", "alive", "beat_s", "received", "sent", "Hz", "skip", "lost", "rej", "busy_ms"
@@ -147,6 +173,18 @@ pub fn status(a: &StatusArgs) -> Result<()> {
         );
         if let Some(r) = s["last_rejects"].as_array().and_then(|v| v.last()) {
             println!("         last reject: {}", r.as_str().unwrap_or(""));
+        }
+        let l = &s["learned"];
+        if !l.is_null() {
+            println!(
+                "         learned module {}: {} frames corrected, {} refused, {:.1}/{:.1} ms p50/p99{}",
+                l["module"].as_str().unwrap_or("?"),
+                l["frames_corrected"],
+                l["frames_refused"],
+                l["ms_p50"].as_f64().unwrap_or(f64::NAN),
+                l["ms_p99"].as_f64().unwrap_or(f64::NAN),
+                l["last_refusal"].as_str().map_or(String::new(), |r| format!("; last refused: {r}"))
+            );
         }
     }
     if prefix.is_some() {

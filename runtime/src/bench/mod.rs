@@ -205,6 +205,8 @@ fn print_table(m: &Map<String, Value>) {
         ("depth stage: embedded default", "depth_default_stage_ms", ""),
         ("DAR (robust, refine stage)", "dar_ms", "< 5 ms"),
         ("camera depth cloud Q (infer)", "cloud_ms", ""),
+        ("infer stage with the learned module", "infer_learned_ms", ""),
+        ("learned module per frame (SB + score)", "sb_frame_ms", "<= 10 ms"),
         ("difference map (LDP + CDP + D)", "diffmap_ms", "< 3 ms"),
         ("window push (k-d tree, checks)", "window_push_ms", ""),
         ("pose estimator, window of frames", "pe_update_ms", "< 500 ms / 30 frames"),

@@ -5,7 +5,7 @@
 //! refinements and averaging, and the whole window solve.
 
 use super::median_p90;
-use dstcalib::calibrate::{front_stages_timed, CalibrateOptions, SensorFrame};
+use dstcalib::calibrate::{front_stages_timed, refine_and_infer, CalibrateOptions, SensorFrame};
 use dstcalib::dar::DarConfig;
 use dstcalib::depth::DepthSource;
 use dstcalib::diffmap::{difference_map, DiffMapConfig};
@@ -35,6 +35,12 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
     let mut depth = DepthStage::new(DepthSource::Model(Box::new(dstcalib::depth::DepthModel::shipped()?)));
     let mut refine = RefineStage::new(DarConfig::default());
     let mut infer = InferStage::new(opts.infer_config());
+    // The infer stage as the stream runs it with the learned module (one round of SB and the
+    // self-consistency score per frame).
+    let sb = dstcalib::sb::SbOptions { iterations: 1, ..Default::default() };
+    let mut learned = InferStage::with_module(opts.infer_config(), dstcalib::sb::EvalModule::shipped()?, &sb);
+    let mut t_infer_learned = Vec::new();
+    let mut t_sb = Vec::new();
     let vc = PinholeCamera::virtual_camera();
     let (mut ldp, mut cdp) = (ZBuffer::for_camera(&vc), ZBuffer::for_camera(&vc));
     let mut diff = vec![0.0f32; 3 * (vc.width * vc.height) as usize];
@@ -63,6 +69,19 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
         for (v, t) in [&mut t_depth, &mut t_dar, &mut t_cloud].into_iter().zip(times) {
             v.push(t.as_secs_f64() * 1e3);
         }
+        // The same frame through the learned infer stage (refine again: its time is not counted).
+        let rel = dstcalib::stages::Stage::process(&mut depth, f.depth_input())
+            .map_err(|e| anyhow::anyhow!("frame {i}: {e}"))?
+            .ok_or_else(|| anyhow::anyhow!("frame {i}: no depth"))?;
+        let mut two = [std::time::Duration::ZERO; 2];
+        let lc = refine_and_infer(&f, &rel.values, &init, &mut refine, &mut learned, &mut two)
+            .map_err(|e| anyhow::anyhow!("frame {i}: {e}"))?;
+        t_infer_learned.push(two[1].as_secs_f64() * 1e3);
+        match lc.learned {
+            Some(Ok(l)) => t_sb.push(l.seconds * 1e3),
+            Some(Err(why)) => anyhow::bail!("frame {i}: the learned module refused it: {why}"),
+            None => anyhow::bail!("frame {i}: the learned infer stage ran no module"),
+        }
         let q: &[PointXYZI] = cloud.cloud.as_deref().map_err(|e| anyhow::anyhow!("frame {i}: {e}"))?;
         // The single-branch network's input: LDP = P at T_init and CDP = Q at identity, both
         // in the virtual camera, then D.
@@ -90,6 +109,8 @@ pub(super) fn run(frames: usize, threads: usize) -> anyhow::Result<Map<String, V
         ("depth_default_stage_ms", &mut t_depth),
         ("dar_ms", &mut t_dar),
         ("cloud_ms", &mut t_cloud),
+        ("infer_learned_ms", &mut t_infer_learned),
+        ("sb_frame_ms", &mut t_sb),
         ("diffmap_ms", &mut t_diff),
         ("window_push_ms", &mut t_push),
         ("pe_frame_ms", &mut t_pe_frame),

@@ -40,9 +40,8 @@ pub fn load_module(name: &str) -> Result<dstcalib::sb::EvalModule> {
             );
         }
     }
-    dstcalib::sb::EvalModule::load_or_shipped(path).with_context(|| {
-        format!("loading the learned module {name}: export it again with models/trainer, or run --pathway pe")
-    })
+    dstcalib::sb::EvalModule::load_or_shipped(path)
+        .with_context(|| format!("the learned module {name} is refused (--pathway pe calibrates without it)"))
 }
 
 pub fn infer(a: &InferArgs) -> Result<()> {

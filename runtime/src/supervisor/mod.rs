@@ -81,6 +81,9 @@ pub struct Supervisor {
     ipc: Option<(ValueSubscriber<Extrinsic>, IpcNode)>,
     pub latest: Option<Extrinsic>,
     pub converged: Option<Extrinsic>,
+    /// `calib/paths` (with a learned pathway) and its latest window.
+    paths: Option<ValueSubscriber<ipc_schemas::PathEstimates>>,
+    pub latest_paths: Option<ipc_schemas::PathEstimates>,
     pub windows: u64,
     /// An estimate that arrived while stopping (printed by the caller).
     pub stopped_with: Option<Extrinsic>,
@@ -188,9 +191,11 @@ impl Supervisor {
             init,
             truth,
             stages,
+            paths: if learned { Some(node.value_subscriber(ipc_schemas::Stream::Paths)?) } else { None },
             ipc: Some((estimates, node)),
             latest: None,
             converged: None,
+            latest_paths: None,
             windows: 0,
             stopped_with: None,
             last_sweep: now,
@@ -347,6 +352,13 @@ impl Supervisor {
         if let Some(e) = self.take_estimate() {
             events.push(Event::Estimate(Box::new(e)));
         }
+        if let Some(p) = self.paths.as_ref().and_then(|s| s.latest().ok().flatten()) {
+            // After its window's estimate: result.json again, with both paths.
+            self.latest_paths = Some(p);
+            if let Err(err) = self.write_result() {
+                tracing::warn!("result.json not updated: {err:#}");
+            }
+        }
         Ok(events)
     }
 
@@ -417,6 +429,8 @@ impl Supervisor {
             "uptime_s": self.started.elapsed().as_secs_f64(),
             "prefix": self.prefix,
             "rig": self.deploy.pipeline.rig,
+            "pathway": self.deploy.pipeline.pathway,
+            "paths": self.latest_paths.map(|p| paths_json(&p, |t| err(t))),
         });
         crate::write_atomic(&self.result_path, serde_json::to_string_pretty(&v)?.as_bytes())
     }
@@ -463,7 +477,9 @@ impl Supervisor {
 impl Drop for Supervisor {
     fn drop(&mut self) {
         self.stop();
-        // The supervisor's own node must be gone before the prefix can be removed.
+        // The supervisor's own node (its ports first) must be gone before the prefix can be
+        // removed.
+        drop(self.paths.take());
         drop(self.ipc.take());
         let _ = cleanup_prefix(&self.prefix);
     }
@@ -530,4 +546,37 @@ pub fn stage_stats(dir: &Path) -> serde_json::Value {
         m.insert(s.to_string(), v);
     }
     serde_json::Value::Object(m)
+}
+
+/// A `calib/paths` window as result.json gives it: each path's estimate (camera_from_lidar
+/// rows) with its error against the reference (`err`), their disagreement, which one was
+/// published and why.
+fn paths_json(p: &ipc_schemas::PathEstimates, err: impl Fn(&Se3) -> Option<serde_json::Value>) -> serde_json::Value {
+    let pose = |q: [f64; 4], t: [f64; 3]| Se3::from_quaternion_wxyz(q, nalgebra::Vector3::from(t));
+    let path = |valid: u32, q, t, sr: [f64; 3], st: [f64; 3]| {
+        (valid == 1).then(|| {
+            let x = pose(q, t);
+            serde_json::json!({"camera_from_lidar": x.to_rows(), "error_vs_reference": err(&x),
+                "spread_rotation_deg": sr, "spread_translation_m": st})
+        })
+    };
+    serde_json::json!({
+        "window": p.seq,
+        "published": ipc_schemas::path_text(p.published),
+        "agreement": match p.agreement {
+            ipc_schemas::PATHS_AGREE => "agree",
+            ipc_schemas::PATHS_DISAGREE => "disagree",
+            _ => "not compared",
+        },
+        "sb_star": path(p.sb_star_valid, p.sb_star_quaternion_wxyz, p.sb_star_translation_m,
+            p.sb_star_spread_rotation_deg, p.sb_star_spread_translation_m),
+        "geometric": path(p.geometric_valid, p.geometric_quaternion_wxyz, p.geometric_translation_m,
+            p.geometric_spread_rotation_deg, p.geometric_spread_translation_m),
+        "disagreement_rotation_deg": p.disagreement_rotation_deg,
+        "disagreement_translation_m": p.disagreement_translation_m,
+        "frames_estimated": p.frames_estimated,
+        "frames_refused": p.frames_refused,
+        "sb_ms_per_frame": p.sb_ms_per_frame,
+        "why": reason_text(&p.reason),
+    })
 }

@@ -115,6 +115,10 @@ pub const PATHS_AGREE_SIGMAS: f64 = 3.0;
 /// stream's translation comes from the MI consensus and the edge checks.
 pub const PATHS_AGREE_FLOOR_DEG: f64 = 0.3;
 
+/// The two paths' rotations are compared only when SB*'s translation is within this of the
+/// estimator's, metres (`AverageStage::solve`'s `pe-sb-star`).
+pub const PATHS_COMPARE_WITHIN_M: f64 = 0.05;
+
 /// Trust regions of the rotation polish: MI at most this far from the estimate, degrees ...
 pub const POLISH_MI_DEG: f64 = 2.0;
 /// ... then the edge score at most this far from MI's result.
@@ -133,6 +137,8 @@ pub struct Window {
     /// The learned module's per-frame estimates (SB, scored by self-consistency), their times,
     /// and the frames it refused.
     learned: Vec<crate::pose::FrameEstimate>,
+    /// The translations the learned estimates were rendered at.
+    learned_at: Vec<nalgebra::Vector3<f64>>,
     learned_seconds: Vec<f64>,
     learned_refused: usize,
     learned_refusal: Option<String>,
@@ -177,6 +183,7 @@ impl Window {
             seen: 0,
             started: std::time::Instant::now(),
             learned: Vec::new(),
+            learned_at: Vec::new(),
             learned_seconds: Vec::new(),
             learned_refused: 0,
             learned_refusal: None,
@@ -261,6 +268,7 @@ impl AverageStage {
         match f.learned {
             Some(Ok(l)) => {
                 self.window.learned.push(crate::pose::FrameEstimate { camera_from_lidar: l.estimate, score: l.score });
+                self.window.learned_at.push(l.at.translation());
                 self.window.learned_seconds.push(l.seconds);
             }
             Some(Err(why)) => {
@@ -338,7 +346,11 @@ impl AverageStage {
                 info.why = "the pathway is sb-star".into();
                 self.solve_sb_star(collected, init, a, learned.len())
             }
-            (Pathway::PeSbStar, Some(a)) => self.solve_pe_sb_star(collected, init, a, &mut info),
+            (Pathway::PeSbStar, Some(a)) => {
+                let at =
+                    collected.learned_at.iter().sum::<nalgebra::Vector3<f64>>() / collected.learned_at.len() as f64;
+                self.solve_pe_sb_star(collected, init, a, at, &mut info)
+            }
             (Pathway::Pe, _) => {
                 let r = self.solve_window(collected, init, self.config);
                 info.why = "the pathway is pe".into();
@@ -372,7 +384,8 @@ impl AverageStage {
         report
     }
 
-    /// `pe-sb-star`: the geometric path first (the pose estimator from the window's start, as
+    /// `pe-sb-star` (`evaluated_at`: the mean translation the window's learned estimates were
+    /// rendered at): the geometric path first (the pose estimator from the window's start, as
     /// `pe`), held to SB*'s estimate `sb` ([`paths_agreement`]); when both agree and the
     /// estimator converged, the window again from SB*'s estimate with L_eva' pulling towards it
     /// (METHOD §7; `calibrate --pathway pe-sb-star`'s second window), published when it
@@ -383,6 +396,7 @@ impl AverageStage {
         collected: Window,
         init: Se3,
         sb: &crate::pose::Averaged,
+        evaluated_at: nalgebra::Vector3<f64>,
         info: &mut LearnedReport,
     ) -> CalibrationReport {
         let before = (self.mi_history.clone(), self.translation_candidate);
@@ -396,6 +410,21 @@ impl AverageStage {
             info.why = format!("the pose estimator's window did not converge ({:?}): nothing to refine", pe.verdict);
             return pe;
         }
+        // SB*'s rotation answers for the translation it was evaluated at: where the estimator
+        // has moved the camera centre away from it (the MI consensus), the rotations differ for
+        // that reason alone, and holding one to the other would refuse every window until SB*
+        // learned translation. Not compared: the estimator's result goes out on its own checks,
+        // and the next frames are evaluated at it.
+        let apart = (evaluated_at - pe.final_se3.translation()).norm();
+        if apart > PATHS_COMPARE_WITHIN_M {
+            info.allowed = None;
+            info.why = format!(
+                "SB* was evaluated {:.1} cm from the estimator's translation: rotations not compared, the estimator's result",
+                apart * 100.0
+            );
+            pe.reason = format!("pe (SB* at another translation): {}", pe.reason);
+            return pe;
+        }
         if !agree {
             info.why = format!(
                 "SB* and the pose estimator disagree: yaw/pitch/roll {:.2}/{:.2}/{:.2}°, allowed {:.2}/{:.2}/{:.2}°",
@@ -406,41 +435,64 @@ impl AverageStage {
             self.translation_candidate = None;
             return pe;
         }
+        // The translation stays the geometric path's decision (the MI consensus and the edge
+        // checks): the module does not learn it. The second window refines the rotation only,
+        // from SB*'s rotation at that translation, without MI searches of its own.
         let after_pe = (self.mi_history.clone(), self.translation_candidate);
         (self.mi_history, self.translation_candidate) = before;
-        let anchor = sb.camera_from_lidar;
+        let translation = pe.final_se3.translation();
+        let anchor = Se3::from_parts(sb.camera_from_lidar.rotation(), translation);
         let mut o = self.config;
         o.polish = self.config.sb.polish;
+        o.mi_translation = false;
+        // No candidate translation wins the vote: the given one (the estimator's) goes out.
+        o.translation_check_margin = f64::INFINITY;
         // Held to the stream's initial guess, as `calibrate` holds its second window to the
         // user's: the window's start is a converged, polished estimate, an optimum of the edge
         // score itself that an unpolished better result cannot beat.
         o.check_against = Some(self.start);
-        o.given_translation = Some(init.translation());
+        o.given_translation = Some(translation);
         o.pe.eva_prior = Some(crate::pose::EvaPrior {
             target: anchor,
             weight: self.config.sb.prior_weight,
             translation_weight: self.config.sb.prior_weight * self.config.sb.prior_translation,
         });
         let mut both = self.solve_window(collected, anchor, o);
+        (self.mi_history, self.translation_candidate) = after_pe;
         both.initial_camera_from_lidar = (&init).into();
         both.initial_error_vs_reference = self.reference.map(|t| crate::metrics::extrinsic_error(&init, &t));
+        both.translation_updated = pe.translation_updated;
         let (d2, allowed2, agree2) = paths_agreement(&anchor, &sb.spread, &both.final_se3, &both.spread);
         // And to the estimator alone: the prior must not drag the result off what the
         // geometry supports.
         let (d3, _, agree3) = paths_agreement(&pe.final_se3, &pe.spread, &both.final_se3, &both.spread);
-        if both.verdict == Verdict::Converged && agree2 && agree3 {
+        // The depth-free check decides between the two: PE+SB* goes out only where the window's
+        // held-out frames score its result at least as high as the estimator's alone (a prior
+        // towards an SB* less accurate than the geometry would otherwise cost accuracy).
+        let better = both.edge_score_final >= pe.edge_score_final;
+        if both.verdict == Verdict::Converged && agree2 && agree3 && better {
             info.published = "pe-sb-star".into();
             info.why = format!(
-                "PE+SB*: the estimator from SB*'s estimate with L_eva'; SB* agrees with it within {:.2}° (off by {:.2}°) and with the estimator alone (off by {:.2}°)",
+                "PE+SB*: the estimator from SB*'s rotation with L_eva'; held-out edge score {:.4} (estimator alone {:.4}); SB* agrees within {:.2}° (off by {:.2}°, and {:.2}° from the estimator alone)",
+                both.edge_score_final,
+                pe.edge_score_final,
                 allowed2.max_rotation_deg(),
                 d2.max_rotation_deg(),
                 d.max_rotation_deg()
             );
-            both.reason = format!("{}; {}", both.reason, info.why);
+            // The path first: the wire's reason holds 160 bytes.
+            both.reason = format!(
+                "pe-sb-star (held-out edge {:.4} vs {:.4} alone): {}",
+                both.edge_score_final, pe.edge_score_final, both.reason
+            );
             return both;
         }
-        (self.mi_history, self.translation_candidate) = after_pe;
-        info.why = if both.verdict == Verdict::Converged {
+        info.why = if both.verdict == Verdict::Converged && agree2 && agree3 {
+            format!(
+                "PE+SB* scores lower on the held-out frames ({:.4} against {:.4}): the estimator's result, which SB* supports",
+                both.edge_score_final, pe.edge_score_final
+            )
+        } else if both.verdict == Verdict::Converged {
             format!(
                 "PE+SB* ended {:.2}° from SB* and {:.2}° from the estimator alone: the estimator's result, which SB* supports",
                 d2.max_rotation_deg(),
@@ -449,7 +501,7 @@ impl AverageStage {
         } else {
             format!("PE+SB* did not converge ({:?}): the estimator's result, which SB* supports", both.verdict)
         };
-        pe.reason = format!("{}; {}", pe.reason, info.why);
+        pe.reason = format!("pe ({}): {}", short_why(&both, &pe, agree2 && agree3), pe.reason);
         pe
     }
 
@@ -783,6 +835,18 @@ impl AverageStage {
             learned: None,
             final_se3,
         }
+    }
+}
+
+/// Why `pe-sb-star` published the estimator's result `pe` rather than PE+SB*'s `both`, in a
+/// few words (the wire's reason holds 160 bytes; `calib/paths` and the report say it in full).
+fn short_why(both: &CalibrationReport, pe: &CalibrationReport, agree: bool) -> String {
+    match (both.verdict, agree) {
+        (Verdict::Converged, true) => {
+            format!("PE+SB* held-out edge {:.4} below {:.4}", both.edge_score_final, pe.edge_score_final)
+        }
+        (Verdict::Converged, false) => "PE+SB* left SB* or the estimator".into(),
+        (v, _) => format!("PE+SB* {v:?}"),
     }
 }
 

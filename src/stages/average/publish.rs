@@ -104,8 +104,8 @@ pub const LEARNED_CHAIN_MAX: (f64, f64) = (10.0, 1.0);
 
 /// Where the learned module evaluates the frames after a window: the published estimate after
 /// a converged window (SB starts again from it, as `calibrate`'s SB* starts from the pose
-/// estimator's result), else the window's SB* estimate (SB*'s next pass, one per window, as
-/// `calibrate` runs passes), unless that is beyond [`LEARNED_CHAIN_MAX`] of the published
+/// estimator's result), else the window's SB* rotation at the published translation (SB*'s
+/// next pass, one per window, as `calibrate` runs passes), unless that is beyond [`LEARNED_CHAIN_MAX`] of the published
 /// estimate or there is none. The same rule in every runtime.
 pub fn learned_evaluation_point(report: &CalibrationReport, published: &Published) -> Se3 {
     let sb = report.learned.as_ref().and_then(|l| l.sb_star_se3);
@@ -113,7 +113,9 @@ pub fn learned_evaluation_point(report: &CalibrationReport, published: &Publishe
         Some(s) if published.state != WindowState::Converged => {
             let e = crate::metrics::extrinsic_error(&s, &published.estimate);
             if e.e_r_deg <= LEARNED_CHAIN_MAX.0 && e.e_t_m <= LEARNED_CHAIN_MAX.1 {
-                s
+                // SB*'s rotation at the published translation: the module does not learn
+                // translation, and its per-round drift must not accumulate pass after pass.
+                Se3::from_parts(s.rotation(), published.estimate.translation())
             } else {
                 published.estimate
             }
@@ -209,5 +211,55 @@ mod tests {
         let mut q = WindowPublisher::resume(init, p.windows(), p.last_converged(), p.recent().to_vec());
         assert!(same(q.publish(&report(fail, -0.05, yaw(1.0))).estimate, yaw(2.5)));
         assert_eq!(q.windows(), 7);
+    }
+
+    /// Catches a learned chain that never iterates (SB evaluated at the unconverged initial
+    /// guess window after window), one that keeps iterating past a converged estimate, and one
+    /// that follows an SB* beyond the module's range.
+    #[test]
+    fn the_learned_module_evaluates_where_the_rule_says() {
+        let init = yaw(3.0);
+        let mut p = WindowPublisher::new(init);
+        let with_sb = |verdict, sb: Se3| {
+            let mut r = report(verdict, 0.01, yaw(0.5));
+            r.learned = Some(crate::report::LearnedReport {
+                pathway: crate::sb::Pathway::PeSbStar,
+                module: "m".into(),
+                frames_estimated: 10,
+                frames_refused: 0,
+                last_refusal: None,
+                sb_ms_per_frame: 5.0,
+                sb_star: Some((&sb).into()),
+                sb_star_spread: Spread::default(),
+                sb_star_kept: 3,
+                sb_star_error_vs_reference: None,
+                geometric: None,
+                disagreement: None,
+                allowed: None,
+                published: "pe".into(),
+                why: String::new(),
+                sb_star_se3: Some(sb),
+            });
+            r
+        };
+        // Refused: SB*'s next pass starts at SB*'s estimate.
+        let r = with_sb(
+            Verdict::SpreadTooLarge,
+            Se3::from_euler_zyx_deg([1.0, 0.0, 0.0], nalgebra::Vector3::new(0.3, 0.0, 0.0)),
+        );
+        // (its rotation, at the published translation)
+        assert!(same(learned_evaluation_point(&r, &p.publish(&r)), yaw(1.0)));
+        // Converged: SB starts again from the published estimate.
+        let r = with_sb(Verdict::Converged, yaw(1.0));
+        let published = p.publish(&r);
+        assert!(same(learned_evaluation_point(&r, &published), published.estimate));
+        // An SB* beyond the module's range is not followed.
+        let r = with_sb(Verdict::SpreadTooLarge, yaw(20.0));
+        let published = p.publish(&r);
+        assert!(same(learned_evaluation_point(&r, &published), published.estimate));
+        // No module: the published estimate.
+        let r = report(Verdict::SpreadTooLarge, 0.0, yaw(9.0));
+        let published = p.publish(&r);
+        assert!(same(learned_evaluation_point(&r, &published), published.estimate));
     }
 }
