@@ -102,15 +102,16 @@ impl WindowPublisher {
 /// nothing.
 pub const LEARNED_CHAIN_MAX: (f64, f64) = (10.0, 1.0);
 
-/// Where the learned module evaluates the frames after a window: the published estimate after
-/// a converged window (SB starts again from it, as `calibrate`'s SB* starts from the pose
-/// estimator's result), else the window's SB* rotation at the published translation (SB*'s
-/// next pass, one per window, as `calibrate` runs passes), unless that is beyond [`LEARNED_CHAIN_MAX`] of the published
+/// Where the learned module evaluates the frames after a window: the published estimate once
+/// any window has converged (SB starts from it, as `calibrate`'s SB* starts from the pose
+/// estimator's result; on real KITTI an SB* chain followed past it drifted 3° off), else the
+/// window's SB* rotation at the published translation (SB*'s next pass, one per window, as
+/// `calibrate` runs passes), unless that is beyond [`LEARNED_CHAIN_MAX`] of the published
 /// estimate or there is none. The same rule in every runtime.
 pub fn learned_evaluation_point(report: &CalibrationReport, published: &Published) -> Se3 {
     let sb = report.learned.as_ref().and_then(|l| l.sb_star_se3);
     match sb {
-        Some(s) if published.state != WindowState::Converged => {
+        Some(s) if !published.has_estimate() => {
             let e = crate::metrics::extrinsic_error(&s, &published.estimate);
             if e.e_r_deg <= LEARNED_CHAIN_MAX.0 && e.e_t_m <= LEARNED_CHAIN_MAX.1 {
                 // SB*'s rotation at the published translation: the module does not learn
@@ -249,14 +250,18 @@ mod tests {
         );
         // (its rotation, at the published translation)
         assert!(same(learned_evaluation_point(&r, &p.publish(&r)), yaw(1.0)));
-        // Converged: SB starts again from the published estimate.
-        let r = with_sb(Verdict::Converged, yaw(1.0));
-        let published = p.publish(&r);
-        assert!(same(learned_evaluation_point(&r, &published), published.estimate));
         // An SB* beyond the module's range is not followed.
         let r = with_sb(Verdict::SpreadTooLarge, yaw(20.0));
         let published = p.publish(&r);
         assert!(same(learned_evaluation_point(&r, &published), published.estimate));
+        // Converged: SB starts again from the published estimate ...
+        let r = with_sb(Verdict::Converged, yaw(1.0));
+        let published = p.publish(&r);
+        assert!(same(learned_evaluation_point(&r, &published), published.estimate));
+        // ... and stays there through a refused window (the chain is for before the first).
+        let r = with_sb(Verdict::SpreadTooLarge, yaw(2.0));
+        let published = p.publish(&r);
+        assert!(same(learned_evaluation_point(&r, &published), published.estimate), "{published:?}");
         // No module: the published estimate.
         let r = report(Verdict::SpreadTooLarge, 0.0, yaw(9.0));
         let published = p.publish(&r);
