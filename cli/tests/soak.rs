@@ -34,6 +34,12 @@ fn a_short_soak_recovers_from_every_fault_it_injects() {
     assert!(n >= 1, "no fault in 150 s: {v}");
     assert_eq!(v["faults"][0]["kind"], "stop", "{v}");
     assert_eq!(v["faults_recovered"], v["faults_injected"], "{v}");
+    // The per-kind tally adds up to the totals, and the slowest recovery is a number.
+    let by_kind = v["faults_by_kind"].as_object().unwrap_or_else(|| panic!("no faults_by_kind: {v}"));
+    let tally = |i: usize| by_kind.values().map(|p| p[i].as_u64().unwrap()).sum::<u64>();
+    assert_eq!((tally(0), tally(1)), (n, v["faults_recovered"].as_u64().unwrap()), "{v}");
+    assert!(by_kind["stop"][0].as_u64().unwrap() >= 1, "{v}");
+    assert!(v["max_recovery_s"].as_f64().is_some_and(|s| s > 0.0 && s <= 300.0), "{v}");
     assert_eq!(v["torn_result_files"], 0, "{v}");
     assert!(v["result_reads"].as_u64().unwrap() > 100, "{v}");
     assert_eq!(v["stage_crashes_unplanned"], 0, "{v}");

@@ -311,10 +311,19 @@ pub fn soak(a: &SoakArgs) -> Result<()> {
     for k in &skipped {
         println!("skipped: {k}");
     }
+    // Per fault kind: [injected, recovered] (every kind that ran, by its name).
+    let mut by_kind: std::collections::BTreeMap<String, [usize; 2]> = std::collections::BTreeMap::new();
+    for r in &records {
+        let e = by_kind.entry(r.kind.to_string()).or_default();
+        e[0] += 1;
+        e[1] += usize::from(r.recovered);
+    }
     let v = serde_json::json!({
         "seconds": seconds,
         "faults_injected": records.len(),
         "faults_recovered": recovered.len(),
+        "faults_by_kind": by_kind,
+        "max_recovery_s": max(|r| r.recovery_s),
         "bad_samples_sent": bad_sent,
         "bad_samples_counted": bad_counted,
         "torn_result_files": s.torn,
