@@ -259,3 +259,58 @@ fn launch_keeps_a_busy_average_stage_alive_and_publishes_its_result() {
     let left = dstcalib_ipc::files_of_prefix(&prefix);
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
+
+/// The paused ingest (a debugger, a cgroup freeze): after a 3 s SIGSTOP of `ingest` once the
+/// stream has converged, later windows must converge again. Bug caught: the 150-s soak's
+/// seventh fault, a 3 s SIGSTOP of ingest, after which no window converged within 300 s (its
+/// stamp gap and catch-up burst; ingest now paces itself on its WaitSet's tick).
+#[test]
+fn a_paused_ingest_resumes_and_the_stream_converges_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("run");
+    let prefix = format!("dstcalib_t_{}_pause_ingest_", std::process::id());
+    let mut child = Command::new(BIN)
+        .args(["run", "--duration", "400", "--no-exit-on-converge", "--prefix", &prefix, "--out"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let result = || -> Option<serde_json::Value> {
+        serde_json::from_str(&std::fs::read_to_string(dir.join("result.json")).ok()?).ok()
+    };
+    let converged_windows = |r: &serde_json::Value| {
+        (r["latest_window"]["state"] == "converged").then(|| r["windows"].as_u64().unwrap_or(0))
+    };
+    let wait = |what: &str, limit: Duration, ok: &dyn Fn(&serde_json::Value) -> bool| {
+        let t0 = Instant::now();
+        loop {
+            if result().is_some_and(|r| ok(&r)) {
+                return;
+            }
+            assert!(t0.elapsed() < limit, "{what} within {limit:?}: {:?}", result());
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    };
+    wait("a first converged window", Duration::from_secs(300), &|r| converged_windows(r).is_some());
+    let pid = status(&dir, "ingest").unwrap()["pid"].as_u64().unwrap() as i32;
+    send_signal(pid, Signal::Stop).unwrap();
+    std::thread::sleep(Duration::from_secs(3));
+    send_signal(pid, Signal::Cont).unwrap();
+    let resumed_at = result().unwrap()["windows"].as_u64().unwrap();
+    // Two windows of frames after the pause (each takes 1 s of frames and a solve).
+    wait("a converged window after the pause", Duration::from_secs(300), &|r| {
+        converged_windows(r).is_some_and(|w| w >= resumed_at + 2)
+    });
+    assert_eq!(
+        status(&dir, "ingest").unwrap()["pid"].as_u64().unwrap() as i32,
+        pid,
+        "ingest was restarted, not resumed"
+    );
+    send_signal(child.id() as i32, Signal::Term).unwrap();
+    let o = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(!stdout.contains("ingest exited"), "{stdout}");
+    let left = dstcalib_ipc::files_of_prefix(&prefix);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
