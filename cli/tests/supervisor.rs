@@ -269,7 +269,7 @@ fn a_paused_ingest_resumes_and_the_stream_converges_again() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("run");
     let prefix = format!("dstcalib_t_{}_pause_ingest_", std::process::id());
-    let mut child = Command::new(BIN)
+    let child = Command::new(BIN)
         .args(["run", "--duration", "400", "--no-exit-on-converge", "--prefix", &prefix, "--out"])
         .arg(&dir)
         .stdout(Stdio::piped())
