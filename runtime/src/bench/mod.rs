@@ -59,9 +59,10 @@ pub struct AllArgs {
     /// random-weight ResNet-18-style architecture tools/onnx_models.py generates.
     #[arg(long)]
     pub sb_model: Option<PathBuf>,
-    /// The folder holding onnx_models.py and ort_bench.py.
-    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../tools"))]
-    pub tools: PathBuf,
+    /// The folder holding onnx_models.py and ort_bench.py (default: `tools/` of the working
+    /// directory, else of the repository the binary was built in, `target/<profile>/..`).
+    #[arg(long)]
+    pub tools: Option<PathBuf>,
     /// The Python with onnx and onnxruntime (pip install onnx onnxruntime numpy).
     #[arg(long, default_value = "python3")]
     pub python: String,
@@ -224,5 +225,25 @@ fn print_table(m: &Map<String, Value>) {
         for note in n {
             println!("note: {}", note.as_str().unwrap_or_default());
         }
+    }
+}
+
+impl AllArgs {
+    /// The tools folder: `--tools`, else `./tools`, else the repository beside the binary
+    /// (`<repo>/target/<profile>/dstcalib`); an error names the flag when none holds the scripts.
+    pub fn tools_dir(&self) -> anyhow::Result<PathBuf> {
+        if let Some(t) = &self.tools {
+            return Ok(t.clone());
+        }
+        let exe_repo = std::env::current_exe().ok().and_then(|e| Some(e.parent()?.parent()?.parent()?.join("tools")));
+        [Some(PathBuf::from("tools")), exe_repo]
+            .into_iter()
+            .flatten()
+            .find(|d| d.join("onnx_models.py").is_file())
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "no tools/onnx_models.py in the working directory or beside the binary: give --tools DIR (the repository's tools/ folder), or --no-nets"
+                )
+            })
     }
 }

@@ -106,7 +106,7 @@ impl OrtRun {
 
 /// onnxruntime on `paths`, keyed by path.
 fn ort_peer(a: &AllArgs, paths: &[&Path]) -> anyhow::Result<std::collections::HashMap<String, OrtRun>> {
-    let script = a.tools.join("ort_bench.py");
+    let script = a.tools_dir()?.join("ort_bench.py");
     let out = Command::new(&a.python)
         .arg(&script)
         .args(["--threads", &a.threads.to_string(), "--runs", &a.runs.to_string()])
@@ -150,7 +150,7 @@ pub(super) fn run(a: &AllArgs, notes: &mut Vec<String>) -> anyhow::Result<Map<St
     let mut out = Map::new();
     let dir = a.models_dir.clone().unwrap_or_else(|| std::env::temp_dir().join("dstcalib-bench-models"));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let GeneratedModels { dav2s, dav2s_card, sb, matmul } = generated_models(&a.python, &a.tools, &dir)?;
+    let GeneratedModels { dav2s, dav2s_card, sb, matmul } = generated_models(&a.python, &a.tools_dir()?, &dir)?;
     let mut nets = vec![Net { key: "matmul_512", path: matmul, shape: vec![1, 512, 512] }];
     notes.push(
         "matmul_512 is one 1x512x512 by 512x512 MatMul (134 M multiply-adds, tools/onnx_models.py): no \
