@@ -2,9 +2,9 @@
 //! sample from another stack (or a broken one) is rejected with a reason, never trusted.
 
 use crate::{
-    CloudHeader, DepthHeader, Extrinsic, ImageHeader, LearnedHeader, ScanHeader, DEPTH_METRIC, DEPTH_RELATIVE,
-    DEPTH_TRUTH, ENCODING_RGB8, MAX_DEPTH_PIXELS, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, MAX_SCAN_POINTS, SCHEMA_VERSION,
-    STATE_CONVERGED, STATE_DEGRADED, STATE_REFUSED, STATE_WARMING_UP, STATUS_OK, STATUS_UNUSABLE,
+    CloudHeader, DepthHeader, Extrinsic, ImageHeader, LearnedHeader, PathEstimates, ScanHeader, DEPTH_METRIC,
+    DEPTH_RELATIVE, DEPTH_TRUTH, ENCODING_RGB8, MAX_DEPTH_PIXELS, MAX_IMAGE_BYTES, MAX_IMAGE_SIDE, MAX_SCAN_POINTS,
+    SCHEMA_VERSION, STATE_CONVERGED, STATE_DEGRADED, STATE_REFUSED, STATE_WARMING_UP, STATUS_OK, STATUS_UNUSABLE,
 };
 
 /// Why a sample was rejected.
@@ -262,6 +262,36 @@ impl LearnedHeader {
     }
 }
 
+impl PathEstimates {
+    /// Checks a window's path estimates before a stage evaluates frames at `evaluate_at` or a
+    /// reader shows them: version, known path and agreement codes, valid poses (the estimates'
+    /// only where marked valid).
+    pub fn validate(&self) -> Result<(), HeaderError> {
+        version(self.schema_version)?;
+        let paths = [crate::PATH_PE, crate::PATH_SB_STAR, crate::PATH_PE_SB_STAR];
+        if !paths.contains(&self.pathway) || !paths.contains(&self.published) {
+            return Err(HeaderError::BadField {
+                what: "paths pathway",
+                detail: format!("pathway {} / published {}: unknown path codes", self.pathway, self.published),
+            });
+        }
+        if self.agreement > crate::PATHS_DISAGREE {
+            return Err(HeaderError::BadField {
+                what: "paths agreement",
+                detail: format!("unknown code {}", self.agreement),
+            });
+        }
+        pose("paths evaluate_at", self.evaluate_at_quaternion_wxyz, self.evaluate_at_translation_m)?;
+        if self.sb_star_valid == 1 {
+            pose("paths SB* estimate", self.sb_star_quaternion_wxyz, self.sb_star_translation_m)?;
+        }
+        if self.geometric_valid == 1 {
+            pose("paths geometric estimate", self.geometric_quaternion_wxyz, self.geometric_translation_m)?;
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -342,5 +372,20 @@ mod tests {
         let refused = LearnedHeader { status: STATUS_UNUSABLE, quaternion_wxyz: [0.0; 4], ..ok };
         assert_eq!(refused.validate(0), Ok(()));
         assert!(LearnedHeader { schema_version: 99, ..ok }.validate(0).is_err());
+    }
+
+    /// Catches a window message that would send the infer stage to a NaN pose or a reader to
+    /// unknown codes, and one refused for the estimates it says it does not carry.
+    #[test]
+    fn path_estimates_are_checked() {
+        let ok = PathEstimates::default();
+        assert_eq!(ok.validate(), Ok(()));
+        let nan = PathEstimates { evaluate_at_translation_m: [f64::NAN, 0.0, 0.0], ..ok };
+        assert!(matches!(nan.validate(), Err(HeaderError::BadField { what: "paths evaluate_at", .. })));
+        assert!(PathEstimates { published: 7, ..ok }.validate().is_err());
+        assert!(PathEstimates { agreement: 9, ..ok }.validate().is_err());
+        let no_sb = PathEstimates { sb_star_quaternion_wxyz: [0.0; 4], ..ok };
+        assert_eq!(no_sb.validate(), Ok(()));
+        assert!(PathEstimates { sb_star_valid: 1, ..no_sb }.validate().is_err());
     }
 }

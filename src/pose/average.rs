@@ -47,6 +47,16 @@ pub struct Spread {
 }
 
 impl Spread {
+    /// Rotation about x, y, z (roll, pitch, yaw), degrees: the wire's `*_rotation_deg` order.
+    pub fn rotation_xyz_deg(&self) -> [f64; 3] {
+        [self.roll_deg, self.pitch_deg, self.yaw_deg]
+    }
+
+    /// Translation along x, y, z, metres.
+    pub fn translation_xyz_m(&self) -> [f64; 3] {
+        [self.x_m, self.y_m, self.z_m]
+    }
+
     pub fn max_rotation_deg(&self) -> f64 {
         self.yaw_deg.max(self.pitch_deg).max(self.roll_deg)
     }

@@ -117,6 +117,9 @@ impl Learned {
             }
         };
         fits?;
+        if scan.is_empty() {
+            return Err("no LiDAR points for the learned module".into());
+        }
         camera_cloud(metres, cam, &self.module.camera_cloud, &mut self.q);
         if self.q.is_empty() {
             return Err("no camera depth for the learned module".into());

@@ -335,8 +335,8 @@ impl Results<'_> {
             stamp_ns: crate::sys::monotonic_ns(),
             quaternion_wxyz: published.quaternion_wxyz(),
             translation_m: [v.x, v.y, v.z],
-            spread_rotation_deg: [s.roll_deg, s.pitch_deg, s.yaw_deg],
-            spread_translation_m: [s.x_m, s.y_m, s.z_m],
+            spread_rotation_deg: s.rotation_xyz_deg(),
+            spread_translation_m: s.translation_xyz_m(),
             frames_used: report.frames_used as u32,
             frames_skipped: report.frames_skipped as u32,
             ..Default::default()
@@ -385,10 +385,7 @@ impl Results<'_> {
 
 /// The learned estimate a `learned/frame` header carries (validated).
 fn learned_estimate(h: &LearnedHeader) -> LearnedEstimate {
-    let pose = |q: [f64; 4], t: [f64; 3]| {
-        let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
-        Se3::from_parts(q, nalgebra::Vector3::from(t))
-    };
+    let pose = |q: [f64; 4], t: [f64; 3]| Se3::from_quaternion_wxyz(q, t.into());
     LearnedEstimate {
         at: pose(h.at_quaternion_wxyz, h.at_translation_m),
         estimate: pose(h.quaternion_wxyz, h.translation_m),
@@ -424,21 +421,19 @@ fn path_estimates(
         m.sb_star_valid = 1;
         m.sb_star_quaternion_wxyz = sb.quaternion_wxyz;
         m.sb_star_translation_m = sb.translation_m;
-        let s = &l.sb_star_spread;
-        m.sb_star_spread_rotation_deg = [s.roll_deg, s.pitch_deg, s.yaw_deg];
-        m.sb_star_spread_translation_m = [s.x_m, s.y_m, s.z_m];
+        m.sb_star_spread_rotation_deg = l.sb_star_spread.rotation_xyz_deg();
+        m.sb_star_spread_translation_m = l.sb_star_spread.translation_xyz_m();
     }
     if let Some(g) = &l.geometric {
         m.geometric_valid = 1;
         m.geometric_quaternion_wxyz = g.quaternion_wxyz;
         m.geometric_translation_m = g.translation_m;
-        let s = &report.spread;
-        m.geometric_spread_rotation_deg = [s.roll_deg, s.pitch_deg, s.yaw_deg];
-        m.geometric_spread_translation_m = [s.x_m, s.y_m, s.z_m];
+        m.geometric_spread_rotation_deg = report.spread.rotation_xyz_deg();
+        m.geometric_spread_translation_m = report.spread.translation_xyz_m();
     }
     if let Some(d) = &l.disagreement {
-        m.disagreement_rotation_deg = [d.roll_deg, d.pitch_deg, d.yaw_deg];
-        m.disagreement_translation_m = [d.x_m, d.y_m, d.z_m];
+        m.disagreement_rotation_deg = d.rotation_xyz_deg();
+        m.disagreement_translation_m = d.translation_xyz_m();
     }
     m.agreement = match (&l.allowed, report.verdict) {
         (None, _) => PATHS_NOT_COMPARED,

@@ -57,12 +57,11 @@ pub fn infer(a: &InferArgs) -> Result<()> {
         }
         None => InferStage::new(config),
     };
-    let mut current = match &a.init {
+    let mut current = CurrentExtrinsic::new(match &a.init {
         Some(p) => read_init(p)?,
         None if a.sb_model.is_some() => bail!("--sb-model needs --init (where frames are evaluated at first)"),
         None => Se3::identity(),
-    };
-    let mut extrinsic_seq = 0u64;
+    });
     let node = IpcNode::for_process(&a.common.prefix, StageName::Infer.as_str(), &a.common.rig)?;
     let mut status = Status::new(&a.common, StageName::Infer)?;
     if let Some(m) = stage.module() {
@@ -85,27 +84,18 @@ pub fn infer(a: &InferArgs) -> Result<()> {
     listeners.extend(estimates.as_ref().map(|e| &e.listener));
     listeners.extend(paths.as_ref().map(|p| &p.listener));
     run_stage(&mut status, Wakeups::on(listeners), |status| {
-        if let Some(e) = estimates.as_ref().map(|e| e.latest()).transpose()?.flatten() {
-            match e.validate() {
-                Ok(()) if e.state == STATE_CONVERGED || e.state == STATE_DEGRADED => {
-                    current = extrinsic_se3(&e);
-                    extrinsic_seq = e.seq;
-                }
-                Ok(()) => {}
-                Err(err) => status.reject(&Reject::BadInput(format!("calib/extrinsic: {err}"))),
-            }
+        if let Some(estimates) = &estimates {
+            current.update(estimates, status)?;
         }
+        // Where the average stage evaluates the next frames (after calib/extrinsic: the same
+        // window publishes both, the extrinsic first).
         if let Some(p) = paths.as_ref().map(|p| p.latest()).transpose()?.flatten() {
-            let e = Extrinsic {
-                schema_version: p.schema_version,
-                state: STATE_CONVERGED,
-                quaternion_wxyz: p.evaluate_at_quaternion_wxyz,
-                translation_m: p.evaluate_at_translation_m,
-                ..Default::default()
-            };
-            match e.validate() {
-                Ok(()) => current = extrinsic_se3(&e),
-                Err(err) => status.reject(&Reject::BadInput(format!("calib/paths evaluate_at: {err}"))),
+            match p.validate() {
+                Ok(()) => {
+                    current.pose =
+                        Se3::from_quaternion_wxyz(p.evaluate_at_quaternion_wxyz, p.evaluate_at_translation_m.into())
+                }
+                Err(err) => status.reject(&Reject::BadInput(format!("calib/paths: {err}"))),
             }
         }
         if let Some(scans) = &scans {
@@ -137,7 +127,7 @@ pub fn infer(a: &InferArgs) -> Result<()> {
                     points_in_view: h.points_in_view as usize,
                     heldout_abs_rel: h.heldout_abs_rel,
                     scan: scan.map_or(&[][..], |s| s.payload()),
-                    at: current,
+                    at: current.pose,
                 },
             );
             pending_scans.drop_older(|s| s.seq, h.seq);
@@ -147,8 +137,12 @@ pub fn infer(a: &InferArgs) -> Result<()> {
                     (false, _) => Err(format!("no scan {} held for the learned module (it expired)", h.seq)),
                     (true, l) => l.clone(),
                 };
-                let mut header =
-                    LearnedHeader { seq: h.seq, stamp_ns: h.stamp_ns, extrinsic_seq, ..Default::default() };
+                let mut header = LearnedHeader {
+                    seq: h.seq,
+                    stamp_ns: h.stamp_ns,
+                    extrinsic_seq: current.seq,
+                    ..Default::default()
+                };
                 let (ls, ms) = status.learned.as_mut().expect("set with the module");
                 match &l {
                     Ok(e) => {

@@ -407,6 +407,35 @@ pub fn read_init(path: &std::path::Path) -> Result<Se3> {
     dstcalib::extrinsic_file::read_extrinsic(path).context("--init")
 }
 
+/// The extrinsic a stage works at: the initial guess until the average stage publishes a
+/// converged (or degraded: the last converged) estimate, then that, with its window seq.
+struct CurrentExtrinsic {
+    pose: Se3,
+    seq: u64,
+}
+
+impl CurrentExtrinsic {
+    fn new(init: Se3) -> Self {
+        Self { pose: init, seq: 0 }
+    }
+
+    /// Takes the newest `calib/extrinsic` sample, if any: a valid estimate becomes current, a
+    /// malformed one is counted as a bad input.
+    fn update(&mut self, sub: &dstcalib_ipc::ValueSubscriber<Extrinsic>, status: &mut Status) -> Result<()> {
+        if let Some(e) = sub.latest()? {
+            match e.validate() {
+                Ok(()) if e.state == STATE_CONVERGED || e.state == STATE_DEGRADED => {
+                    self.pose = extrinsic_se3(&e);
+                    self.seq = e.seq;
+                }
+                Ok(()) => {}
+                Err(err) => status.reject(&Reject::BadInput(format!("calib/extrinsic: {err}"))),
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The `camera_from_lidar` an `Extrinsic` sample carries.
 pub fn extrinsic_se3(e: &Extrinsic) -> Se3 {
     Se3::from_quaternion_wxyz(e.quaternion_wxyz, nalgebra::Vector3::from(e.translation_m))

@@ -13,8 +13,7 @@ pub struct RefineArgs {
 }
 
 pub fn refine(a: &RefineArgs) -> Result<()> {
-    let mut current = read_init(&a.init)?;
-    let mut extrinsic_seq = 0u64;
+    let mut current = CurrentExtrinsic::new(read_init(&a.init)?);
     let mut stage = RefineStage::default();
     let node = IpcNode::for_process(&a.common.prefix, StageName::Refine.as_str(), &a.common.rig)?;
     let mut status = Status::new(&a.common, StageName::Refine)?;
@@ -26,16 +25,7 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
     let mut newest: Option<Slice<DepthHeader, f32>> = None;
     let wakeups = Wakeups::on([&rels.listener, &scans.listener, &estimates.listener]);
     run_stage(&mut status, wakeups, |status| {
-        if let Some(e) = estimates.latest()? {
-            match e.validate() {
-                Ok(()) if e.state == STATE_CONVERGED || e.state == STATE_DEGRADED => {
-                    current = extrinsic_se3(&e);
-                    extrinsic_seq = e.seq;
-                }
-                Ok(()) => {}
-                Err(err) => status.reject(&Reject::BadInput(format!("calib/extrinsic: {err}"))),
-            }
-        }
+        current.update(&estimates, status)?;
         receive_pending(&scans, status, |h, n| h.validate(n), &mut pending_scans)?;
         receive_all(&rels, status, |h, n| h.validate(n, DEPTH_RELATIVE), |s| newest.replace(s).is_some())?;
         let Some(rel) = newest.take() else { return Ok(Flow::Continue) };
@@ -60,7 +50,7 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
             points: scan.payload(),
             camera: &cam,
             relative: rel.payload(),
-            camera_from_lidar: current,
+            camera_from_lidar: current.pose,
         };
         let Some(m) = process(&mut stage, status, input) else { return Ok(Flow::Continue) };
         pending_scans.drop_older(|s| s.seq, h.seq);
@@ -72,7 +62,7 @@ pub fn refine(a: &RefineArgs) -> Result<()> {
                 anchors: m.anchors as u32,
                 points_in_view: m.points_in_view as u32,
                 heldout_abs_rel: m.heldout_abs_rel,
-                extrinsic_seq,
+                extrinsic_seq: current.seq,
                 ..depth_header(h.seq, h.stamp_ns, &cam, DEPTH_METRIC)
             };
             if let Err(why) = &m.metres {

@@ -352,7 +352,14 @@ impl Supervisor {
         if let Some(e) = self.take_estimate() {
             events.push(Event::Estimate(Box::new(e)));
         }
-        if let Some(p) = self.paths.as_ref().and_then(|s| s.latest().ok().flatten()) {
+        let paths = self.paths.as_ref().and_then(|s| s.latest().ok().flatten());
+        if let Some(p) = paths.filter(|p| match p.validate() {
+            Ok(()) => true,
+            Err(err) => {
+                tracing::warn!("calib/paths sample ignored: {err}");
+                false
+            }
+        }) {
             // After its window's estimate: result.json again, with both paths.
             self.latest_paths = Some(p);
             if let Err(err) = self.write_result() {

@@ -318,8 +318,7 @@ impl AverageStage {
         let learned = std::mem::take(&mut collected.learned);
         let sb_star =
             if learned.len() >= 2 { average(&learned, self.config.sb.keep_fraction, Weighting::Score) } else { None };
-        let mut seconds = std::mem::take(&mut collected.learned_seconds);
-        let sb_ms = median(std::mem::take(&mut seconds)) * 1e3;
+        let sb_ms = median(std::mem::take(&mut collected.learned_seconds)) * 1e3;
         let mut info = LearnedReport {
             pathway: self.config.pathway,
             module: self.module.clone().unwrap_or_default(),
