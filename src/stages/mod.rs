@@ -16,10 +16,10 @@ mod refine;
 
 pub use crate::geometry::CameraCloudConfig as InferConfig;
 pub use average::{
-    learned_evaluation_point, state_name, translation_consensus, window_state, AverageInput, AverageStage, Consensus,
-    ConvergedWindows, MiHistory, Published, TranslationCandidates, Window, WindowConfig, WindowPublisher, WindowState,
-    CHECK_NOISE, LEARNED_CHAIN_MAX, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M, MI_SEARCH_POINTS,
-    PATHS_AGREE_FLOOR_DEG, PATHS_AGREE_SIGMAS,
+    learned_evaluation_point, paths_agreement, state_name, translation_consensus, window_state, AverageInput,
+    AverageStage, Consensus, ConvergedWindows, MiHistory, Published, TranslationCandidates, Window, WindowConfig,
+    WindowPublisher, WindowState, CHECK_NOISE, LEARNED_CHAIN_MAX, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M,
+    MI_SEARCH_POINTS, PATHS_AGREE_FLOOR_DEG, PATHS_AGREE_SIGMAS, PATHS_COMPARE_WITHIN_M,
 };
 pub use depth::{DepthInput, DepthStage};
 pub use infer::{FrameCloud, InferInput, InferStage, LearnedEstimate};
