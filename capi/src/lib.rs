@@ -257,127 +257,87 @@ publisher_api!(
     "camera/image"
 );
 
-pub struct DstcalibExtrinsicSubscriber(ValueSubscriber<Extrinsic>);
+/// The three calls of a fixed-size stream's subscriber (`calib/extrinsic`, `calib/paths`):
+/// create, latest (`DSTCALIB_OK` with a value newer than the last call, `DSTCALIB_NO_DATA`
+/// without one), destroy (NULL ignored). The latest value is delivered on connect.
+macro_rules! value_subscriber_api {
+    ($ty:ident, $value:ty, $stream:expr, $create:ident, $latest:ident, $destroy:ident, $what:literal) => {
+        pub struct $ty(ValueSubscriber<$value>);
 
-/// Subscribes to `calib/extrinsic` (the latest estimate is delivered on connect).
-///
-/// # Safety
-/// `node` is a live node; `out` points to writable storage.
-#[no_mangle]
-pub unsafe extern "C" fn dstcalib_extrinsic_subscriber_create(
-    node: *const DstcalibNode,
-    out: *mut *mut DstcalibExtrinsicSubscriber,
-) -> c_int {
-    guard(|| {
-        out_arg(out, "out")?;
-        // SAFETY: the caller's contract.
-        let node = unsafe { node.as_ref() }.ok_or((DSTCALIB_E_ARG, "node is NULL".to_string()))?;
-        let sub = node.0.value_subscriber::<Extrinsic>(Stream::Extrinsic).map_err(ipc_err)?;
-        // SAFETY: `out` is non-NULL and writable.
-        unsafe { *out = Box::into_raw(Box::new(DstcalibExtrinsicSubscriber(sub))) };
-        Ok(DSTCALIB_OK)
-    })
-}
-
-/// Copies the newest estimate into `*out`: `DSTCALIB_OK` when there is one newer than the last
-/// call, `DSTCALIB_NO_DATA` when not. Check `out->state` (DSTCALIB_STATE_CONVERGED) before
-/// using it, and `out->schema_version`.
-///
-/// # Safety
-/// `sub` is live; `out` points to writable storage for one `dstcalib_extrinsic`.
-#[no_mangle]
-pub unsafe extern "C" fn dstcalib_extrinsic_latest(
-    sub: *const DstcalibExtrinsicSubscriber,
-    out: *mut Extrinsic,
-) -> c_int {
-    guard(|| {
-        out_arg(out, "out")?;
-        // SAFETY: the caller's contract.
-        let sub = unsafe { sub.as_ref() }.ok_or((DSTCALIB_E_ARG, "subscriber is NULL".to_string()))?;
-        match sub.0.latest().map_err(ipc_err)? {
-            Some(e) => {
+        #[doc = concat!("Subscribes to `", $what, "`.")]
+        ///
+        /// # Safety
+        /// `node` is a live node; `out` points to writable storage.
+        #[no_mangle]
+        pub unsafe extern "C" fn $create(node: *const DstcalibNode, out: *mut *mut $ty) -> c_int {
+            guard(|| {
+                out_arg(out, "out")?;
+                // SAFETY: the caller's contract.
+                let node = unsafe { node.as_ref() }.ok_or((DSTCALIB_E_ARG, "node is NULL".to_string()))?;
+                let sub = node.0.value_subscriber::<$value>($stream).map_err(ipc_err)?;
                 // SAFETY: `out` is non-NULL and writable.
-                unsafe { out.write(e) };
+                unsafe { *out = Box::into_raw(Box::new($ty(sub))) };
                 Ok(DSTCALIB_OK)
-            }
-            None => Ok(DSTCALIB_NO_DATA),
+            })
         }
-    })
-}
 
-/// Closes the subscriber (NULL is ignored).
-///
-/// # Safety
-/// `sub` came from the create call and is not used afterwards.
-#[no_mangle]
-pub unsafe extern "C" fn dstcalib_extrinsic_subscriber_destroy(sub: *mut DstcalibExtrinsicSubscriber) {
-    if !sub.is_null() {
-        // SAFETY: a pointer from Box::into_raw, destroyed once.
-        drop(unsafe { Box::from_raw(sub) });
-    }
-}
-
-pub struct DstcalibPathsSubscriber(ValueSubscriber<ipc_schemas::PathEstimates>);
-
-/// Subscribes to `calib/paths`: per window, the learned path's (SB*) and the geometric path's
-/// estimates, their disagreement and which one was published (only when the pipeline runs a
-/// learned module; the latest is delivered on connect).
-///
-/// # Safety
-/// `node` is a live node; `out` points to writable storage.
-#[no_mangle]
-pub unsafe extern "C" fn dstcalib_paths_subscriber_create(
-    node: *const DstcalibNode,
-    out: *mut *mut DstcalibPathsSubscriber,
-) -> c_int {
-    guard(|| {
-        out_arg(out, "out")?;
-        // SAFETY: the caller's contract.
-        let node = unsafe { node.as_ref() }.ok_or((DSTCALIB_E_ARG, "node is NULL".to_string()))?;
-        let sub = node.0.value_subscriber::<ipc_schemas::PathEstimates>(Stream::Paths).map_err(ipc_err)?;
-        // SAFETY: `out` is non-NULL and writable.
-        unsafe { *out = Box::into_raw(Box::new(DstcalibPathsSubscriber(sub))) };
-        Ok(DSTCALIB_OK)
-    })
-}
-
-/// Copies the newest window's path estimates into `*out`: `DSTCALIB_OK` when there is one
-/// newer than the last call, `DSTCALIB_NO_DATA` when not. Check `out->sb_star_valid` before
-/// using the SB* fields.
-///
-/// # Safety
-/// `sub` is live; `out` points to writable storage for one `dstcalib_path_estimates`.
-#[no_mangle]
-pub unsafe extern "C" fn dstcalib_paths_latest(
-    sub: *const DstcalibPathsSubscriber,
-    out: *mut ipc_schemas::PathEstimates,
-) -> c_int {
-    guard(|| {
-        out_arg(out, "out")?;
-        // SAFETY: the caller's contract.
-        let sub = unsafe { sub.as_ref() }.ok_or((DSTCALIB_E_ARG, "subscriber is NULL".to_string()))?;
-        match sub.0.latest().map_err(ipc_err)? {
-            Some(e) => {
-                // SAFETY: `out` is non-NULL and writable.
-                unsafe { out.write(e) };
-                Ok(DSTCALIB_OK)
-            }
-            None => Ok(DSTCALIB_NO_DATA),
+        #[doc = concat!("Copies the newest `", $what, "` value into `*out`. Check its `schema_version`.")]
+        ///
+        /// # Safety
+        /// `sub` is live; `out` points to writable storage for one value.
+        #[no_mangle]
+        pub unsafe extern "C" fn $latest(sub: *const $ty, out: *mut $value) -> c_int {
+            guard(|| {
+                out_arg(out, "out")?;
+                // SAFETY: the caller's contract.
+                let sub = unsafe { sub.as_ref() }.ok_or((DSTCALIB_E_ARG, "subscriber is NULL".to_string()))?;
+                match sub.0.latest().map_err(ipc_err)? {
+                    Some(e) => {
+                        // SAFETY: `out` is non-NULL and writable.
+                        unsafe { out.write(e) };
+                        Ok(DSTCALIB_OK)
+                    }
+                    None => Ok(DSTCALIB_NO_DATA),
+                }
+            })
         }
-    })
+
+        /// Closes the subscriber (NULL is ignored).
+        ///
+        /// # Safety
+        /// `sub` came from the create call and is not used afterwards.
+        #[no_mangle]
+        pub unsafe extern "C" fn $destroy(sub: *mut $ty) {
+            if !sub.is_null() {
+                // SAFETY: a pointer from Box::into_raw, destroyed once.
+                drop(unsafe { Box::from_raw(sub) });
+            }
+        }
+    };
 }
 
-/// Closes the subscriber (NULL is ignored).
-///
-/// # Safety
-/// `sub` came from the create call and is not used afterwards.
-#[no_mangle]
-pub unsafe extern "C" fn dstcalib_paths_subscriber_destroy(sub: *mut DstcalibPathsSubscriber) {
-    if !sub.is_null() {
-        // SAFETY: a pointer from Box::into_raw, destroyed once.
-        drop(unsafe { Box::from_raw(sub) });
-    }
-}
+// The estimate: check `state` (DSTCALIB_STATE_CONVERGED) before using it.
+value_subscriber_api!(
+    DstcalibExtrinsicSubscriber,
+    Extrinsic,
+    Stream::Extrinsic,
+    dstcalib_extrinsic_subscriber_create,
+    dstcalib_extrinsic_latest,
+    dstcalib_extrinsic_subscriber_destroy,
+    "calib/extrinsic"
+);
+
+// Each window's SB* and geometric estimates, their disagreement and which was published (only
+// with a learned module in the pipeline): check `sb_star_valid` before using the SB* fields.
+value_subscriber_api!(
+    DstcalibPathsSubscriber,
+    ipc_schemas::PathEstimates,
+    Stream::Paths,
+    dstcalib_paths_subscriber_create,
+    dstcalib_paths_latest,
+    dstcalib_paths_subscriber_destroy,
+    "calib/paths"
+);
 
 /// The schema version this library speaks (compare with DSTCALIB_SCHEMA_VERSION of the
 /// header you compiled against).
