@@ -1,4 +1,4 @@
-//! Multi-frame optimisation (METHOD §8): scores, top-x selection, the weighted translation
+//! Multi-frame optimisation (docs/method.md §8): scores, top-x selection, the weighted translation
 //! mean and the weighted quaternion eigen-average, the spread of the kept estimates as the
 //! confidence, and the verdict.
 
@@ -205,11 +205,20 @@ pub struct VerdictInputs {
     /// The independent check's score at the final extrinsic minus at the initial one
     /// (higher = better aligned).
     pub check_gain: f64,
+    /// The same for MI on the same frames (NaN: not measured). A result whose edge score is
+    /// within [`EDGE_CHECK_TIE`] below the start's passes when MI rose: the polish maximises
+    /// both checks together, and on an axis where the edge score is flat and off the truth it
+    /// gives a little of it up for MI.
+    pub mi_gain: f64,
     /// Whether the result has a new translation. When it does not (the edge check did not
     /// support the estimator's translation), the translation spread of the per-frame
     /// estimates says nothing about the published result and is not held against it.
     pub translation_published: bool,
 }
+
+/// An edge-score fall smaller than this is a tie that MI decides ([`VerdictInputs::mi_gain`]):
+/// the check's own noise between windows of one stream (`stages::CHECK_NOISE`).
+pub const EDGE_CHECK_TIE: f64 = 0.001;
 
 /// The verdict and a reason a user can act on.
 pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, String) {
@@ -257,7 +266,8 @@ pub fn decide(inputs: &VerdictInputs, limits: &VerdictLimits) -> (Verdict, Strin
             ),
         );
     }
-    if inputs.check_gain < 0.0 {
+    let tie_won_by_mi = inputs.check_gain > -EDGE_CHECK_TIE && inputs.mi_gain > 0.0;
+    if inputs.check_gain < 0.0 && !tie_won_by_mi {
         return (
             Verdict::FailedIndependentCheck,
             format!("the result aligns LiDAR edges with image edges worse than the initial guess did (change {:.4}): not published", inputs.check_gain),
@@ -366,9 +376,19 @@ mod tests {
             depth_abs_rel: 0.1,
             points_in_view: 5000,
             check_gain: 0.01,
+            mi_gain: f64::NAN,
             translation_published: true,
         };
         let l = VerdictLimits::default();
+        // An edge tie within EDGE_CHECK_TIE passes only when MI rose.
+        let tie = VerdictInputs { check_gain: -0.0005, ..ok };
+        assert_eq!(decide(&tie, &l).0, Verdict::FailedIndependentCheck);
+        assert_eq!(decide(&VerdictInputs { mi_gain: 0.002, ..tie }, &l).0, Verdict::Converged);
+        assert_eq!(decide(&VerdictInputs { mi_gain: -0.002, ..tie }, &l).0, Verdict::FailedIndependentCheck);
+        assert_eq!(
+            decide(&VerdictInputs { check_gain: -0.002, mi_gain: 0.01, ..ok }, &l).0,
+            Verdict::FailedIndependentCheck
+        );
         assert_eq!(decide(&ok, &l).0, Verdict::Converged);
         assert_eq!(decide(&VerdictInputs { points_in_view: 30, ..ok }, &l).0, Verdict::DegenerateScene);
         assert_eq!(decide(&VerdictInputs { frames_used: 2, ..ok }, &l).0, Verdict::NotEnoughFrames);

@@ -164,9 +164,19 @@ pub fn edge_score(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64>
     (used > 0).then(|| total / used as f64)
 }
 
+/// Both checks as one score: the edge score and MI, each relative to its value `edge0`, `mi0`
+/// at a reference pose (the polish's start), summed. Each check's optimum can sit off the
+/// truth (the edge score's by 0.15-0.35° on the synthetic rigs, MI's by 0.95° in pitch on the
+/// real KITTI drive), but mostly on axes where it is flat, while the other check is sharp
+/// there: in the sum the sharper check decides each axis (`examples/check_landscape`). None
+/// where either check is.
+pub fn checks_combined(frames: &[CheckFrame], camera_from_lidar: &Se3, edge0: f64, mi0: f64) -> Option<f64> {
+    Some(edge_score(frames, camera_from_lidar)? / edge0 + mutual_information(frames, camera_from_lidar)? / mi0)
+}
+
 /// Mutual information (nats) between LiDAR reflectance and image grey level at the projected
 /// points, one 32x32 joint histogram over the window. None below 1000 points (MI on a
-/// handful of points latches onto noise, METHOD §7).
+/// handful of points latches onto noise, docs/method.md §7).
 pub fn mutual_information(frames: &[CheckFrame], camera_from_lidar: &Se3) -> Option<f64> {
     mutual_information_sampled(frames, camera_from_lidar, usize::MAX)
 }
@@ -243,7 +253,7 @@ fn mi_histogram(frames: &[CheckFrame], camera_from_lidar: &Se3, max_points: usiz
 /// Rotation-only refinement that maximises mutual information over the window: coordinate
 /// search over yaw, pitch and roll (camera axes, rotating about the camera centre) with
 /// steps from `start_step_deg` halving down to `min_step_deg`. Translation is kept: MI does
-/// not constrain it (METHOD §7: 1.92° -> 0.82° in rotation, translation not improved).
+/// not constrain it (docs/method.md §7: 1.92° -> 0.82° in rotation, translation not improved).
 pub fn refine_rotation_mi(frames: &[CheckFrame], init: &Se3, start_step_deg: f64, min_step_deg: f64) -> Se3 {
     refine_rotation(frames, init, mutual_information, start_step_deg, min_step_deg)
 }

@@ -1,5 +1,5 @@
 //! Scoring, multi-frame averaging, the Chamfer loss and the depth-free independent checks
-//! (METHOD §7-§8). Pure functions over buffers.
+//! (docs/method.md §7-§8). Pure functions over buffers.
 
 mod average;
 mod chamfer;
@@ -14,9 +14,9 @@ pub use average::{
 };
 pub use chamfer::{chamfer, chamfer_brute, points_in_view, CameraCloud, PointTree};
 pub use check::{
-    edge_score, mutual_information, mutual_information_corrected, mutual_information_sampled, refine_pose,
-    refine_rotation, refine_rotation_bounded, refine_rotation_edges, refine_rotation_mi, turned_about_camera_centre,
-    CheckFrame, EDGE_JUMP_M,
+    checks_combined, edge_score, mutual_information, mutual_information_corrected, mutual_information_sampled,
+    refine_pose, refine_rotation, refine_rotation_bounded, refine_rotation_edges, refine_rotation_mi,
+    turned_about_camera_centre, CheckFrame, EDGE_JUMP_M,
 };
 pub use estimator::{
     coarse_rotation_search, estimate, estimate_window, per_frame_estimates, window_loss, EvaPrior, PeConfig, PeFrame,

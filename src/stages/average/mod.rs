@@ -1,6 +1,6 @@
 //! The average stage: collects a window of frames, then runs the window pose estimator
-//! (METHOD §7), the per-frame refinements from its result scored by exp(-L_CD), top-x
-//! averaging (METHOD §8), the depth-free checks at the initial and final extrinsic, and the
+//! (docs/method.md §7), the per-frame refinements from its result scored by exp(-L_CD), top-x
+//! averaging (docs/method.md §8), the depth-free checks at the initial and final extrinsic, and the
 //! verdict. After each window its result becomes the current estimate (fed back upstream).
 
 use super::{Reject, RgbView, Seq, Stage};
@@ -111,7 +111,9 @@ pub const TRANSLATION_CONFIRM_M: f64 = 0.02;
 
 /// Trust regions of the rotation polish: MI at most this far from the estimate, degrees ...
 pub const POLISH_MI_DEG: f64 = 2.0;
-/// ... then the edge score at most this far from MI's result.
+/// ... then both checks together ([`crate::pose::checks_combined`]: the edge score alone has
+/// an optimum 0.15-0.35° off on synthetic rigs, MI alone 0.95° off in pitch on the real KITTI
+/// drive) at most this far from MI's result.
 pub const POLISH_EDGE_DEG: f64 = 1.0;
 
 /// One window's collected frames: the stage's own window, and what moves from a collecting
@@ -298,7 +300,7 @@ impl AverageStage {
     ///
     /// The learned pathways take the window's learned estimates: `sb-star` publishes SB*'s
     /// average on its own verdict ([`crate::sb::sb_star_verdict`]); `pe-sb-star` runs the
-    /// window from SB*'s estimate with L_eva' pulling towards it (METHOD §7), the check held to
+    /// window from SB*'s estimate with L_eva' pulling towards it (docs/method.md §7), the check held to
     /// the window's start, then holds the two paths to each other: a window whose SB* and
     /// pose-estimator rotations differ beyond their spreads ([`PATHS_AGREE_SIGMAS`]) is not
     /// published as converged. The report's `learned` says what each path found.
@@ -383,7 +385,13 @@ impl AverageStage {
         let checks_only = depth_poor && checks.len() >= 4;
         let polish = |frames: &[CheckFrame], from: &Se3| {
             let mi = refine_rotation_bounded(frames, from, mutual_information, 0.5, 0.05, POLISH_MI_DEG);
-            refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, POLISH_EDGE_DEG)
+            match (edge_score(frames, &mi), mutual_information(frames, &mi)) {
+                (Some(e0), Some(m0)) if e0 > 0.0 && m0 > 0.0 => {
+                    let both = |f: &[CheckFrame], t: &Se3| crate::pose::checks_combined(f, t, e0, m0);
+                    refine_rotation_bounded(frames, &mi, both, 0.25, 0.05, POLISH_EDGE_DEG)
+                }
+                _ => refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, POLISH_EDGE_DEG),
+            }
         };
         let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
         // A rotation-only result as published.
@@ -520,7 +528,7 @@ impl AverageStage {
             };
             let mut estimated = estimated;
             let rotation_only = vote.given(&estimated);
-            // The polish (MI, a wide reliable basin, then the edge score, a sharp optimum) uses
+            // The polish (MI, a wide reliable basin, then MI and the edge score together) uses
             // the even frames; the verdict's check (and the consensus's MI check) the odd ones
             // (all when fewer than 4).
             let held_out = if split { odd } else { even };
@@ -599,6 +607,13 @@ impl AverageStage {
             depth_abs_rel: if checks_only { 0.0 } else { depth_abs_rel },
             points_in_view: median(std::mem::take(&mut collected.in_view)) as usize,
             check_gain,
+            // A stream settles an edge tie its own way, after convergence (the estimate
+            // stands: `window_state`); one window (`calibrate`) lets MI decide it.
+            mi_gain: if !opts.confirm_translation && mi_i.is_finite() && mi_f.is_finite() {
+                mi_f - mi_i
+            } else {
+                f64::NAN
+            },
             translation_published: translation_updated,
         };
         let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
