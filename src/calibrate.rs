@@ -1,6 +1,6 @@
 //! One calibration over a window of frames: depth -> robust DAR -> camera depth cloud ->
 //! pose estimator over the window -> per-frame refinements -> top-x averaging -> the
-//! depth-free checks at the initial and final extrinsic -> verdict (METHOD §2-§8).
+//! depth-free checks at the initial and final extrinsic -> verdict (docs/method.md §2-§8).
 
 use crate::dar::DarConfig;
 use crate::depth::DepthSource;

@@ -1,5 +1,5 @@
-//! The difference map, the single-branch network's input (METHOD §5), and the double-sided
-//! augmentation sampler that renders training pairs (METHOD §4). Pure functions.
+//! The difference map, the single-branch network's input (docs/method.md §5), and the double-sided
+//! augmentation sampler that renders training pairs (docs/method.md §4). Pure functions.
 
 use crate::geometry::{project_zbuffer, sample_perturbation, PerturbRange, PinholeCamera, Se3, ZBuffer};
 use ipc_schemas::PointXYZI;

@@ -3,7 +3,8 @@
 //!
 //! Accepted: JSON with `camera_from_lidar` as a 4x4 row-major array, or as an object with a
 //! `matrix` 4x4 array (our result files); or plain text with 12 (3x4) or 16 (4x4) numbers,
-//! row-major, whitespace or comma separated. Every form means `camera_from_lidar`.
+//! row-major, whitespace or comma separated, `#` starting a comment to the end of its line.
+//! Every form means `camera_from_lidar`.
 
 use crate::geometry::{sample_perturbation, PerturbRange, Se3};
 use anyhow::Context;
@@ -40,7 +41,9 @@ pub fn parse_extrinsic(path: &str, text: &str) -> Result<Se3, ExtrinsicFileError
             .map(|x| x.as_f64().unwrap_or(f64::NAN))
             .collect()
     } else {
-        text.split(|c: char| c.is_whitespace() || c == ',')
+        // `#` starts a comment that runs to the end of its line.
+        text.lines()
+            .flat_map(|l| l.split('#').next().unwrap_or("").split(|c: char| c.is_whitespace() || c == ','))
             .filter(|t| !t.is_empty())
             .map(|t| t.parse::<f64>().map_err(|_| fmt(format!("{t:?} is not a number"))))
             .collect::<Result<_, _>>()?
@@ -101,6 +104,9 @@ mod tests {
         assert!(e.contains("c.txt") && e.contains("3 numbers"), "{e}");
         let e = parse_extrinsic("d.txt", "2 0 0 0 0 1 0 0 0 0 1 0").unwrap_err().to_string();
         assert!(e.contains("not a rigid transform"), "{e}");
+        // Bug caught: a commented guess file refused with '"#" is not a number'.
+        let commented = "# from the drawing\n1 0 0 0.5 # x\n0 1 0 0\n0 0 1 0 # ,2 3\n";
+        assert!((parse_extrinsic("e", commented).unwrap().translation().x - 0.5).abs() < 1e-12);
     }
 
     /// `reference+perturb2` is the composition `eval --double` draws (same seed, same two

@@ -101,7 +101,7 @@ fn sb_pass(
 }
 
 /// What PE+SB* found: SB* over the window, then the pose estimator started at SB*'s result
-/// with L_eva' pulling towards it (METHOD §7), with the estimator's checks and verdict.
+/// with L_eva' pulling towards it (docs/method.md §7), with the estimator's checks and verdict.
 pub struct PeSbStarReport {
     pub sb_star: SbReport,
     pub calibration: crate::calibrate::CalibrationReport,

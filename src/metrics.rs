@@ -1,4 +1,4 @@
-//! Accuracy metrics in the paper's units (METHOD §0, §3).
+//! Accuracy metrics in the paper's units (docs/method.md §0, §3).
 
 use crate::geometry::{wrap_deg, Se3};
 use serde::{Deserialize, Serialize};
@@ -27,7 +27,7 @@ pub struct ExtrinsicError {
 
 /// Errors of `estimate` against `reference`.
 ///
-/// e_r: METHOD §0 literally subtracts the ZYX Euler angles of the two `camera_from_lidar`
+/// e_r: docs/method.md §0 literally subtracts the ZYX Euler angles of the two `camera_from_lidar`
 /// rotations. For a LiDAR looking forward along x and an OpenCV camera that rotation has
 /// b = -90° (R[2][0] = 1): ZYX is in gimbal lock there, and a 2° error reads as ~200°. So e_r
 /// is the norm of the ZYX angles of the error rotation `R* R_gt^T` (the per-axis errors),
@@ -55,7 +55,7 @@ pub fn extrinsic_error(estimate: &Se3, reference: &Se3) -> ExtrinsicError {
     }
 }
 
-/// The literal METHOD §0 e_r: norm of the wrapped differences of the two rotations' own ZYX
+/// The literal docs/method.md §0 e_r: norm of the wrapped differences of the two rotations' own ZYX
 /// angles. Ill-defined near b = ±90° (every KITTI-like camera_from_lidar); for rigs away from
 /// gimbal lock it approximates [`ExtrinsicError::e_r_deg`] for small errors.
 pub fn euler_difference_deg(estimate: &Se3, reference: &Se3) -> f64 {
@@ -64,7 +64,7 @@ pub fn euler_difference_deg(estimate: &Se3, reference: &Se3) -> f64 {
     ea.iter().zip(eb.iter()).map(|(a, b)| wrap_deg(a - b).powi(2)).sum::<f64>().sqrt()
 }
 
-/// The standard depth metrics over pixels with a ground truth (METHOD §3).
+/// The standard depth metrics over pixels with a ground truth (docs/method.md §3).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct DepthMetrics {
     pub abs_rel: f64,

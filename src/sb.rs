@@ -1,8 +1,8 @@
-//! The learned evaluation module at run time (METHOD §6): the single-branch network exported by
+//! The learned evaluation module at run time (docs/method.md §6): the single-branch network exported by
 //! `models/trainer`, on tract. Per frame: LDP from T_init * P and CDP from Q (the camera depth
 //! cloud) in the model's virtual camera, the difference map, the network's correction ΔT,
 //! T* = ΔT * T_init; optionally iterated (render again at T*). SB* averages the per-frame
-//! estimates of a window with the self-consistency score of METHOD §8.
+//! estimates of a window with the self-consistency score of docs/method.md §8.
 
 use crate::diffmap::{difference_map, DiffMapConfig};
 use crate::geometry::{project_zbuffer, PinholeCamera, Se3, ZBuffer};
@@ -45,7 +45,7 @@ pub struct EvalModule {
     /// How Q is built for this module (`dstcalib.sb.camera_cloud`; models exported before the
     /// key existed were trained on a stride-2 Q).
     pub camera_cloud: crate::geometry::CameraCloudConfig,
-    /// Where the virtual camera sits relative to the real one (METHOD §4's T_cam; identity in
+    /// Where the virtual camera sits relative to the real one (docs/method.md §4's T_cam; identity in
     /// deployment). Evaluations move it to test the paper's double-sided protocol, where the
     /// initial extrinsic and the virtual camera are both perturbed (`eval --second-draw`); set
     /// with [`Self::set_virtual_from_camera`], which moves the refiner's too.
@@ -235,7 +235,7 @@ impl EvalModule {
     ///
     /// Both clouds are rendered from the virtual camera at V = `virtual_from_camera`: the LDP
     /// at V * T, the CDP at V. The network answers in the virtual camera's frame (ΔT_v with
-    /// ΔT_v * V * T = V * T_gt, METHOD §4's T_gt), so the camera-frame correction is
+    /// ΔT_v * V * T = V * T_gt, docs/method.md §4's T_gt), so the camera-frame correction is
     /// V^-1 * ΔT_v * V.
     pub fn correction(
         &mut self,
@@ -286,7 +286,7 @@ impl EvalModule {
         Ok(t)
     }
 
-    /// The supervised self-consistency score of an estimate (METHOD §8, [`supervised_score`]):
+    /// The supervised self-consistency score of an estimate (docs/method.md §8, [`supervised_score`]):
     /// rendered at T_i, a consistent module asks for no further correction.
     pub fn self_consistency(&mut self, points: &[PointXYZI], q: &[PointXYZI], estimate: &Se3) -> Result<f64, SbError> {
         let again = self.for_round(1).correction(points, q, estimate)? * *estimate;
@@ -376,11 +376,11 @@ pub struct SbOptions {
     pub iterations: usize,
     /// Which rounds move the translation.
     pub translation: SbTranslation,
-    /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
+    /// SB*: the fraction of per-frame estimates kept for the average (docs/method.md §8's x).
     pub keep_fraction: f64,
     /// PE+SB*: the weight of L_eva' (squared; 1° counts as 0.1 m).
     pub prior_weight: f64,
-    /// PE+SB*: the share of that weight on SB*'s translation (1: METHOD §7's L_eva'; 0: a pull
+    /// PE+SB*: the share of that weight on SB*'s translation (1: docs/method.md §7's L_eva'; 0: a pull
     /// on the rotation only).
     pub prior_translation: f64,
     /// PE+SB*: polish the estimator's rotation by MI and the edge score after it (off: the

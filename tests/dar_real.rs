@@ -27,7 +27,7 @@ fn oracle(zb: &ZBuffer, f: impl Fn(f32) -> f32) -> RelativeDepth {
 fn dar_with_oracle_depth_reaches_abs_rel_below_one_percent() {
     let Some(d) = data_dir("dar_with_oracle_depth_reaches_abs_rel_below_one_percent") else { return };
     let src = open_source(&format!("kitti-raw:{}", d.join("kitti_raw_2011_09_26").display()), None).unwrap();
-    // Inverse depth (disparity, the convex case of METHOD §2) and log depth.
+    // Inverse depth (disparity, the convex case of docs/method.md §2) and log depth.
     for (name, f) in [("inverse", (|z: f32| -1.0 / z) as fn(f32) -> f32), ("log", |z: f32| z.ln())] {
         let mut eval = DarEvaluator::new(DarConfig::default());
         let mut zb = ZBuffer::new(1, 1);

@@ -1,4 +1,4 @@
-//! The Chamfer pose estimator converges with true depth (METHOD §7 measured 0.08° / 8 mm on
+//! The Chamfer pose estimator converges with true depth (docs/method.md §7 measured 0.08° / 8 mm on
 //! the real frames with true LiDAR depth in place of the network's). Here: synthetic
 //! kitti-left, exact camera depth back-projected every 4th pixel, every 3rd LiDAR point, the
 //! default estimator (point-to-plane residuals along Q's normals, extrapolated steps, 2048

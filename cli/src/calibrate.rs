@@ -5,7 +5,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use dstcalib::calibrate::calibrate;
 use dstcalib::geometry::{undistort_image, Se3};
-use dstcalib::overlay::{draw_points, stack_vertically};
+use dstcalib::overlay::{colour_bar, default_point_size, draw_points, panel_title, stack_vertically, titled};
 use dstcalib::sb::Pathway;
 use dstcalib::sources::open_source;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -16,6 +16,7 @@ pub struct CalibrateArgs {
     /// The recording, KIND:PATH (see `dstcalib --help`).
     #[arg(long)]
     pub source: String,
+    /// The camera, where the recording has several (KITTI raw: image_02 or image_03; nuScenes: CAM_FRONT, CAM_BACK_LEFT, ...).
     #[arg(long)]
     pub camera: Option<String>,
     /// Initial extrinsic: `file:PATH` (JSON result or 12/16 numbers), `reference`,
@@ -38,6 +39,7 @@ pub struct CalibrateArgs {
     pub depth: dstcalib_runtime::args::DepthArgs,
     #[command(flatten)]
     pub solve: crate::SolveArgs,
+    /// Seed of the `reference+perturb` draws in --init.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// pe (the self-supervised pose estimator with its checks), sb-star (the learned
@@ -157,12 +159,19 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     // Before (top) and after (bottom) on the first frame.
     let camera = first.camera.undistorted();
     let base = undistort_image(&first.camera, &first.image).map_err(anyhow::Error::msg)?;
+    let reference = first.reference.as_ref().map(|r| r.camera_from_lidar);
+    let size = default_point_size(camera.width);
     let mut before = base.clone();
-    draw_points(&mut before, &first.points, &init, &camera, 60.0);
+    draw_points(&mut before, &first.points, &init, &camera, 60.0, size);
     let mut after = base;
-    draw_points(&mut after, &first.points, &report.final_se3, &camera, 60.0);
+    draw_points(&mut after, &first.points, &report.final_se3, &camera, 60.0, size);
+    let panels = [
+        titled(&before, &panel_title(&format!("initial guess, frame {}", first.name), &init, reference.as_ref())),
+        titled(&after, &panel_title(&format!("result ({:?})", report.verdict), &report.final_se3, reference.as_ref())),
+        colour_bar(camera.width, 60.0),
+    ];
     let mut png = Vec::new();
-    stack_vertically(&[before, after]).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+    stack_vertically(&panels).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
     dstcalib_runtime::write_atomic(&args.out.join("overlay.png"), &png)?;
     println!("verdict: {:?} — {}", report.verdict, report.reason);
     println!(

@@ -16,6 +16,7 @@ pub struct DarEvalArgs {
     /// The recording, KIND:PATH (see `dstcalib --help`).
     #[arg(long)]
     pub source: String,
+    /// The camera, where the recording has several (as `calibrate --camera`).
     #[arg(long)]
     pub camera: Option<String>,
     #[command(flatten)]

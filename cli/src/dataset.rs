@@ -1,4 +1,4 @@
-//! `dstcalib dataset`: training pairs for the single-branch evaluation module (METHOD §4).
+//! `dstcalib dataset`: training pairs for the single-branch evaluation module (docs/method.md §4).
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -19,6 +19,7 @@ pub struct DatasetArgs {
     /// The recording, KIND:PATH (see `dstcalib --help`); it must carry a reference extrinsic.
     #[arg(long)]
     pub source: String,
+    /// The camera, where the recording has several (as `calibrate --camera`).
     #[arg(long)]
     pub camera: Option<String>,
     #[command(flatten)]
@@ -42,6 +43,7 @@ pub struct DatasetArgs {
     /// Range of the LiDAR side's perturbation (centred on the camera's), DEG,M.
     #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
     pub c_lidar: String,
+    /// Seed of the perturbation draws: the same seed gives the same pairs.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Records per shard file.

@@ -16,8 +16,10 @@ use std::path::PathBuf;
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
+    /// The recording, KIND:PATH (see `dstcalib --help`).
     #[arg(long)]
     pub source: String,
+    /// The camera, where the recording has several (as `calibrate --camera`).
     #[arg(long)]
     pub camera: Option<String>,
     /// pe (self-supervised pose estimator), sb (the learned evaluation module on one frame per
@@ -29,18 +31,19 @@ pub struct EvalArgs {
     pub pathway: String,
     #[command(flatten)]
     pub sb: dstcalib_runtime::args::SbArgs,
-    /// Initial error range DEG,M (per axis, METHOD §0 weights).
+    /// Initial error range DEG,M (per axis, docs/method.md §0 weights).
     #[arg(long, default_value = "5,0.5", value_name = "DEG,M")]
     pub init_range: String,
     /// Two draws (the paper's 2*[...] setting); --second-draw says where the second goes.
     #[arg(long)]
     pub double: bool,
     /// With --double: `init` composes both draws into the initial extrinsic (the harder test); `virtual-camera` perturbs the initial extrinsic by the
-    /// first and the learned module's virtual camera by the second, METHOD §0's test-time
+    /// first and the learned module's virtual camera by the second, docs/method.md §0's test-time
     /// reading of the double-sided protocol (the misalignment then has the training pairs'
     /// range). The pose estimator renders no virtual camera, so `pe` takes only `init`.
     #[arg(long, default_value = "init", value_parser = ["init", "virtual-camera"])]
     pub second_draw: String,
+    /// Trials: one seeded initial error and one calibration each.
     #[arg(long, default_value_t = 10)]
     pub trials: usize,
     /// Frames per calibration window.
@@ -50,6 +53,7 @@ pub struct EvalArgs {
     /// window then spans K times the drive, more scenes for SB*'s average and the estimator.
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     pub frame_stride: u64,
+    /// Seed of the trials' draws.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
@@ -82,7 +86,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().frame_attempts)]
     pub pe_frame_attempts: usize,
     /// Weight of the pose estimator's forward Chamfer term (LiDAR points to their nearest
-    /// camera-cloud point; METHOD §7's α)
+    /// camera-cloud point; docs/method.md §7's α)
     #[arg(long, default_value_t = dstcalib::pose::PeConfig::default().alpha)]
     pub pe_alpha: f64,
     /// Weight of its backward term (camera-cloud points to their nearest LiDAR point; β). The
@@ -100,6 +104,7 @@ pub struct EvalArgs {
     /// recording can do this.
     #[arg(long)]
     pub oracle_visible: bool,
+    /// Write the summary and every trial as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
 }

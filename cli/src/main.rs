@@ -27,8 +27,16 @@ const SOURCES_HELP: &str = "Source specs (KIND:PATH):
   kitti-object:DIR    the KITTI object layout (calib/N.txt, image_2, velodyne)
   nuscenes:DIR        a nuScenes sample exported with calib.json (--camera CAM_FRONT, CAM_BACK_LEFT, ...)
   opencalib:DIR       OpenCalib: calib.txt + calib.pcd + calib.jpg, or *-intrinsic/extrinsic.json + N.pcd + N.png
-  folder:DIR          calib.toml + lidar/*.bin|*.pcd + images/*.png|*.jpg (format in the README)
-  synth:RIG[,seed=S][,frames=N]  frames generated on the fly by the synthetic world (see `dstcalib synth --help`)";
+  folder:DIR          your own recording, below
+  synth:RIG[,seed=S][,frames=N]  frames generated on the fly by the synthetic world (see `dstcalib synth --help`)
+
+A folder: recording (docs/sources.md has it in full):
+  DIR/calib.toml      [camera] width, height, fx, fy, cx, cy, optional distortion = [k1, k2, p1, p2, k3];
+                      optional [reference] camera-from-lidar = 4x4 rows; optional lidar-dir, image-dir
+  DIR/lidar/          scans: KITTI .bin (x, y, z, intensity as float32) or .pcd (ascii, binary, binary_compressed)
+  DIR/images/         images: .png or .jpg, the size calib.toml gives
+  A frame is a scan and an image with the same file stem (0042.bin with 0042.png), in file-name order;
+  files without a partner are named in a warning and left out.";
 
 #[derive(Debug, Subcommand)]
 enum Command {
@@ -140,5 +148,45 @@ fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::CommandFactory;
+
+    /// Every subcommand (and theirs), depth first, with its path.
+    fn all(cmd: &clap::Command, path: String, out: &mut Vec<(String, clap::Command)>) {
+        out.push((path.clone(), cmd.clone()));
+        for sub in cmd.get_subcommands() {
+            all(sub, format!("{path} {}", sub.get_name()), out);
+        }
+    }
+
+    /// Bugs caught: a flag with no help (`--camera`, `--seed`, `--trials` had none), and help
+    /// that tells development history or a build machine's path instead of what the flag does.
+    #[test]
+    fn every_flag_has_help_and_no_help_names_history_or_a_machine() {
+        let mut cmds = Vec::new();
+        all(&Cli::command(), "dstcalib".into(), &mut cmds);
+        let mut bare = Vec::new();
+        for (path, cmd) in &cmds {
+            for arg in cmd.get_arguments() {
+                let id = arg.get_id().as_str();
+                if id == "help" || id == "version" || arg.is_positional() || arg.is_hide_set() {
+                    continue;
+                }
+                let help = arg.get_help().or(arg.get_long_help()).map(|h| h.to_string()).unwrap_or_default();
+                if help.trim().is_empty() {
+                    bare.push(format!("{path} --{id}"));
+                }
+                let lower = help.to_lowercase();
+                for word in ["issue ", "session ", "method §", "/root/", "/work/", "/home/"] {
+                    assert!(!lower.contains(word), "{path} --{id}: its help names {word:?}: {help}");
+                }
+            }
+        }
+        assert!(bare.is_empty(), "flags without help: {bare:?}");
     }
 }

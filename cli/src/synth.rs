@@ -81,8 +81,10 @@ pub struct SynthArgs {
     /// Rig preset or a TOML rig file (both below).
     #[arg(long)]
     pub rig: String,
+    /// Frames to write.
     #[arg(long, default_value_t = 30)]
     pub frames: usize,
+    /// Seed of the world (the same seed writes byte-identical files).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Output folder (created; must be empty or absent).

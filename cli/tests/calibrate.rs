@@ -44,7 +44,8 @@ fn calibrate_improves_a_perturbed_synthetic_window() {
     }
     let yaml = std::fs::read_to_string(out.join("result.yaml")).unwrap();
     assert!(yaml.contains("camera_from_lidar:\n  euler_zyx_deg:"));
-    assert!(image::image_dimensions(out.join("overlay.png")).unwrap() == (1242, 2 * 375 + 6));
+    // Two titled panels (24-px title bars), the colour bar (66 px), 6-px gaps.
+    assert!(image::image_dimensions(out.join("overlay.png")).unwrap() == (1242, 2 * (375 + 24) + 66 + 2 * 6));
 }
 
 /// The learned pathways in `calibrate`: sb-star writes SB*'s block (each frame's estimate and
@@ -329,7 +330,7 @@ fn eval_writes_the_documented_json() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("expected pe, sb, sb-star or pe-sb-star"));
 }
 
-/// `eval --double --second-draw virtual-camera` (METHOD §0's test-time double-sided protocol):
+/// `eval --double --second-draw virtual-camera` (docs/method.md §0's test-time double-sided protocol):
 /// the initial error is the first draw alone (the same trials as without --double), the second
 /// moves the module's virtual camera, and the shipped module still corrects the misalignment.
 /// Bugs caught: the second draw composed into the initial extrinsic anyway; the camera side
@@ -385,7 +386,7 @@ fn eval_moves_the_virtual_camera_by_the_second_draw() {
 /// perturbation file: no trial may be published as converged with a larger rotation or
 /// translation error than it started with, and the depth-free rotation should improve most
 /// (measured over the first 10 rows with 30-frame windows: 10/10 improved, BENCHMARKS.md).
-/// Bug caught: the confident wrong answer METHOD §7 warns about.
+/// Bug caught: the confident wrong answer docs/method.md §7 warns about.
 #[test]
 fn real_kitti_trials_improve_or_are_refused() {
     let Some(data) = common::data_dir("real_kitti_trials_improve_or_are_refused") else { return };

@@ -60,7 +60,8 @@ fn overlay_writes_a_png_of_the_image_size() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("e_r = 1.99") || stdout.contains("e_r = 2.00"), "{stdout}");
-    assert_eq!(image::image_dimensions(&png).unwrap(), (1600, 900 * 2 + 6));
+    // Two titled panels (24-px title bars), the colour bar (66 px), 6-px gaps.
+    assert_eq!(image::image_dimensions(&png).unwrap(), (1600, 2 * (900 + 24) + 66 + 2 * 6));
 }
 
 #[test]
@@ -139,4 +140,86 @@ fn dataset_writes_a_reproducible_manifest_and_refuses_bad_requests() {
     let bad = run(&tmp.path().join("d"), &["--dar-at", "truth"]);
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("expected reference or start"));
+}
+
+/// A small `folder:` recording: `scans` KITTI .bin scans (a wall of points 10 m ahead, or
+/// none where `empty` names the stem) and `images` 64x48 PNGs, named by stem.
+fn folder_recording(dir: &std::path::Path, scans: &[&str], images: &[&str], empty: &[&str]) {
+    std::fs::create_dir_all(dir.join("lidar")).unwrap();
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    std::fs::write(
+        dir.join("calib.toml"),
+        "[camera]\nwidth = 64\nheight = 48\nfx = 50.0\nfy = 50.0\ncx = 32.0\ncy = 24.0\n[reference]\ncamera-from-lidar = [[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]\n",
+    )
+    .unwrap();
+    for s in scans {
+        let mut bytes = Vec::new();
+        if !empty.contains(s) {
+            for k in 0..200 {
+                let (y, z) = (f32::from(k as u8 % 20) * 0.2 - 2.0, f32::from(k as u8 / 20) * 0.2 - 1.0);
+                for v in [10.0f32, y, z, 0.5] {
+                    bytes.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+        }
+        std::fs::write(dir.join(format!("lidar/{s}.bin")), bytes).unwrap();
+    }
+    for i in images {
+        image::RgbImage::from_pixel(64, 48, image::Rgb([90, 120, 150]))
+            .save(dir.join(format!("images/{i}.png")))
+            .unwrap();
+    }
+}
+
+/// Bugs caught (each a silent drop a user met): 3 scans and 2 images opened as "2 frames"
+/// without a word; `--frame N` not saying which files it drew; an empty scan drawn as "0 points
+/// in view" with exit 0; `--out x.jpg` writing a PNG, and an unknown extension accepted.
+#[test]
+fn what_a_recording_leaves_out_is_said_and_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let rec = tmp.path().join("rec");
+    folder_recording(&rec, &["0001", "0002", "0003"], &["0001", "0002"], &["0002"]);
+    let source = format!("folder:{}", rec.display());
+    let overlay = |frame: &str, out: &std::path::Path| {
+        dstcalib().args(["overlay", "--source", &source, "--frame", frame, "--out"]).arg(out).output().unwrap()
+    };
+    let jpg = tmp.path().join("o.jpg");
+    let o = overlay("0", &jpg);
+    let (stdout, stderr) = (String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains("0003.bin") && stderr.contains("without an image"), "the unpaired scan is named: {stderr}");
+    assert!(stdout.contains("frame 0 of folder:") && stdout.contains(": 0001 (200 LiDAR points)"), "{stdout}");
+    assert_eq!(&std::fs::read(&jpg).unwrap()[..2], &[0xFF, 0xD8], "--out x.jpg writes a JPEG");
+    let o = overlay("1", &tmp.path().join("e.png"));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("empty scan") && stderr.contains("0002"), "{stderr}");
+    let o = overlay("0", &tmp.path().join("o.bmp"));
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && stderr.contains(".png or .jpg"), "{stderr}");
+}
+
+/// The exit codes the README documents: 2 for a usage error (an unknown flag, a missing
+/// argument, a value that does not parse), 1 for an error in running (a missing file), 3 for a
+/// refused result (`calibrate.rs` tests that one). Bug caught: a README that says 1 where the
+/// binary exits 2.
+#[test]
+fn usage_errors_exit_2_and_run_errors_exit_1() {
+    for args in [
+        &["calibrate", "--no-such-flag"][..],
+        &["calibrate", "--source", "synth:kitti-left"],
+        &["overlay", "--frame", "x"],
+    ] {
+        let o = dstcalib().args(args).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let o = dstcalib()
+        .args(["calibrate", "--source", "synth:kitti-left", "--init", "file:/nowhere/guess.txt", "--out"])
+        .arg(tmp.path().join("c"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("/nowhere/guess.txt"), "{err}");
 }

@@ -17,6 +17,7 @@ pub struct DepthArgs {
     /// The depth network (ONNX). Its model card is X.toml or X.card.toml beside it, or --model-card.
     #[arg(long, conflicts_with = "depth")]
     pub depth_model: Option<std::path::PathBuf>,
+    /// The depth network's model card (default: X.toml or X.card.toml beside X.onnx).
     #[arg(long)]
     pub model_card: Option<std::path::PathBuf>,
     /// `shipped` (the depth network dstcalib ships, trained on its synthetic world: the default
@@ -47,13 +48,13 @@ pub struct SbArgs {
     /// every, first or last.
     #[arg(long, value_enum, default_value_t = dstcalib::sb::SbOptions::default().translation)]
     pub sb_translation: dstcalib::sb::SbTranslation,
-    /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
+    /// SB*: the fraction of per-frame estimates kept for the average (docs/method.md §8's x).
     #[arg(long, default_value_t = 0.3)]
     pub sb_keep: f64,
     /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
     #[arg(long, default_value_t = 1.0)]
     pub sb_prior: f64,
-    /// PE+SB*: the share of that weight on SB*'s translation (1: METHOD §7's L_eva'; 0: the
+    /// PE+SB*: the share of that weight on SB*'s translation (1: docs/method.md §7's L_eva'; 0: the
     /// prior pulls on the rotation only and the estimator's translation is its own)
     #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
     pub sb_prior_translation: f64,

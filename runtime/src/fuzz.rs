@@ -285,6 +285,7 @@ pub fn seeds(name: &str) -> Vec<Vec<u8>> {
 
 #[derive(Debug, clap::Args)]
 pub struct SeedsArgs {
+    /// The folder to write every fuzz target's seeds into (DIR/<target>/seed-N).
     #[arg(long)]
     pub out: std::path::PathBuf,
 }

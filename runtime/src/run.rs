@@ -27,6 +27,7 @@ pub struct RunArgs {
     /// network with --depth-model.
     #[arg(long, default_value = "shipped")]
     pub depth: String,
+    /// A depth network (ONNX with its model card) instead of --depth.
     #[arg(long)]
     pub depth_model: Option<PathBuf>,
     /// The initial extrinsic (see `calibrate --init`).
@@ -51,6 +52,7 @@ pub struct RunArgs {
     /// folder under the system temp dir).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Write the run's summary as JSON to this file (keys in deploy/README.md, `dstcalib run`).
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// iceoryx2 prefix (default: unique per run).

@@ -1,4 +1,4 @@
-//! The longest discretely convex chain (DAR Stage II, METHOD §3.3), solved exactly.
+//! The longest discretely convex chain (DAR Stage II, docs/method.md §3.3), solved exactly.
 //!
 //! Given candidates sorted by x, find the longest subsequence with x strictly increasing,
 //! y non-decreasing and secant slopes non-decreasing. The paper's DP keeps one chain per end

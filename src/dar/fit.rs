@@ -280,7 +280,7 @@ pub struct DarFit {
     pub diagnostics: DarDiagnostics,
 }
 
-/// Paper-exact DAR on raw anchors (METHOD §3, steps 2-5), with the exact chain DP.
+/// Paper-exact DAR on raw anchors (docs/method.md §3, steps 2-5), with the exact chain DP.
 pub fn fit_dar(anchors: &[Anchor], config: &DarConfig) -> DarFit {
     let mut fit = fit_dar_map(anchors, config, &mut DarScratch::default());
     if let Some(m) = &fit.mapping {

@@ -1,4 +1,4 @@
-//! DAR: depth anchor refinement (METHOD §3), plus the baselines and the robust mode.
+//! DAR: depth anchor refinement (docs/method.md §3), plus the baselines and the robust mode.
 //!
 //! Everything here is pure: anchors in, a monotone map from relative depth d^C to metres
 //! out, with diagnostics. Degenerate inputs give a result with a reason, never a panic.

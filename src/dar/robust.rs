@@ -1,4 +1,4 @@
-//! Robust DAR (METHOD §3, beyond): the per-frame choice between the convex chain, the
+//! Robust DAR (docs/method.md §3, beyond): the per-frame choice between the convex chain, the
 //! least-squares disparity map and their blends by k-fold cross-validation on the anchors.
 
 use super::fit::{fit_dar_map, DarConfig, DarDiagnostics, DarScratch, DegenerateReason, DepthMapping, DisparitySums};
@@ -44,7 +44,7 @@ fn blend_of(chain: Option<DepthMapping>, lsq: Option<DepthMapping>, chain_weight
     Some(DepthMapping::Blend { a: Box::new(chain?), b: Box::new(lsq?), weight_a: chain_weight })
 }
 
-/// Robust mode (METHOD §3, beyond): k-fold cross-validation (k = `holdout_every`, folds by
+/// Robust mode (docs/method.md §3, beyond): k-fold cross-validation (k = `holdout_every`, folds by
 /// pixel hash) of the convex chain, the least-squares disparity map and their blends; the
 /// candidate with the lowest held-out AbsRel is refitted on all anchors. Its held-out AbsRel
 /// is the frame's depth-quality score.

@@ -1,4 +1,4 @@
-//! Training pairs for the single-branch evaluation module (METHOD §4), on disk: sharded binary
+//! Training pairs for the single-branch evaluation module (docs/method.md §4), on disk: sharded binary
 //! files and a JSON manifest. `dstcalib dataset` writes them; the trainer (`models/trainer`)
 //! reads them through [`Dataset`].
 //!
@@ -128,7 +128,7 @@ pub fn xi_to_se3(xi: &[f64; 6]) -> Se3 {
     Se3::from_rotation_vector(Vector3::new(xi[0], xi[1], xi[2]), Vector3::new(xi[3], xi[4], xi[5]))
 }
 
-/// Where a dataset anchors the camera depth (DAR, METHOD §3) to the scan.
+/// Where a dataset anchors the camera depth (DAR, docs/method.md §3) to the scan.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum DarAnchor {

@@ -1,4 +1,4 @@
-//! Training pairs rendered in the virtual camera (METHOD §4): the transforms of one
+//! Training pairs rendered in the virtual camera (docs/method.md §4): the transforms of one
 //! double-sided (or single-sided) draw, the two depth projections, and L_cloud's points, as
 //! one [`PairRecord`] of the shard format ([`super`]).
 

@@ -90,7 +90,7 @@ pub enum ModelCardError {
     Parse { path: PathBuf, detail: String },
     #[error("{}: {key} = {value}: {expected}", path.display())]
     Invalid { path: PathBuf, key: &'static str, value: String, expected: &'static str },
-    #[error("no model card for {}: looked for {}; write one (see the model-card format in the README) or pass --model-card", onnx.display(), looked.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" and "))]
+    #[error("no model card for {}: looked for {}; write one (the format is in docs/sources.md, \"Depth models and their cards\") or pass --model-card", onnx.display(), looked.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" and "))]
     NotFound { onnx: PathBuf, looked: Vec<PathBuf> },
 }
 

@@ -1,5 +1,5 @@
 //! The tract runner for monocular depth networks, and the pre/post-processing to the
-//! relative depth d^C in [0, 1] that grows with distance (METHOD §2).
+//! relative depth d^C in [0, 1] that grows with distance (docs/method.md §2).
 
 use super::card::{ColourOrder, Layout, ModelCard, OutputKind, Resize};
 use crate::nn::{Network, NetworkError};
@@ -190,7 +190,7 @@ pub fn fill_input<C: std::ops::Deref<Target = [u8]>>(
 }
 
 /// In place: disparity (or depth) -> d^C in [0, 1] growing with distance, using the 1 %
-/// and 99 % percentiles (METHOD §2).
+/// and 99 % percentiles (docs/method.md §2).
 pub fn normalise_relative(values: &mut [f32], scratch: &mut Vec<f32>, kind: OutputKind) {
     if values.is_empty() {
         return;

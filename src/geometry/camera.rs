@@ -7,7 +7,7 @@
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-/// Height and width of the virtual camera every network input is rendered in (METHOD §0).
+/// Height and width of the virtual camera every network input is rendered in (docs/method.md §0).
 pub const VIRTUAL_HEIGHT: u32 = 256;
 pub const VIRTUAL_WIDTH: u32 = 512;
 pub const VIRTUAL_FOCAL_PX: f64 = 600.0;
@@ -50,7 +50,7 @@ impl PinholeCamera {
         Self { width, height, fx, fy, cx, cy, distortion: [0.0; 5] }
     }
 
-    /// The virtual camera of METHOD §0: 256 x 512, f = 600 px, principal point at the centre.
+    /// The virtual camera of docs/method.md §0: 256 x 512, f = 600 px, principal point at the centre.
     pub fn virtual_camera() -> Self {
         Self::new(
             VIRTUAL_WIDTH,

@@ -1,4 +1,4 @@
-//! Seeded perturbations of an extrinsic (METHOD §0).
+//! Seeded perturbations of an extrinsic (docs/method.md §0).
 //!
 //! A range `[±r deg, ±t m]` is per axis and uniform, scaled by the axis weights
 //! [0.6, 0.2, 0.2]: rotation (yaw about y, pitch about x, roll about z) and translation
@@ -10,7 +10,7 @@ use nalgebra::Vector3;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-/// Axis weights of METHOD §0: the first axis (yaw; x) gets 60 % of the range.
+/// Axis weights of docs/method.md §0: the first axis (yaw; x) gets 60 % of the range.
 pub const AXIS_WEIGHTS: [f64; 3] = [0.6, 0.2, 0.2];
 
 /// A perturbation range `[±rotation_deg, ±translation_m]`.

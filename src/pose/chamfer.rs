@@ -1,4 +1,4 @@
-//! The Chamfer loss of METHOD §7 with k-d trees (kiddo): LiDAR points P̂ = T P in the camera's
+//! The Chamfer loss of docs/method.md §7 with k-d trees (kiddo): LiDAR points P̂ = T P in the camera's
 //! field of view against the camera depth cloud Q, both directions.
 
 use crate::geometry::{PinholeCamera, Se3};
@@ -53,7 +53,7 @@ impl CameraCloud {
 }
 
 /// LiDAR points moved by `camera_from_lidar` that land inside `camera`'s image with a
-/// positive depth (P̂ of METHOD §7). Clears `out` first.
+/// positive depth (P̂ of docs/method.md §7). Clears `out` first.
 pub fn points_in_view(
     points: &[PointXYZI],
     camera_from_lidar: &Se3,

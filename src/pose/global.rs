@@ -2,13 +2,13 @@
 //! between LiDAR reflectance and image grey level (Pandey et al.) over a grid of rotations
 //! about the camera centre, the best few refined by coordinate search. It runs before DAR,
 //! whose anchors pair the wrong pixels with the wrong points when the initial rotation is
-//! tens of degrees off (METHOD §3's circularity), and needs neither depth nor a network.
+//! tens of degrees off (docs/method.md §3's circularity), and needs neither depth nor a network.
 //!
 //! Why MI and not the edge score: on synthetic kitti-left the edge score (and an edge-minus-
 //! smooth-surface contrast on wide-blurred edge maps) has optima 10-14° off that outscore the
 //! reference, while MI peaks at the reference and is below 75 % of that peak everywhere
 //! beyond 3° (`cargo run --release --example global_landscape`). MI's own optimum sits up to
-//! ~1° off on real frames (METHOD §7): the search only has to land in the pose estimator's
+//! ~1° off on real frames (docs/method.md §7): the search only has to land in the pose estimator's
 //! basin, which the later stages and the polish then refine.
 
 use super::check::{mutual_information_corrected, refine_rotation_bounded, turned_about_camera_centre, CheckFrame};
@@ -25,7 +25,7 @@ pub struct SearchBox {
 }
 
 impl Default for SearchBox {
-    /// Covers the paper's 2*[±30°, ±0.5 m] with METHOD §0's axis weights (yaw up to ±36°,
+    /// Covers the paper's 2*[±30°, ±0.5 m] with docs/method.md §0's axis weights (yaw up to ±36°,
     /// pitch and roll up to ±12°), with margin.
     fn default() -> Self {
         Self { yaw_deg: 40.0, pitch_deg: 15.0, roll_deg: 15.0, step_deg: 2.0 }

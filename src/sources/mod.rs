@@ -187,7 +187,44 @@ pub(crate) fn pair_by_stem(
             detail: format!("{} scans and {} images, none with the same file stem", lidar.len(), images.len()),
         });
     }
+    if let Some(note) = unpaired_note(dir, lidar, images) {
+        tracing::warn!("{note}");
+    }
     Ok(out)
+}
+
+/// What pairing by file stem leaves out of a recording in `dir`: the scans without an image of
+/// the same stem and the images without a scan, named (the first few of each); None when
+/// every file has its pair.
+pub(crate) fn unpaired_note(dir: &Path, lidar: &[PathBuf], images: &[PathBuf]) -> Option<String> {
+    let stems = |v: &[PathBuf]| v.iter().map(|p| stem_of(p)).collect::<std::collections::HashSet<String>>();
+    let (ls, is) = (stems(lidar), stems(images));
+    let alone = |v: &[PathBuf], other: &std::collections::HashSet<String>| -> Vec<String> {
+        v.iter().filter(|p| !other.contains(&stem_of(p))).map(|p| p.display().to_string()).collect()
+    };
+    let (scans, imgs) = (alone(lidar, &is), alone(images, &ls));
+    if scans.is_empty() && imgs.is_empty() {
+        return None;
+    }
+    let list = |v: &[String]| {
+        let mut s = v.iter().take(3).cloned().collect::<Vec<_>>().join(", ");
+        if v.len() > 3 {
+            s.push_str(&format!(" and {} more", v.len() - 3));
+        }
+        s
+    };
+    let mut parts = Vec::new();
+    if !scans.is_empty() {
+        parts.push(format!("{} scan(s) without an image of the same file stem ({})", scans.len(), list(&scans)));
+    }
+    if !imgs.is_empty() {
+        parts.push(format!("{} image(s) without a scan of the same file stem ({})", imgs.len(), list(&imgs)));
+    }
+    Some(format!(
+        "{}: {}: left out; frames are a scan and an image with the same file stem (0042.bin with 0042.png)",
+        dir.display(),
+        parts.join(" and ")
+    ))
 }
 
 /// Keeps finite points, counting the others.
@@ -221,5 +258,17 @@ mod tests {
         assert!(e.contains("KIND:PATH"), "{e}");
         assert_eq!(SourceSpec::parse("nuscenes:/a:b").unwrap().path, PathBuf::from("/a:b"));
         assert_eq!(SourceSpec::parse("synth:kitti-left").unwrap().kind, "synth");
+    }
+
+    /// Bug caught: 3 scans and 2 images opened as "2 frames" without a word of the third scan.
+    #[test]
+    fn unpaired_files_are_named() {
+        let p = |v: &[&str]| v.iter().map(PathBuf::from).collect::<Vec<_>>();
+        let (l, i) = (p(&["l/0001.bin", "l/0002.bin", "l/0003.bin"]), p(&["i/0001.png", "i/0002.png", "i/0009.png"]));
+        let note = unpaired_note(Path::new("rec"), &l, &i).unwrap();
+        assert!(note.contains("l/0003.bin") && note.contains("i/0009.png") && note.contains("1 scan(s)"), "{note}");
+        assert!(unpaired_note(Path::new("rec"), &l[..2], &i[..2]).is_none());
+        let many = p(&["a/1.bin", "a/2.bin", "a/3.bin", "a/4.bin", "a/5.bin"]);
+        assert!(unpaired_note(Path::new("rec"), &many, &i).unwrap().contains("and 2 more"));
     }
 }

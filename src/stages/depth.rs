@@ -1,4 +1,4 @@
-//! The depth stage: an undistorted camera image -> relative depth d^C (METHOD §2).
+//! The depth stage: an undistorted camera image -> relative depth d^C (docs/method.md §2).
 
 use super::{Reject, RgbView, Seq, Stage};
 use crate::depth::{DepthSource, RelativeDepth};

@@ -1,6 +1,6 @@
 //! The infer stage: the frame's camera depth cloud Q, the metric depth back-projected and
-//! subsampled (METHOD §7), and, with a learned evaluation module loaded, the module's
-//! per-frame estimate at the current extrinsic and its self-consistency score (METHOD §6, §8),
+//! subsampled (docs/method.md §7), and, with a learned evaluation module loaded, the module's
+//! per-frame estimate at the current extrinsic and its self-consistency score (docs/method.md §6, §8),
 //! which the average stage's SB* and PE+SB* take.
 
 use super::{InferConfig, Reject, Seq, Stage};

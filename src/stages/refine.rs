@@ -1,4 +1,4 @@
-//! The refine stage: robust DAR (METHOD §3) turns the relative depth into metric depth with
+//! The refine stage: robust DAR (docs/method.md §3) turns the relative depth into metric depth with
 //! the LiDAR points projected at the current extrinsic as anchors.
 
 use super::{Reject, Seq, Stage};

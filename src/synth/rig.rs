@@ -85,7 +85,7 @@ impl Rig {
         self.mount.camera_from_lidar()
     }
 
-    /// Reads a TOML rig file (format in the README and `dstcalib synth --help`).
+    /// Reads a TOML rig file (format in `dstcalib synth --help`).
     pub fn read(path: &std::path::Path) -> Result<Self, RigError> {
         let p = path.display().to_string();
         let text =

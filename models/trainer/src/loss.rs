@@ -1,4 +1,4 @@
-//! L_eva = L_r + L_t + L_cloud (METHOD §6) on a batch, differentiable in the network's output.
+//! L_eva = L_r + L_t + L_cloud (docs/method.md §6) on a batch, differentiable in the network's output.
 
 use candle_core::{Device, Result, Tensor, D};
 use dstcalib::dataset::PairRecord;
@@ -83,7 +83,7 @@ pub struct LossTerms {
 
 /// L_r = |R_cam (ΔR R_lidar)^T - I|_{1,1}, L_t = |t_cam - (ΔR t_lidar + Δt)|,
 /// L_cloud = mean_p |ΔR T_lidar p + Δt - T_cam p|, for the predicted ΔT = (r, t); the total is
-/// L_r + `translation_weight` L_t + L_cloud (METHOD §6 has weight 1).
+/// L_r + `translation_weight` L_t + L_cloud (docs/method.md §6 has weight 1).
 pub fn loss(r: &Tensor, t: &Tensor, y: &Targets, translation_weight: f64) -> Result<LossTerms> {
     let b = r.dim(0)?;
     let dr = rodrigues(r)?;

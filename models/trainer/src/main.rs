@@ -55,7 +55,7 @@ enum Command {
         /// all: models/EXPERIMENTS.md).
         #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
         delta_clip: f32,
-        /// The weight of L_t in the loss (METHOD §6: 1). Higher asks the translation head for
+        /// The weight of L_t in the loss (docs/method.md §6: 1). Higher asks the translation head for
         /// more where L_cloud's gradient is mostly the rotation's.
         #[arg(long, default_value_t = 1.0, allow_negative_numbers = true)]
         translation_weight: f64,
@@ -126,7 +126,9 @@ fn main() -> Result<()> {
             translation_weight,
         } => {
             if !(translation_weight >= 0.0 && translation_weight.is_finite()) {
-                bail!("--translation-weight {translation_weight}: give a weight of 0 or more (1 is METHOD §6's)");
+                bail!(
+                    "--translation-weight {translation_weight}: give a weight of 0 or more (1 is docs/method.md §6's)"
+                );
             }
             if !(delta_clip >= 0.0 && delta_clip.is_finite()) {
                 bail!("--delta-clip {delta_clip}: give a clamp in metres (0 for none)");

@@ -1,4 +1,4 @@
-//! The single-branch evaluation module (METHOD §6), sized to train on two CPU cores:
+//! The single-branch evaluation module (docs/method.md §6), sized to train on two CPU cores:
 //! a strided ResNet-style backbone (no normalisation layers: residual branches start at zero),
 //! CBAM, 5 x 5 block processing, fully connected layers and separate rotation and translation
 //! heads. One description serves both directions: [`SbNet::forward`] on candle and

@@ -35,7 +35,7 @@ pub struct TrainConfig {
     /// A checkpoint whose weights start the run (fine-tuning; a fresh optimiser and schedule).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<PathBuf>,
-    /// The weight of L_t in the loss (METHOD §6: 1; checkpoints written before the field: 1).
+    /// The weight of L_t in the loss (docs/method.md §6: 1; checkpoints written before the field: 1).
     #[serde(default = "unit_weight")]
     pub translation_weight: f64,
 }

@@ -21,6 +21,7 @@ pub struct IpcArgs {
     /// Pause between samples, microseconds (each sample wakes an idle subscriber).
     #[arg(long, default_value_t = 1000)]
     pub interval_us: u64,
+    /// Write the figures as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -33,14 +34,19 @@ pub enum PeerTransport {
 
 #[derive(Debug, Args)]
 pub struct PeerArgs {
+    /// The transport the peer process uses.
     #[arg(long, value_enum)]
     pub transport: PeerTransport,
+    /// The iceoryx2 prefix of the measurement.
     #[arg(long)]
     pub prefix: String,
+    /// Bytes per sample.
     #[arg(long)]
     pub bytes: usize,
+    /// Samples to send.
     #[arg(long)]
     pub count: usize,
+    /// The Unix socket of the copying peer.
     #[arg(long)]
     pub socket: Option<PathBuf>,
 }

@@ -116,8 +116,10 @@ pub struct InjectArgs {
     /// `loan`: a publisher holding a loaned sample; `hold`: a subscriber holding samples.
     #[arg(long)]
     pub what: String,
+    /// The pipeline's iceoryx2 prefix.
     #[arg(long)]
     pub prefix: String,
+    /// The pipeline's rig (service names dstcalib/<rig>/<stream>).
     #[arg(long)]
     pub rig: String,
 }

@@ -62,6 +62,7 @@ pub struct SoakArgs {
     /// seeded shuffle of each round.
     #[arg(long)]
     pub in_order: bool,
+    /// Write the soak's summary and every fault as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// Run folder (default: a new one under the temp dir; ignored with --deploy).
@@ -70,6 +71,7 @@ pub struct SoakArgs {
     /// Tolerance of the published estimate after each recovery.
     #[arg(long, default_value_t = 0.3)]
     pub max_e_r_deg: f64,
+    /// A fault counts as recovered once a converged window is within this translation error, metres (and --max-e-r-deg).
     #[arg(long, default_value_t = 0.03)]
     pub max_e_t_m: f64,
     /// How long one fault may take to recover (including the converged window after it).

@@ -10,6 +10,7 @@ use ipc_schemas::{LearnedHeader, PathEstimates};
 pub struct AverageArgs {
     #[command(flatten)]
     pub common: Common,
+    /// The initial extrinsic file (camera_from_lidar, 12 or 16 numbers or a result JSON); a checkpoint in the run folder takes precedence.
     #[arg(long)]
     pub init: PathBuf,
     /// Frames per window; each window publishes a result.
@@ -54,7 +55,7 @@ pub struct AverageArgs {
     /// `--pathway pe` reports SB* beside the estimator's result without publishing it.
     #[arg(long, value_name = "PATH|shipped")]
     pub sb_model: Option<String>,
-    /// SB*: the fraction of per-frame estimates kept for the average (METHOD §8's x).
+    /// SB*: the fraction of per-frame estimates kept for the average (docs/method.md §8's x).
     #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().keep_fraction)]
     pub sb_keep: f64,
     /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).

@@ -9,6 +9,7 @@ pub struct IngestArgs {
     /// The recording or synthetic rig to play (see `dstcalib --help` for specs).
     #[arg(long)]
     pub source: String,
+    /// The camera, where the recording has several (as `calibrate --camera`).
     #[arg(long)]
     pub camera: Option<String>,
     /// Frames per second (LiDAR rate).

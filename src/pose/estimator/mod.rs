@@ -1,4 +1,4 @@
-//! The self-supervised pose estimator (METHOD §7): one extrinsic for a window of frames
+//! The self-supervised pose estimator (docs/method.md §7): one extrinsic for a window of frames
 //! minimising `L_CD` (+ a translation prior towards the initial guess), by Gauss-Newton /
 //! Levenberg-Marquardt on se(3) with nearest-neighbour correspondences (kiddo) recomputed
 //! every iteration, in both directions. Optional truncation of far correspondences and a
@@ -84,13 +84,13 @@ pub struct PeConfig {
     /// 1.044° / 0.364 m with 2; `bench`'s window: the kept estimates' spread 0.454° with 8 and
     /// 4, 0.518° with 3 (over the 0.5° limit), per-frame refinements 264 -> 205 ms.
     pub frame_attempts: usize,
-    /// L_eva' (METHOD §7): a pull towards the evaluation module's estimate (PE+SB*).
+    /// L_eva' (docs/method.md §7): a pull towards the evaluation module's estimate (PE+SB*).
     pub eva_prior: Option<EvaPrior>,
 }
 
 /// The evaluation module's estimate as a prior of the pose estimator: weight (a |ω|)² +
 /// translation_weight |t - t_eva|² with ω = log(R R_evaᵀ) in degrees and a = 0.1 (1° ~ 0.1 m),
-/// METHOD §7's L_eva' squared so Gauss-Newton sees it (the paper's is the plain norms, one
+/// docs/method.md §7's L_eva' squared so Gauss-Newton sees it (the paper's is the plain norms, one
 /// weight for both: translation_weight = weight).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EvaPrior {
@@ -488,7 +488,7 @@ fn aligned(a: &Vector6<f64>, b: &Vector6<f64>) -> bool {
 }
 
 /// One estimate per frame, each refined alone from `from` ([`PeConfig::frame_iterations`]),
-/// scored by exp(-L_CD) at its result: what the top-x averaging of METHOD §8 takes. L_CD is
+/// scored by exp(-L_CD) at its result: what the top-x averaging of docs/method.md §8 takes. L_CD is
 /// the loss the frame's estimator ended at (the Chamfer loss of [`PeConfig`]: point-to-plane
 /// when set, on the correspondence sample; the translation prior taken out), so no extra pass
 /// scores it. A frame whose refined pose sees no LiDAR point gives none.

@@ -24,7 +24,7 @@ impl AverageStage {
     /// rendered at): the geometric path first (the pose estimator from the window's start, as
     /// `pe`), held to SB*'s estimate `sb` ([`paths_agreement`]); when both agree and the
     /// estimator converged, the window again from SB*'s estimate with L_eva' pulling towards it
-    /// (METHOD §7; `calibrate --pathway pe-sb-star`'s second window), published when it
+    /// (docs/method.md §7; `calibrate --pathway pe-sb-star`'s second window), published when it
     /// converges and still agrees with SB*, else the estimator's result. The stage's translation
     /// state (the MI history, a candidate awaiting confirmation) is the published solve's.
     pub(super) fn solve_pe_sb_star(
