@@ -177,6 +177,9 @@ mod tests {
                 if id == "help" || id == "version" || arg.is_positional() || arg.is_hide_set() {
                     continue;
                 }
+                // The learned module's knobs under a heading of their own, and nothing else there.
+                let learned = arg.get_help_heading() == Some(dstcalib_runtime::args::LEARNED_HEADING);
+                assert_eq!(learned, id.starts_with("sb_"), "{path} --{id}: heading {:?}", arg.get_help_heading());
                 let help = arg.get_help().or(arg.get_long_help()).map(|h| h.to_string()).unwrap_or_default();
                 if help.trim().is_empty() {
                     bare.push(format!("{path} --{id}"));

@@ -28,49 +28,53 @@ pub struct DepthArgs {
     pub depth: Option<String>,
 }
 
+/// The `--help` heading of the learned module's flags (`--sb-*`): the experimental knobs, apart
+/// from the flags every calibration needs.
+pub const LEARNED_HEADING: &str = "The learned module (--pathway sb, sb-star, pe-sb-star; experimental knobs)";
+
 /// The learned pathways' module and how it runs (shared by calibrate and eval).
 #[derive(Debug, clap::Args)]
 pub struct SbArgs {
     /// The evaluation module (ONNX exported by models/trainer, with its metadata); default: the
     /// one dstcalib ships (models/sb_kitti_double.onnx, inside the binary).
-    #[arg(long)]
+    #[arg(help_heading = LEARNED_HEADING, long)]
     pub sb_model: Option<std::path::PathBuf>,
     /// A second module (same kind of file) for SB's rounds after the first and for SB*'s
     /// self-consistency score: a cascade, the refiner trained at a smaller rotation range.
     /// Needs more than one round in all (--sb-iterations or --sb-passes 2 or more).
-    #[arg(long)]
+    #[arg(help_heading = LEARNED_HEADING, long)]
     pub sb_refiner: Option<std::path::PathBuf>,
     /// Rounds of SB per frame and pass (render again at the corrected extrinsic, correct
     /// again). Default 1, and 3 for PE+SB* (see --sb-passes).
-    #[arg(long)]
+    #[arg(help_heading = LEARNED_HEADING, long)]
     pub sb_iterations: Option<usize>,
     /// Which of those rounds move the translation (the others correct the rotation only):
     /// every, first or last.
-    #[arg(long, value_enum, default_value_t = dstcalib::sb::SbOptions::default().translation)]
+    #[arg(help_heading = LEARNED_HEADING, long, value_enum, default_value_t = dstcalib::sb::SbOptions::default().translation)]
     pub sb_translation: dstcalib::sb::SbTranslation,
     /// SB*: the fraction of per-frame estimates kept for the average (docs/method.md §8's x).
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(help_heading = LEARNED_HEADING, long, default_value_t = 0.3)]
     pub sb_keep: f64,
     /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(help_heading = LEARNED_HEADING, long, default_value_t = 1.0)]
     pub sb_prior: f64,
     /// PE+SB*: the share of that weight on SB*'s translation (1: docs/method.md §7's L_eva'; 0: the
     /// prior pulls on the rotation only and the estimator's translation is its own)
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
+    #[arg(help_heading = LEARNED_HEADING, long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
     pub sb_prior_translation: f64,
     /// PE+SB*: polish the estimator's rotation by MI then the edge score (off by default: the
     /// polish sees neither L_CD nor L_eva'; models/EXPERIMENTS.md has the measurements)
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().polish, action = clap::ArgAction::Set, value_name = "BOOL")]
+    #[arg(help_heading = LEARNED_HEADING, long, default_value_t = dstcalib::sb::SbOptions::default().polish, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub sb_polish: bool,
     /// Passes of SB over the window: each after the first refines the camera depth (DAR) at the
     /// previous pass's result and runs SB from there (SB*: from the previous average). Default
     /// 6 passes of one round for SB*; 1 pass for `eval --pathway sb` (one frame gains nothing
     /// from passes) and for PE+SB*, with 3 rounds (models/EXPERIMENTS.md has the measurements).
-    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(help_heading = LEARNED_HEADING, long, value_parser = clap::value_parser!(u64).range(1..))]
     pub sb_passes: Option<u64>,
     /// PE+SB*: start SB* at the pose estimator's result (run first from the initial guess, with
     /// `--coarse` when given) instead of at the coarse search's rotation.
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().pe_first, action = clap::ArgAction::Set, value_name = "BOOL")]
+    #[arg(help_heading = LEARNED_HEADING, long, default_value_t = dstcalib::sb::SbOptions::default().pe_first, action = clap::ArgAction::Set, value_name = "BOOL")]
     pub sb_pe_first: bool,
 }
 

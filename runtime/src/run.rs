@@ -77,7 +77,7 @@ pub struct RunArgs {
     pub pathway: dstcalib::sb::Pathway,
     /// The learned module: `shipped` (inside the binary) or an ONNX file exported by
     /// models/trainer.
-    #[arg(long, default_value = crate::args::SHIPPED_MODULE, value_name = "PATH|shipped")]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long, default_value = crate::args::SHIPPED_MODULE, value_name = "PATH|shipped")]
     pub sb_model: String,
 }
 

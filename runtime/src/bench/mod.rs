@@ -57,7 +57,7 @@ pub struct AllArgs {
     pub models_dir: Option<PathBuf>,
     /// A trained evaluation module (models/trainer export) to time as `sb` instead of the
     /// random-weight ResNet-18-style architecture tools/onnx_models.py generates.
-    #[arg(long)]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long)]
     pub sb_model: Option<PathBuf>,
     /// The folder holding onnx_models.py and ort_bench.py (default: `tools/` of the working
     /// directory, else of the repository the binary was built in, `target/<profile>/..`).

@@ -53,17 +53,17 @@ pub struct AverageArgs {
     pub pathway: Pathway,
     /// The learned module the infer stage runs (its name, for the reports); setting it with
     /// `--pathway pe` reports SB* beside the estimator's result without publishing it.
-    #[arg(long, value_name = "PATH|shipped")]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long, value_name = "PATH|shipped")]
     pub sb_model: Option<String>,
     /// SB*: the fraction of per-frame estimates kept for the average (docs/method.md §8's x).
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().keep_fraction)]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long, default_value_t = dstcalib::sb::SbOptions::default().keep_fraction)]
     pub sb_keep: f64,
     /// PE+SB*: weight of the L_eva' prior (squared; 1° counts as 0.1 m).
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_weight)]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long, default_value_t = dstcalib::sb::SbOptions::default().prior_weight)]
     pub sb_prior: f64,
     /// PE+SB*: the share of that weight on SB*'s translation (0: the prior pulls on the
     /// rotation only).
-    #[arg(long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long, default_value_t = dstcalib::sb::SbOptions::default().prior_translation)]
     pub sb_prior_translation: f64,
 }
 

@@ -13,7 +13,7 @@ pub struct InferArgs {
     /// The learned evaluation module to run on every frame: an ONNX file exported by
     /// models/trainer, or `shipped` (the module inside the binary). Without it the stage
     /// publishes the camera depth cloud only.
-    #[arg(long, value_name = "PATH|shipped")]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long, value_name = "PATH|shipped")]
     pub sb_model: Option<String>,
     /// The initial camera_from_lidar (a file `calibrate --init file:` reads): where the module
     /// evaluates frames until the average stage publishes an estimate. Needed with --sb-model.
@@ -22,10 +22,10 @@ pub struct InferArgs {
     /// Rounds of SB per frame (render again at the corrected extrinsic, correct again); each
     /// costs one more network run. The stream iterates across windows anyway: every window's
     /// published estimate is where the next frames are evaluated.
-    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=8))]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=8))]
     pub sb_iterations: u64,
     /// Which of those rounds move the translation: every, first or last.
-    #[arg(long, value_enum, default_value_t = dstcalib::sb::SbOptions::default().translation)]
+    #[arg(help_heading = crate::args::LEARNED_HEADING, long, value_enum, default_value_t = dstcalib::sb::SbOptions::default().translation)]
     pub sb_translation: dstcalib::sb::SbTranslation,
 }
 
