@@ -1,5 +1,6 @@
-//! Reading an extrinsic from a file the user gives (`--extrinsic`, `--compare`), and the
-//! `--init` specs (`file:PATH`, `reference`, `reference+perturb:DEG,M`, ...).
+//! Reading an extrinsic from a file the user gives, and the extrinsic specs every command
+//! takes (`--init`, `overlay --extrinsic/--compare`, a deploy file's `init`): `file:PATH` or a
+//! bare path, `reference`, `reference+perturb:DEG,M`, ...
 //!
 //! Accepted: JSON with `camera_from_lidar` as a 4x4 row-major array, or as an object with a
 //! `matrix` 4x4 array (our result files); or plain text with 12 (3x4) or 16 (4x4) numbers,
@@ -87,7 +88,12 @@ pub fn parse_init(spec: &str, reference: Option<Se3>, seed: u64) -> anyhow::Resu
         let r = Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0);
         return Ok(Se3::from_rt(&r, &Vector3::zeros())?);
     }
-    anyhow::bail!("unknown --init {spec:?}: expected file:PATH, reference, reference+perturb:DEG,M, reference+perturb2:DEG,M or identity-axes")
+    // A bare path is a file (deploy files and `overlay --extrinsic` have always taken one).
+    let path = std::path::Path::new(spec);
+    if path.is_file() {
+        return Ok(read_extrinsic(path)?);
+    }
+    anyhow::bail!("unknown extrinsic {spec:?}: expected file:PATH (or the path of an existing file), reference, reference+perturb:DEG,M, reference+perturb2:DEG,M or identity-axes")
 }
 
 #[cfg(test)]
@@ -124,5 +130,14 @@ mod tests {
         let single = parse_init("reference+perturb:5,0.5", Some(reference), 7).unwrap();
         assert!((single.inverse() * got).rotation().angle() > 1e-6);
         assert!(parse_init("reference+perturb2:5", Some(reference), 7).is_err());
+        // A bare path is read as file:PATH; a word that is neither a form nor a file is refused
+        // with the forms listed.
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("guess.txt");
+        std::fs::write(&f, "1 0 0 0.5\n0 1 0 0\n0 0 1 0\n").unwrap();
+        let bare = parse_init(f.to_str().unwrap(), None, 0).unwrap();
+        assert!((bare.translation().x - 0.5).abs() < 1e-12);
+        let e = parse_init("refrence", Some(reference), 0).unwrap_err().to_string();
+        assert!(e.contains("unknown extrinsic") && e.contains("reference+perturb2:DEG,M"), "{e}");
     }
 }

@@ -2,7 +2,6 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use dstcalib::extrinsic_file::read_extrinsic;
 use dstcalib::geometry::{perturbation_of_size, undistort_image, PerturbRange};
 use dstcalib::metrics::extrinsic_error;
 use dstcalib::overlay::{colour_bar, default_point_size, draw_points, panel_title, stack_vertically, titled};
@@ -69,14 +68,8 @@ pub fn run(args: &OverlayArgs) -> Result<()> {
         _ => bail!("--out {}: name a .png or .jpg file", args.out.display()),
     };
     let reference = frame.reference.as_ref().map(|r| r.camera_from_lidar);
-    // `--init`'s forms, or a bare path.
     let read = |spec: &str, flag: &str| -> Result<dstcalib::geometry::Se3> {
-        let kinds = ["file:", "reference", "identity-axes"];
-        if kinds.iter().any(|k| spec.starts_with(k)) {
-            dstcalib::extrinsic_file::parse_init(spec, reference, args.seed).with_context(|| format!("{flag} {spec}"))
-        } else {
-            Ok(read_extrinsic(std::path::Path::new(spec))?)
-        }
+        dstcalib::extrinsic_file::parse_init(spec, reference, args.seed).with_context(|| format!("{flag} {spec}"))
     };
     let mut extrinsic = match (&args.extrinsic, reference) {
         (Some(p), _) => read(p, "--extrinsic")?,

@@ -6,7 +6,6 @@ mod deploy;
 pub use deploy::{deploy_toml, Deploy, PipelineSection, StageSection, SupervisorSection, CHECKPOINT_FILE, STAGES};
 
 pub use crate::stage::extrinsic_se3;
-use crate::stage::read_init;
 use crate::stage_name::StageName;
 use anyhow::{bail, Context, Result};
 use dstcalib::extrinsic_file::parse_init;
@@ -126,11 +125,7 @@ impl Supervisor {
             }
             None => None,
         };
-        let init = if p.init.starts_with("reference") {
-            parse_init(&p.init, truth, p.seed)?
-        } else {
-            read_init(Path::new(&p.init))?
-        };
+        let init = parse_init(&p.init, truth, p.seed).context("[pipeline] init")?;
         let run_dir = p.run_dir.clone();
         let status_dir = run_dir.join("status");
         std::fs::create_dir_all(&status_dir).with_context(|| format!("creating {}", status_dir.display()))?;
