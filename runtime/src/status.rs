@@ -98,15 +98,7 @@ pub fn status(a: &StatusArgs) -> Result<()> {
             r["state"].as_str().unwrap_or("?"),
             r["source"].as_str().unwrap_or("?"),
             r["windows"],
-            if err.is_null() {
-                String::new()
-            } else {
-                format!(
-                    "; vs reference e_r {:.3}°  e_t {:.3} m",
-                    err["e_r_deg"].as_f64().unwrap_or(f64::NAN),
-                    err["e_t_m"].as_f64().unwrap_or(f64::NAN)
-                )
-            }
+            vs_reference("vs reference", err)
         );
         if !latest.is_null() {
             println!(
@@ -126,15 +118,7 @@ pub fn status(a: &StatusArgs) -> Result<()> {
             p["window"],
             l["pathway"].as_str().unwrap_or("?"),
             l["published"].as_str().unwrap_or("?"),
-            if sb.is_null() {
-                String::new()
-            } else {
-                format!(
-                    "; SB* vs reference e_r {:.3}°  e_t {:.3} m",
-                    sb["e_r_deg"].as_f64().unwrap_or(f64::NAN),
-                    sb["e_t_m"].as_f64().unwrap_or(f64::NAN)
-                )
-            },
+            vs_reference("SB* vs reference", sb),
             l["why"].as_str().unwrap_or("")
         );
     }
@@ -195,4 +179,16 @@ pub fn status(a: &StatusArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `; LABEL e_r X°  e_t Y m` of a JSON `error_vs_reference` block, or nothing when it is null.
+fn vs_reference(label: &str, err: &serde_json::Value) -> String {
+    if err.is_null() {
+        return String::new();
+    }
+    format!(
+        "; {label} e_r {:.3}°  e_t {:.3} m",
+        err["e_r_deg"].as_f64().unwrap_or(f64::NAN),
+        err["e_t_m"].as_f64().unwrap_or(f64::NAN)
+    )
 }
