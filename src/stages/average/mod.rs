@@ -3,45 +3,33 @@
 //! averaging (docs/method.md §8), the depth-free checks at the initial and final extrinsic, and the
 //! verdict. After each window its result becomes the current estimate (fed back upstream).
 
-use super::{Reject, RgbView, Seq, Stage};
-use crate::geometry::PinholeCamera;
+use super::{Reject, Stage};
 use crate::geometry::Se3;
 use crate::pose::Spread;
 use crate::pose::{
-    average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information, refine_rotation_bounded,
-    CheckFrame, PeConfig, PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
+    average, coarse_rotation_search, decide, edge_score, estimate_window, mutual_information, CheckFrame, PeConfig,
+    PeFrame, Verdict, VerdictInputs, VerdictLimits, Weighting,
 };
 use crate::report::{CalibrationReport, LearnedReport};
 use crate::sb::{Pathway, SbOptions};
-use ipc_schemas::PointXYZI;
 
 mod consensus;
 mod converged;
+mod intake;
 mod learned;
+mod polish;
 mod publish;
 mod translation;
 
 use consensus::consensus_step;
 pub use consensus::{translation_consensus, Consensus, MiHistory, MI_AGREE_M, MI_HISTORY, MI_MIN_AGREEING, MI_MOVE_M};
 pub use converged::{window_state, ConvergedWindows, WindowState, CHECK_NOISE};
+pub use intake::{AverageInput, Window};
 pub use learned::{paths_agreement, PATHS_AGREE_FLOOR_DEG, PATHS_AGREE_SIGMAS, PATHS_COMPARE_WITHIN_M};
+use polish::polish_rotation;
 pub use publish::{learned_evaluation_point, state_name, Published, WindowPublisher, LEARNED_CHAIN_MAX};
 pub use translation::TranslationCandidates;
 use translation::{MiSearch, Vote};
-
-/// One frame for the window: its camera depth cloud (from infer), the scan and the image.
-pub struct AverageInput<'a> {
-    pub seq: Seq,
-    pub points_in_view: usize,
-    pub heldout_abs_rel: f64,
-    /// Q in the camera frame, or why the frame has none.
-    pub cloud: Result<&'a [PointXYZI], &'a str>,
-    pub points: &'a [PointXYZI],
-    pub image: RgbView<'a>,
-    pub camera: &'a PinholeCamera,
-    /// The learned module's estimate for the frame, or why it has none; None without a module.
-    pub learned: Option<Result<super::LearnedEstimate, &'a str>>,
-}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WindowConfig {
@@ -109,33 +97,6 @@ pub const MI_SEARCH_POINTS: usize = 40_000;
 /// Two windows' translations confirm each other when they are this close, metres.
 pub const TRANSLATION_CONFIRM_M: f64 = 0.02;
 
-/// Trust regions of the rotation polish: MI at most this far from the estimate, degrees ...
-pub const POLISH_MI_DEG: f64 = 2.0;
-/// ... then both checks together ([`crate::pose::checks_combined`]: the edge score alone has
-/// an optimum 0.15-0.35° off on synthetic rigs, MI alone 0.95° off in pitch on the real KITTI
-/// drive) at most this far from MI's result.
-pub const POLISH_EDGE_DEG: f64 = 1.0;
-
-/// One window's collected frames: the stage's own window, and what moves from a collecting
-/// to a solving thread ([`AverageStage::take_window`]).
-#[derive(Clone)]
-pub struct Window {
-    frames: Vec<(PeFrame, CheckFrame)>,
-    qualities: Vec<f64>,
-    in_view: Vec<f64>,
-    skipped: usize,
-    seen: usize,
-    started: std::time::Instant,
-    /// The learned module's per-frame estimates (SB, scored by self-consistency), their times,
-    /// and the frames it refused.
-    learned: Vec<crate::pose::FrameEstimate>,
-    /// The translations the learned estimates were rendered at.
-    learned_at: Vec<nalgebra::Vector3<f64>>,
-    learned_seconds: Vec<f64>,
-    learned_refused: usize,
-    learned_refusal: Option<String>,
-}
-
 pub struct AverageStage {
     pub config: WindowConfig,
     /// The estimate the window starts from: the initial guess, then each window's result.
@@ -163,24 +124,6 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
-}
-
-impl Window {
-    fn new() -> Self {
-        Self {
-            frames: Vec::new(),
-            qualities: Vec::new(),
-            in_view: Vec::new(),
-            skipped: 0,
-            seen: 0,
-            started: std::time::Instant::now(),
-            learned: Vec::new(),
-            learned_at: Vec::new(),
-            learned_seconds: Vec::new(),
-            learned_refused: 0,
-            learned_refusal: None,
-        }
-    }
 }
 
 impl AverageStage {
@@ -219,72 +162,6 @@ impl AverageStage {
     /// Restores a candidate from a checkpoint.
     pub fn set_translation_candidate(&mut self, t: Option<nalgebra::Vector3<f64>>) {
         self.translation_candidate = t;
-    }
-
-    /// Frames collected in the current window (usable or skipped).
-    pub fn pending(&self) -> usize {
-        self.window.seen
-    }
-
-    /// Hands the collected window over (to a solver on another thread) and starts a new one.
-    pub fn take_window(&mut self) -> Window {
-        std::mem::replace(&mut self.window, Window::new())
-    }
-
-    /// Takes a window collected elsewhere ([`AverageStage::take_window`]) as this stage's
-    /// current one, to [`AverageStage::solve`] it here.
-    pub fn put_window(&mut self, w: Window) {
-        self.window = w;
-    }
-
-    /// Counts a frame that a stage rejected before it got here.
-    pub fn skip(&mut self) {
-        self.window.seen += 1;
-        self.window.skipped += 1;
-    }
-
-    /// Adds a frame to the window: the pose estimator's data (LiDAR subsample, Q with its
-    /// k-d tree) and the depth-free check data (edge map, grey levels).
-    pub fn push(&mut self, f: AverageInput<'_>) -> Result<(), Reject> {
-        if f.image.width() != f.camera.width || f.image.height() != f.camera.height {
-            return Err(Reject::BadInput(format!(
-                "image is {}x{} but the camera is {}x{}",
-                f.image.width(),
-                f.image.height(),
-                f.camera.width,
-                f.camera.height
-            )));
-        }
-        self.window.seen += 1;
-        self.window.in_view.push(f.points_in_view as f64);
-        match f.learned {
-            Some(Ok(l)) => {
-                self.window.learned.push(crate::pose::FrameEstimate { camera_from_lidar: l.estimate, score: l.score });
-                self.window.learned_at.push(l.at.translation());
-                self.window.learned_seconds.push(l.seconds);
-            }
-            Some(Err(why)) => {
-                self.window.learned_refused += 1;
-                self.window.learned_refusal = Some(why.to_string());
-            }
-            None => {}
-        }
-        let frame = f.cloud.map_err(str::to_string).and_then(|q| {
-            PeFrame::new(f.points, q, *f.camera, self.config.lidar_stride)
-                .ok_or_else(|| "empty camera depth cloud".to_string())
-        });
-        match frame {
-            Ok(frame) => {
-                self.window.qualities.push(f.heldout_abs_rel);
-                let check = CheckFrame::new(f.points, &f.image, f.camera);
-                self.window.frames.push((frame, check));
-            }
-            Err(why) => {
-                tracing::debug!(seq = f.seq, %why, "frame skipped");
-                self.window.skipped += 1;
-            }
-        }
-        Ok(())
     }
 
     /// Solves the collected window from `self.current`, empties the window, and makes the
@@ -383,16 +260,7 @@ impl AverageStage {
         let depth_abs_rel = median(std::mem::take(&mut collected.qualities));
         let depth_poor = depth_abs_rel.is_nan() || depth_abs_rel > opts.limits.max_depth_abs_rel;
         let checks_only = depth_poor && checks.len() >= 4;
-        let polish = |frames: &[CheckFrame], from: &Se3| {
-            let mi = refine_rotation_bounded(frames, from, mutual_information, 0.5, 0.05, POLISH_MI_DEG);
-            match (edge_score(frames, &mi), mutual_information(frames, &mi)) {
-                (Some(e0), Some(m0)) if e0 > 0.0 && m0 > 0.0 => {
-                    let both = |f: &[CheckFrame], t: &Se3| crate::pose::checks_combined(f, t, e0, m0);
-                    refine_rotation_bounded(frames, &mi, both, 0.25, 0.05, POLISH_EDGE_DEG)
-                }
-                _ => refine_rotation_bounded(frames, &mi, edge_score, 0.25, 0.05, POLISH_EDGE_DEG),
-            }
-        };
+        let polish = polish_rotation;
         let keep_t = |t: &Se3| Se3::from_parts(t.rotation(), init.translation());
         // A rotation-only result as published.
         let against = opts.check_against.unwrap_or(init);
