@@ -475,13 +475,10 @@ impl AverageStage {
             depth_abs_rel: if checks_only { 0.0 } else { depth_abs_rel },
             points_in_view: median(std::mem::take(&mut collected.in_view)) as usize,
             check_gain,
-            // A stream settles an edge tie its own way, after convergence (the estimate
-            // stands: `window_state`); one window (`calibrate`) lets MI decide it.
-            mi_gain: if !opts.confirm_translation && mi_i.is_finite() && mi_f.is_finite() {
-                mi_f - mi_i
-            } else {
-                f64::NAN
-            },
+            // An edge tie that MI decides, in a stream too: the polish gives up a little of a
+            // flat edge score for MI, and a stream that let every such window stand kept its
+            // first converged estimate (0.44° off, where later windows were 0.1-0.2°).
+            mi_gain: if mi_i.is_finite() && mi_f.is_finite() { mi_f - mi_i } else { f64::NAN },
             translation_published: translation_updated,
         };
         let (mut verdict, mut reason) = decide(&inputs, &opts.limits);
